@@ -1,0 +1,18 @@
+#!/usr/bin/env bash
+# The test suite: set-up, then the Rust tests on the Vulkan adapter (software lavapipe on a machine
+# without a GPU; the tests fail if another backend is picked) and the Python tools' tests.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh
+if [ -z "${XDG_RUNTIME_DIR:-}" ] || [ ! -d "${XDG_RUNTIME_DIR}" ]; then
+    XDG_RUNTIME_DIR="$(mktemp -d)"; chmod 700 "$XDG_RUNTIME_DIR"; export XDG_RUNTIME_DIR
+fi
+export SSR_GPU_BACKEND="${SSR_GPU_BACKEND:-vulkan}"
+export SSR_GPU_REQUIRE_BACKEND="${SSR_GPU_REQUIRE_BACKEND:-Vulkan}"
+cargo build --release --locked
+./target/release/ssr-gpu info
+cargo test --locked
+cargo bench --locked --no-run
+if [ -d tools/tests ]; then
+    (cd tools && python3 -m pytest -q tests)
+fi

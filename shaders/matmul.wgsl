@@ -1,0 +1,130 @@
+// Tiled matrix multiply with a fused epilogue:
+//   C[b] = act(A[b] · op(B[b]) + bias) + residual[b]
+// A: [M, K] row-major. B: [K, N] (B_TRANSPOSED = false) or [N, K] (true: nn.Linear weights as
+// stored). bias: [N]. residual and C: [M, N]. Batches along workgroup z with element strides.
+//
+// Each invocation computes a TM x TN block; the workgroup a BM x BN tile, stepping K by BK through
+// workgroup memory. The header supplies BM, BN, BK, TM, TN, B_TRANSPOSED, HAS_BIAS, HAS_RESIDUAL,
+// ACT. Big per-invocation blocks suit CPU rasterisers (one invocation = one SIMD lane); GPUs get
+// smaller blocks and more invocations. Any M, N, K: tiles are zero-filled past the edges and the
+// epilogue stores only in-range elements.
+
+//!include activation
+
+struct Params {
+    m: u32,
+    n: u32,
+    k: u32,
+    stride_a: u32,
+    stride_b: u32,
+    stride_c: u32,
+    _pad0: u32,
+    _pad1: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> a: array<f32>;
+@group(0) @binding(2) var<storage, read> b: array<f32>;
+@group(0) @binding(3) var<storage, read> bias: array<f32>;
+@group(0) @binding(4) var<storage, read> residual: array<f32>;
+@group(0) @binding(5) var<storage, read_write> c: array<f32>;
+
+const WG_X: u32 = BN / TN;
+const WG_Y: u32 = BM / TM;
+const THREADS: u32 = WG_X * WG_Y;
+const TN4: u32 = TN / 4u;
+const A_LOADS: u32 = (BM * BK) / THREADS;
+const B_LOADS: u32 = (BN * BK) / THREADS;
+
+var<workgroup> a_tile: array<vec4<f32>, BK * BM / 4u>; // [k][m / 4]
+var<workgroup> b_tile: array<vec4<f32>, BK * BN / 4u>; // [k][n / 4]
+
+@compute @workgroup_size(WG_X, WG_Y, 1)
+fn main(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wg: vec3<u32>) {
+    let tid = lid.y * WG_X + lid.x;
+    let row0 = wg.y * BM;
+    let col0 = wg.x * BN;
+    let a_base = wg.z * p.stride_a;
+    let b_base = wg.z * p.stride_b;
+    let c_base = wg.z * p.stride_c;
+
+    // The TM x TN register block as named vec4 accumulators acc_<row>_<col4> (generated).
+    //!gen acc_decl
+
+    for (var k0 = 0u; k0 < p.k; k0 += BK) {
+        for (var l = 0u; l < A_LOADS; l++) {
+            let e = tid + l * THREADS;
+            let r = e / BK;
+            let kk = e % BK;
+            let gr = row0 + r;
+            let gk = k0 + kk;
+            var v = 0.0;
+            if (gr < p.m && gk < p.k) {
+                v = a[a_base + gr * p.k + gk];
+            }
+            let ia = kk * BM + r;
+            a_tile[ia / 4u][ia % 4u] = v;
+        }
+        for (var l = 0u; l < B_LOADS; l++) {
+            let e = tid + l * THREADS;
+            var kk: u32;
+            var nn: u32;
+            if (B_TRANSPOSED) {
+                nn = e / BK;
+                kk = e % BK;
+            } else {
+                kk = e / BN;
+                nn = e % BN;
+            }
+            let gn = col0 + nn;
+            let gk = k0 + kk;
+            var v = 0.0;
+            if (gn < p.n && gk < p.k) {
+                if (B_TRANSPOSED) {
+                    v = b[b_base + gn * p.k + gk];
+                } else {
+                    v = b[b_base + gk * p.n + gn];
+                }
+            }
+            let idx = kk * BN + nn;
+            b_tile[idx / 4u][idx % 4u] = v;
+        }
+        workgroupBarrier();
+
+        for (var kk = 0u; kk < BK; kk++) {
+            let a_row = (kk * BM + lid.y * TM) / 4u;
+            let b_row = (kk * BN + lid.x * TN) / 4u;
+            // b_<j> = b_tile[b_row + j], a4_<i/4> = a_tile[a_row + i/4], acc_i_j += a_i * b_j (generated).
+            //!gen acc_step
+        }
+        workgroupBarrier();
+    }
+
+    let r0 = row0 + lid.y * TM;
+    let c0 = col0 + lid.x * TN;
+    // store4(c_base, r0 + i, c0 + 4j, acc_i_j) for every block element (generated).
+    //!gen acc_store
+}
+
+// Epilogue of one output element: bias, activation, residual, bounds.
+fn store1(base: u32, r: u32, col: u32, x: f32) {
+    if (r < p.m && col < p.n) {
+        var v = x;
+        if (HAS_BIAS) {
+            v += bias[col];
+        }
+        v = activate(v, ACT);
+        let o = base + r * p.n + col;
+        if (HAS_RESIDUAL) {
+            v += residual[o];
+        }
+        c[o] = v;
+    }
+}
+
+fn store4(base: u32, r: u32, col: u32, v: vec4<f32>) {
+    store1(base, r, col, v.x);
+    store1(base, r, col + 1u, v.y);
+    store1(base, r, col + 2u, v.z);
+    store1(base, r, col + 3u, v.w);
+}

@@ -1,0 +1,421 @@
+//! The device context: adapter choice, the capabilities the engine uses, and device errors.
+//!
+//! Everything that talks to wgpu about *which* GPU and *what it can do* lives here, so that the
+//! rest of the engine only sees a [`GpuContext`] with a [`Capabilities`] summary.
+
+use std::fmt;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+
+use crate::error::{Error, Result};
+
+/// Environment variable naming the adapter (case-insensitive substring of the adapter name).
+pub const ADAPTER_ENV: &str = "SSR_GPU_ADAPTER";
+/// Environment variable forcing the backend (`vulkan`, `metal`, `dx12`, `gl`); `WGPU_BACKEND` is
+/// also honoured for compatibility with wgpu tooling.
+pub const BACKEND_ENV: &str = "SSR_GPU_BACKEND";
+
+/// How to pick the adapter.
+#[derive(Clone, Debug, Default)]
+pub struct DeviceOptions {
+    /// Case-insensitive substring of the adapter name; `None` reads [`ADAPTER_ENV`].
+    pub adapter: Option<String>,
+    /// Backend to use; `None` reads [`BACKEND_ENV`] / `WGPU_BACKEND`, else the primary backends
+    /// (Vulkan, Metal, DX12) and GL only when none of those has an adapter.
+    pub backend: Option<BackendChoice>,
+}
+
+/// A backend the user can force.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BackendChoice {
+    Vulkan,
+    Metal,
+    Dx12,
+    Gl,
+}
+
+impl BackendChoice {
+    pub fn parse(s: &str) -> Result<Self> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "vulkan" | "vk" => Ok(Self::Vulkan),
+            "metal" | "mtl" => Ok(Self::Metal),
+            "dx12" | "d3d12" => Ok(Self::Dx12),
+            "gl" | "gles" | "opengl" => Ok(Self::Gl),
+            other => Err(Error::InvalidArgument(format!(
+                "unknown backend '{other}': expected one of vulkan, metal, dx12, gl"
+            ))),
+        }
+    }
+
+    fn backends(self) -> wgpu::Backends {
+        match self {
+            Self::Vulkan => wgpu::Backends::VULKAN,
+            Self::Metal => wgpu::Backends::METAL,
+            Self::Dx12 => wgpu::Backends::DX12,
+            Self::Gl => wgpu::Backends::GL,
+        }
+    }
+}
+
+/// The optional features the engine can use, and the limits it relies on.
+#[derive(Clone, Debug)]
+pub struct Capabilities {
+    pub shader_f16: bool,
+    pub subgroups: bool,
+    pub timestamps: bool,
+    /// Timestamp writes between dispatches of one pass (per-op/per-stage timing).
+    pub timestamps_inside_passes: bool,
+    pub pipeline_cache: bool,
+    pub max_storage_buffer_binding_size: u64,
+    pub max_buffer_size: u64,
+    pub max_storage_buffers_per_shader_stage: u32,
+    pub max_compute_workgroup_storage_size: u32,
+    pub max_compute_invocations_per_workgroup: u32,
+    pub max_compute_workgroups_per_dimension: u32,
+    pub min_uniform_buffer_offset_alignment: u32,
+    pub min_storage_buffer_offset_alignment: u32,
+    pub timestamp_period_ns: f32,
+}
+
+/// Adapter class, which decides kernel tile shapes (a CPU rasteriser wants big per-invocation tiles,
+/// a real GPU wants many small ones).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum AdapterClass {
+    Gpu,
+    Cpu,
+}
+
+/// Minimum limits the engine needs; anything below is reported as [`Error::AdapterLimit`].
+/// These are requested exactly (not the adapter's maxima), so that a run on a big GPU behaves like
+/// a run on a small one.
+pub(crate) struct RequiredLimits;
+
+impl RequiredLimits {
+    /// Largest single binding in the model: the stem/layer1 activations, 6 x 256 x 96 x 160 f32
+    /// = 94.4 MB. 128 MiB is the WebGPU default and what lavapipe offers.
+    pub const STORAGE_BINDING: u64 = 128 << 20;
+    pub const BUFFER_SIZE: u64 = 128 << 20;
+    pub const STORAGE_BUFFERS_PER_STAGE: u32 = 8;
+    pub const WORKGROUP_STORAGE: u32 = 16384;
+    pub const INVOCATIONS_PER_WORKGROUP: u32 = 256;
+}
+
+/// One wgpu device and queue, with what we learned about the adapter and the error sinks that turn
+/// wgpu's asynchronous errors into typed [`Error`]s.
+pub struct GpuContext {
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    pub adapter_info: wgpu::AdapterInfo,
+    pub caps: Capabilities,
+    pub class: AdapterClass,
+    errors: Arc<Mutex<Vec<String>>>,
+    lost: Arc<Mutex<Option<String>>>,
+    lost_flag: Arc<AtomicBool>,
+    // Keep the instance and adapter alive for the device's lifetime.
+    _adapter: wgpu::Adapter,
+    _instance: wgpu::Instance,
+}
+
+impl fmt::Debug for GpuContext {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("GpuContext")
+            .field("adapter", &self.adapter_info.name)
+            .field("backend", &self.adapter_info.backend)
+            .finish()
+    }
+}
+
+/// A short description of one adapter, as `ssr-gpu info` prints it.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct AdapterSummary {
+    pub name: String,
+    pub backend: String,
+    pub device_type: String,
+    pub driver: String,
+    pub driver_info: String,
+}
+
+impl From<&wgpu::AdapterInfo> for AdapterSummary {
+    fn from(i: &wgpu::AdapterInfo) -> Self {
+        Self {
+            name: i.name.clone(),
+            backend: format!("{:?}", i.backend),
+            device_type: format!("{:?}", i.device_type),
+            driver: i.driver.clone(),
+            driver_info: i.driver_info.clone(),
+        }
+    }
+}
+
+fn type_rank(t: wgpu::DeviceType) -> u8 {
+    match t {
+        wgpu::DeviceType::DiscreteGpu => 0,
+        wgpu::DeviceType::IntegratedGpu => 1,
+        wgpu::DeviceType::VirtualGpu => 2,
+        wgpu::DeviceType::Cpu => 3,
+        wgpu::DeviceType::Other => 4,
+    }
+}
+
+fn env_nonempty(name: &str) -> Option<String> {
+    std::env::var(name).ok().filter(|s| !s.trim().is_empty())
+}
+
+fn make_instance(backends: wgpu::Backends) -> wgpu::Instance {
+    wgpu::Instance::new(wgpu::InstanceDescriptor {
+        backends,
+        ..wgpu::InstanceDescriptor::new_without_display_handle()
+    })
+}
+
+/// All adapters visible on the given backends (both primary and GL when `backends` is `None`).
+pub fn enumerate_adapters(backend: Option<BackendChoice>) -> Vec<AdapterSummary> {
+    let backends = backend.map(|b| b.backends()).unwrap_or(wgpu::Backends::PRIMARY | wgpu::Backends::GL);
+    let instance = make_instance(backends);
+    pollster::block_on(instance.enumerate_adapters(backends))
+        .iter()
+        .map(|a| AdapterSummary::from(&a.get_info()))
+        .collect()
+}
+
+impl GpuContext {
+    /// Pick an adapter and open a device on it.
+    ///
+    /// Order of preference: discrete GPU, integrated, virtual, CPU (Mesa lavapipe). A name filter
+    /// (option or [`ADAPTER_ENV`]) picks among all adapters of the chosen backends. With no forced
+    /// backend only the primary backends are tried first; GL is a last resort because it lacks f16
+    /// and subgroups (a warning is logged when it is used).
+    pub fn new(opts: &DeviceOptions) -> Result<Self> {
+        let backend = match &opts.backend {
+            Some(b) => Some(*b),
+            None => match env_nonempty(BACKEND_ENV).or_else(|| env_nonempty("WGPU_BACKEND")) {
+                Some(s) => Some(BackendChoice::parse(&s)?),
+                None => None,
+            },
+        };
+        let name_filter = opts.adapter.clone().or_else(|| env_nonempty(ADAPTER_ENV));
+
+        let tries: Vec<wgpu::Backends> = match backend {
+            Some(b) => vec![b.backends()],
+            None => vec![wgpu::Backends::PRIMARY, wgpu::Backends::GL],
+        };
+        let mut seen: Vec<AdapterSummary> = Vec::new();
+        for backends in tries {
+            let instance = make_instance(backends);
+            let mut adapters = pollster::block_on(instance.enumerate_adapters(backends));
+            seen.extend(adapters.iter().map(|a| AdapterSummary::from(&a.get_info())));
+            if let Some(filter) = &name_filter {
+                let f = filter.to_lowercase();
+                adapters.retain(|a| a.get_info().name.to_lowercase().contains(&f));
+            }
+            adapters.sort_by_key(|a| type_rank(a.get_info().device_type));
+            if let Some(adapter) = adapters.into_iter().next() {
+                if adapter.get_info().backend == wgpu::Backend::Gl && backend.is_none() {
+                    log::warn!(
+                        "no Vulkan/Metal/DX12 adapter found; falling back to GL ({}), which has no f16 \
+                         or subgroups. On Linux install mesa-vulkan-drivers and libvulkan1.",
+                        adapter.get_info().name
+                    );
+                }
+                return Self::open(instance, adapter);
+            }
+        }
+        let list = if seen.is_empty() {
+            "none".to_string()
+        } else {
+            seen.iter()
+                .map(|a| format!("'{}' ({}, {})", a.name, a.backend, a.device_type))
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
+        Err(Error::NoAdapter(match name_filter {
+            Some(f) => format!(
+                "no adapter name contains '{f}' (set by --adapter or {ADAPTER_ENV}); adapters seen: {list}"
+            ),
+            None => format!(
+                "no GPU adapter found (adapters seen: {list}). On Linux without a GPU install Mesa's \
+                 software Vulkan: apt-get install -y mesa-vulkan-drivers libvulkan1"
+            ),
+        }))
+    }
+
+    fn open(instance: wgpu::Instance, adapter: wgpu::Adapter) -> Result<Self> {
+        let info = adapter.get_info();
+        let al = adapter.limits();
+        let af = adapter.features();
+
+        // Check the limits we rely on, naming each one that is missing.
+        let mut missing = Vec::new();
+        let mut need = |name: &str, have: u64, want: u64| {
+            if have < want {
+                missing.push(format!("{name}: need {want}, adapter offers {have}"));
+            }
+        };
+        need("max_storage_buffer_binding_size", al.max_storage_buffer_binding_size, RequiredLimits::STORAGE_BINDING);
+        need("max_buffer_size", al.max_buffer_size, RequiredLimits::BUFFER_SIZE);
+        need(
+            "max_storage_buffers_per_shader_stage",
+            al.max_storage_buffers_per_shader_stage as u64,
+            RequiredLimits::STORAGE_BUFFERS_PER_STAGE as u64,
+        );
+        need(
+            "max_compute_workgroup_storage_size",
+            al.max_compute_workgroup_storage_size as u64,
+            RequiredLimits::WORKGROUP_STORAGE as u64,
+        );
+        need(
+            "max_compute_invocations_per_workgroup",
+            al.max_compute_invocations_per_workgroup as u64,
+            RequiredLimits::INVOCATIONS_PER_WORKGROUP as u64,
+        );
+        if !missing.is_empty() {
+            return Err(Error::AdapterLimit { adapter: info.name.clone(), details: missing.join("; ") });
+        }
+
+        // Request exactly what we use: defaults raised to our needs (and to the adapter's workgroup
+        // storage, which larger tiles may use).
+        let limits = wgpu::Limits {
+            max_storage_buffer_binding_size: RequiredLimits::STORAGE_BINDING,
+            max_buffer_size: al.max_buffer_size.min(1 << 31),
+            max_storage_buffers_per_shader_stage: al.max_storage_buffers_per_shader_stage.min(16),
+            max_compute_workgroup_storage_size: al.max_compute_workgroup_storage_size.min(32768),
+            max_compute_invocations_per_workgroup: al.max_compute_invocations_per_workgroup.min(1024),
+            max_compute_workgroup_size_x: al.max_compute_workgroup_size_x.min(1024),
+            max_compute_workgroup_size_y: al.max_compute_workgroup_size_y.min(1024),
+            max_compute_workgroup_size_z: al.max_compute_workgroup_size_z.min(64),
+            max_compute_workgroups_per_dimension: al.max_compute_workgroups_per_dimension,
+            max_bind_groups: 4,
+            ..wgpu::Limits::downlevel_defaults()
+        }
+        .using_alignment(al.clone());
+
+        let wanted = wgpu::Features::SHADER_F16
+            | wgpu::Features::SUBGROUP
+            | wgpu::Features::TIMESTAMP_QUERY
+            | wgpu::Features::TIMESTAMP_QUERY_INSIDE_ENCODERS
+            | wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES
+            | wgpu::Features::PIPELINE_CACHE;
+        let features = af & wanted;
+
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("ssr-gpu"),
+            required_features: features,
+            required_limits: limits.clone(),
+            experimental_features: wgpu::ExperimentalFeatures::disabled(),
+            memory_hints: wgpu::MemoryHints::Performance,
+            trace: wgpu::Trace::Off,
+        }))
+        .map_err(|e| Error::Device(format!("request_device on '{}' failed: {e}", info.name)))?;
+
+        let errors = Arc::new(Mutex::new(Vec::new()));
+        {
+            let errors = errors.clone();
+            device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
+                if let Ok(mut v) = errors.lock() {
+                    v.push(e.to_string());
+                }
+            }));
+        }
+        let lost = Arc::new(Mutex::new(None));
+        let lost_flag = Arc::new(AtomicBool::new(false));
+        {
+            let lost = lost.clone();
+            let flag = lost_flag.clone();
+            device.set_device_lost_callback(move |reason, msg| {
+                flag.store(true, Ordering::SeqCst);
+                if let Ok(mut l) = lost.lock() {
+                    *l = Some(format!("{reason:?}: {msg}"));
+                }
+            });
+        }
+
+        let dl = device.limits();
+        let caps = Capabilities {
+            shader_f16: features.contains(wgpu::Features::SHADER_F16),
+            subgroups: features.contains(wgpu::Features::SUBGROUP),
+            timestamps: features.contains(wgpu::Features::TIMESTAMP_QUERY),
+            timestamps_inside_passes: features.contains(
+                wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES,
+            ),
+            pipeline_cache: features.contains(wgpu::Features::PIPELINE_CACHE),
+            max_storage_buffer_binding_size: dl.max_storage_buffer_binding_size,
+            max_buffer_size: dl.max_buffer_size,
+            max_storage_buffers_per_shader_stage: dl.max_storage_buffers_per_shader_stage,
+            max_compute_workgroup_storage_size: dl.max_compute_workgroup_storage_size,
+            max_compute_invocations_per_workgroup: dl.max_compute_invocations_per_workgroup,
+            max_compute_workgroups_per_dimension: dl.max_compute_workgroups_per_dimension,
+            min_uniform_buffer_offset_alignment: dl.min_uniform_buffer_offset_alignment,
+            min_storage_buffer_offset_alignment: dl.min_storage_buffer_offset_alignment,
+            timestamp_period_ns: queue.get_timestamp_period(),
+        };
+        let class = match info.device_type {
+            wgpu::DeviceType::Cpu => AdapterClass::Cpu,
+            _ => AdapterClass::Gpu,
+        };
+        log::info!("ssr-gpu adapter: {} ({:?}, {:?})", info.name, info.backend, info.device_type);
+        Ok(Self {
+            device,
+            queue,
+            adapter_info: info,
+            caps,
+            class,
+            errors,
+            lost,
+            lost_flag,
+            _adapter: adapter,
+            _instance: instance,
+        })
+    }
+
+    /// A one-line description: adapter name, backend, device type, driver.
+    pub fn describe(&self) -> String {
+        let i = &self.adapter_info;
+        format!("{} ({:?}, {:?}, driver {} {})", i.name, i.backend, i.device_type, i.driver, i.driver_info)
+    }
+
+    /// Turn any error wgpu reported asynchronously since the last check into an [`Error`].
+    pub fn check_errors(&self) -> Result<()> {
+        if self.lost_flag.load(Ordering::SeqCst) {
+            let why = self.lost.lock().ok().and_then(|l| l.clone()).unwrap_or_default();
+            return Err(Error::DeviceLost(why));
+        }
+        let mut errs = self.errors.lock().map_err(|_| Error::Device("error sink poisoned".into()))?;
+        if !errs.is_empty() {
+            let msg = errs.join("\n");
+            errs.clear();
+            return Err(Error::Device(msg));
+        }
+        Ok(())
+    }
+
+    /// Run `f` inside a validation + out-of-memory error scope and return its value, or the error
+    /// wgpu reported for what `f` created (shader compile errors, bad bindings, allocation failures).
+    pub fn scoped<T>(&self, what: &str, f: impl FnOnce() -> T) -> Result<T> {
+        let oom = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let val = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let out = f();
+        let v = pollster::block_on(val.pop());
+        let o = pollster::block_on(oom.pop());
+        if let Some(e) = o {
+            return Err(Error::OutOfMemory(format!("{what}: {e}")));
+        }
+        if let Some(e) = v {
+            return Err(Error::Device(format!("{what}: {e}")));
+        }
+        self.check_errors()?;
+        Ok(out)
+    }
+
+    /// Wait for all submitted work; device loss and errors become [`Error`]s.
+    pub fn wait(&self, idx: Option<wgpu::SubmissionIndex>) -> Result<()> {
+        self.device
+            .poll(wgpu::PollType::Wait { submission_index: idx, timeout: None })
+            .map_err(|e| Error::Device(format!("waiting for the GPU failed: {e}")))?;
+        self.check_errors()
+    }
+
+    /// Whether this adapter is the software rasteriser (lavapipe/llvmpipe/SwiftShader/WARP).
+    pub fn is_software(&self) -> bool {
+        self.class == AdapterClass::Cpu
+    }
+}

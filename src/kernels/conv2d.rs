@@ -1,0 +1,340 @@
+//! 2-D convolution as an implicit GEMM with a fused bias / residual / activation epilogue
+//! (`shaders/conv2d.wgsl`), plus its CPU reference.
+//!
+//! Layout choice: feature maps inside the backbone are **NHWC**, stored in the graph as 2-D
+//! tensors `[N·H·W, C]` (a [`FeatureMap`] carries N, H, W, C). With C fastest, the GEMM view is
+//! direct: M = N·H_out·W_out output pixels, K = KH·KW·C_in (C_in fastest, so the im2col gather of
+//! one tap reads contiguous channels), N = C_out, and the output `[M, C_out]` is again NHWC. A 1×1
+//! stride-1 conv is then literally a GEMM of the map with the weight. Weights are re-laid out at
+//! load from PyTorch's `[C_out, C_in, KH, KW]` to `[C_out, KH, KW, C_in]` = `[C_out, K]`
+//! ([`relayout_oihw_to_ohwi`]). The kernel can also read an NCHW input (the camera images as
+//! delivered, so the stem needs no permute) and write an NCHW output (the FPN's img_feats).
+
+use crate::device::AdapterClass;
+use crate::error::{Error, Result};
+use crate::graph::{Access, Binding, Dispatch, Graph, Params, TensorId};
+use crate::kernels::matmul::{Activation, Tiles};
+use crate::kernels::registry::{Define, KernelKey};
+use crate::tensor::DType;
+
+/// Memory layout of a feature map.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Layout {
+    /// `[N, H, W, C]`, held in the graph as a 2-D tensor `[N·H·W, C]`.
+    Nhwc,
+    /// `[N, C, H, W]`, held in the graph with that 4-D shape.
+    Nchw,
+}
+
+/// A feature map in the graph: tensor plus its logical dimensions.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct FeatureMap {
+    pub id: TensorId,
+    pub n: usize,
+    pub h: usize,
+    pub w: usize,
+    pub c: usize,
+    pub layout: Layout,
+}
+
+impl FeatureMap {
+    /// The graph shape of a map of these dimensions and layout.
+    pub fn graph_shape(layout: Layout, n: usize, h: usize, w: usize, c: usize) -> Vec<usize> {
+        match layout {
+            Layout::Nhwc => vec![n * h * w, c],
+            Layout::Nchw => vec![n, c, h, w],
+        }
+    }
+
+    /// Wrap an existing tensor, checking that its shape matches.
+    pub fn wrap(g: &Graph, id: TensorId, layout: Layout, n: usize, h: usize, w: usize, c: usize) -> Result<Self> {
+        let want = Self::graph_shape(layout, n, h, w, c);
+        if g.shape(id) != want.as_slice() {
+            return Err(Error::Graph(format!(
+                "feature map '{}': shape {:?}, expected {want:?} for {layout:?} n={n} h={h} w={w} c={c}",
+                g.name(id),
+                g.shape(id)
+            )));
+        }
+        Ok(Self { id, n, h, w, c, layout })
+    }
+
+    /// A NCHW tensor `[N, C, H, W]` of the graph as a feature map.
+    pub fn from_nchw(g: &Graph, id: TensorId) -> Result<Self> {
+        let s = g.shape(id).to_vec();
+        if s.len() != 4 {
+            return Err(Error::Graph(format!("'{}': expected an NCHW tensor [N, C, H, W], got {s:?}", g.name(id))));
+        }
+        Self::wrap(g, id, Layout::Nchw, s[0], s[2], s[3], s[1])
+    }
+
+    pub fn numel(&self) -> usize {
+        self.n * self.h * self.w * self.c
+    }
+}
+
+/// Output size of a convolution / pooling window: ⌊(in + 2p − k)/s⌋ + 1 (bev-encoder.md §2).
+pub fn out_size(input: usize, k: usize, stride: usize, pad: usize) -> Result<usize> {
+    if stride == 0 || input + 2 * pad < k {
+        return Err(Error::Graph(format!("window {k} stride {stride} pad {pad} does not fit input size {input}")));
+    }
+    Ok((input + 2 * pad - k) / stride + 1)
+}
+
+/// Geometry and epilogue of one convolution.
+#[derive(Clone, Copy, Debug)]
+pub struct Conv2dOptions {
+    pub kh: usize,
+    pub kw: usize,
+    pub stride: usize,
+    pub pad: usize,
+    pub act: Activation,
+    /// Layout of the output (and of the residual).
+    pub output: Layout,
+    /// Override the tile choice of [`conv_tiles`].
+    pub tiles: Option<Tiles>,
+}
+
+impl Conv2dOptions {
+    /// A k×k convolution, NHWC output, no activation.
+    pub fn square(k: usize, stride: usize, pad: usize) -> Self {
+        Self { kh: k, kw: k, stride, pad, act: Activation::None, output: Layout::Nhwc, tiles: None }
+    }
+
+    pub fn act(mut self, act: Activation) -> Self {
+        self.act = act;
+        self
+    }
+
+    pub fn output(mut self, layout: Layout) -> Self {
+        self.output = layout;
+        self
+    }
+
+    pub fn tiles(mut self, tiles: Tiles) -> Self {
+        self.tiles = Some(tiles);
+        self
+    }
+}
+
+/// Tile shape of a conv with `cout` output channels. On a CPU rasteriser each invocation is one
+/// SIMD lane, so blocks of 16x16 outputs per invocation win (as for the matmul); narrow layers
+/// (C_out ≤ 64: the stem and layer1's 64-channel convs) get a 256x64 tile instead of 128x128, so
+/// half of every tile is not spent on columns past C_out. GPUs get 8x8 blocks.
+pub fn conv_tiles(class: AdapterClass, cout: usize) -> Tiles {
+    match (class, cout <= 64) {
+        (AdapterClass::Cpu, false) => Tiles { bm: 128, bn: 128, bk: 8, tm: 16, tn: 16 },
+        (AdapterClass::Cpu, true) => Tiles { bm: 256, bn: 64, bk: 8, tm: 16, tn: 16 },
+        (AdapterClass::Gpu, false) => Tiles { bm: 128, bn: 128, bk: 8, tm: 8, tn: 8 },
+        (AdapterClass::Gpu, true) => Tiles { bm: 128, bn: 64, bk: 8, tm: 8, tn: 8 },
+    }
+}
+
+fn validate_tiles(t: &Tiles) -> Result<()> {
+    let threads = (t.bm / t.tm.max(1)) * (t.bn / t.tn.max(1));
+    let ok = t.tm > 0
+        && t.tn > 0
+        && t.bm % t.tm == 0
+        && t.bn % t.tn == 0
+        && t.tn % 4 == 0
+        && threads > 0
+        && threads <= 256
+        && threads % t.bk == 0
+        && (t.bm * t.bk) % threads == 0
+        && (t.bn * t.bk) % threads == 0
+        && (t.bn * t.bk) % 4 == 0
+        && (t.bm + t.bn) * t.bk * 4 <= 16384;
+    if ok {
+        Ok(())
+    } else {
+        Err(Error::Graph(format!("invalid conv2d tiles {t:?}")))
+    }
+}
+
+/// `y = act(conv(x, w) + bias + residual)`: the residual joins before the activation.
+/// `w` is `[C_out, KH·KW·C_in]` (the [`relayout_oihw_to_ohwi`] layout), `bias` `[C_out]`, the
+/// residual a tensor of the output's graph shape. Zero padding. Returns the output map.
+#[allow(clippy::too_many_arguments)]
+pub fn conv2d(
+    g: &mut Graph,
+    label: &str,
+    x: FeatureMap,
+    w: TensorId,
+    bias: Option<TensorId>,
+    residual: Option<TensorId>,
+    opts: Conv2dOptions,
+) -> Result<FeatureMap> {
+    let ho = out_size(x.h, opts.kh, opts.stride, opts.pad).map_err(|e| Error::Graph(format!("{label}: {e}")))?;
+    let wo = out_size(x.w, opts.kw, opts.stride, opts.pad).map_err(|e| Error::Graph(format!("{label}: {e}")))?;
+    let k = opts.kh * opts.kw * x.c;
+    let ws = g.shape(w).to_vec();
+    if ws.len() != 2 || ws[1] != k {
+        return Err(Error::Graph(format!(
+            "{label}: weight shape {ws:?}, expected [C_out, {k}] (KH {} x KW {} x C_in {})",
+            opts.kh, opts.kw, x.c
+        )));
+    }
+    let cout = ws[0];
+    if g.dtype(x.id) != DType::F32 || g.dtype(w) != DType::F32 {
+        return Err(Error::Graph(format!("{label}: conv2d takes f32 tensors")));
+    }
+    if g.shape(x.id) != FeatureMap::graph_shape(x.layout, x.n, x.h, x.w, x.c).as_slice() {
+        return Err(Error::Graph(format!("{label}: input shape {:?} does not match {x:?}", g.shape(x.id))));
+    }
+    if let Some(b) = bias {
+        if g.shape(b) != [cout] {
+            return Err(Error::Graph(format!("{label}: bias shape {:?}, expected [{cout}]", g.shape(b))));
+        }
+    }
+    let out_shape = FeatureMap::graph_shape(opts.output, x.n, ho, wo, cout);
+    if let Some(r) = residual {
+        if g.shape(r) != out_shape.as_slice() {
+            return Err(Error::Graph(format!("{label}: residual shape {:?}, expected {out_shape:?}", g.shape(r))));
+        }
+    }
+    let m = x.n * ho * wo;
+    for (what, v) in [("M", m), ("K", k), ("input", x.numel()), ("output", m * cout), ("weight", cout * k)] {
+        if v >= u32::MAX as usize / 2 {
+            return Err(Error::Graph(format!("{label}: {what} = {v} exceeds the u32 indexing of the kernel")));
+        }
+    }
+    let tiles = opts.tiles.unwrap_or_else(|| conv_tiles(g.class, cout));
+    validate_tiles(&tiles).map_err(|e| Error::Graph(format!("{label}: {e}")))?;
+
+    let y = g.tensor(label, &out_shape, DType::F32);
+    let key = KernelKey::new(
+        "conv2d",
+        "main",
+        vec![
+            Define::U32("BM", tiles.bm),
+            Define::U32("BN", tiles.bn),
+            Define::U32("BK", tiles.bk),
+            Define::U32("TM", tiles.tm),
+            Define::U32("TN", tiles.tn),
+            Define::U32("KH", opts.kh as u32),
+            Define::U32("KW", opts.kw as u32),
+            Define::U32("STRIDE", opts.stride as u32),
+            Define::I32("PAD", opts.pad as i32),
+            Define::Bool("INPUT_NCHW", x.layout == Layout::Nchw),
+            Define::Bool("OUTPUT_NCHW", opts.output == Layout::Nchw),
+            Define::Bool("HAS_BIAS", bias.is_some()),
+            Define::Bool("HAS_RESIDUAL", residual.is_some()),
+            Define::U32("ACT", opts.act.code()),
+        ],
+    );
+    let params = Params::new()
+        .usize(m)
+        .usize(cout)
+        .usize(k)
+        .usize(x.c)
+        .usize(x.h)
+        .usize(x.w)
+        .usize(ho)
+        .usize(wo)
+        .build();
+    let ph = g.placeholder();
+    let bindings = vec![
+        Binding { slot: 1, tensor: x.id, access: Access::Read },
+        Binding { slot: 2, tensor: w, access: Access::Read },
+        Binding { slot: 3, tensor: bias.unwrap_or(ph), access: Access::Read },
+        Binding { slot: 4, tensor: residual.unwrap_or(ph), access: Access::Read },
+        Binding { slot: 5, tensor: y, access: Access::Write },
+    ];
+    let workgroups = [(cout as u32).div_ceil(tiles.bn), (m as u32).div_ceil(tiles.bm), 1];
+    let flops = conv_flops(m, cout, k);
+    let bytes = 4 * (x.numel() + cout * k + m * cout * if residual.is_some() { 2 } else { 1 }) as u64;
+    g.dispatch(label, Dispatch { key, params, bindings, workgroups, flops, bytes })?;
+    Ok(FeatureMap { id: y, n: x.n, h: ho, w: wo, c: cout, layout: opts.output })
+}
+
+/// FLOPs of a convolution as a GEMM: 2·M·N·K (M = output pixels, N = C_out, K = KH·KW·C_in).
+pub fn conv_flops(m: usize, cout: usize, k: usize) -> u64 {
+    2 * m as u64 * cout as u64 * k as u64
+}
+
+/// PyTorch conv weight `[C_out, C_in, KH, KW]` → `[C_out, KH, KW, C_in]` (the kernel's K order).
+pub fn relayout_oihw_to_ohwi(w: &[f32], cout: usize, cin: usize, kh: usize, kw: usize) -> Vec<f32> {
+    assert_eq!(w.len(), cout * cin * kh * kw, "weight length");
+    let mut out = vec![0f32; w.len()];
+    for o in 0..cout {
+        for i in 0..cin {
+            for y in 0..kh {
+                for x in 0..kw {
+                    out[((o * kh + y) * kw + x) * cin + i] = w[((o * cin + i) * kh + y) * kw + x];
+                }
+            }
+        }
+    }
+    out
+}
+
+/// Index of element (n, y, x, c) of a map in `layout`.
+#[inline]
+pub fn map_index(layout: Layout, (h, w, c): (usize, usize, usize), n: usize, y: usize, x: usize, ch: usize) -> usize {
+    match layout {
+        Layout::Nhwc => ((n * h + y) * w + x) * c + ch,
+        Layout::Nchw => ((n * c + ch) * h + y) * w + x,
+    }
+}
+
+/// Geometry of [`conv2d_reference`].
+#[derive(Clone, Copy, Debug)]
+pub struct RefConv {
+    pub n: usize,
+    pub h: usize,
+    pub w: usize,
+    pub cin: usize,
+    pub cout: usize,
+    pub kh: usize,
+    pub kw: usize,
+    pub stride: usize,
+    pub pad: usize,
+    pub input: Layout,
+    pub output: Layout,
+    pub act: Activation,
+}
+
+/// CPU reference of [`conv2d`] (f64 accumulation): `x` in `geo.input` layout, `w` as
+/// `[C_out, KH, KW, C_in]`, residual in the output layout. Returns the output in `geo.output`.
+pub fn conv2d_reference(x: &[f32], w: &[f32], bias: Option<&[f32]>, residual: Option<&[f32]>, geo: RefConv) -> Vec<f32> {
+    let ho = (geo.h + 2 * geo.pad - geo.kh) / geo.stride + 1;
+    let wo = (geo.w + 2 * geo.pad - geo.kw) / geo.stride + 1;
+    let k = geo.kh * geo.kw * geo.cin;
+    assert_eq!(x.len(), geo.n * geo.h * geo.w * geo.cin, "input length");
+    assert_eq!(w.len(), geo.cout * k, "weight length");
+    let mut out = vec![0f32; geo.n * ho * wo * geo.cout];
+    let mut patch = vec![0f64; k];
+    for n in 0..geo.n {
+        for oy in 0..ho {
+            for ox in 0..wo {
+                for ky in 0..geo.kh {
+                    for kx in 0..geo.kw {
+                        let iy = (oy * geo.stride + ky) as isize - geo.pad as isize;
+                        let ix = (ox * geo.stride + kx) as isize - geo.pad as isize;
+                        let inside = iy >= 0 && ix >= 0 && (iy as usize) < geo.h && (ix as usize) < geo.w;
+                        for ci in 0..geo.cin {
+                            patch[(ky * geo.kw + kx) * geo.cin + ci] = if inside {
+                                x[map_index(geo.input, (geo.h, geo.w, geo.cin), n, iy as usize, ix as usize, ci)] as f64
+                            } else {
+                                0.0
+                            };
+                        }
+                    }
+                }
+                for co in 0..geo.cout {
+                    let wr = &w[co * k..(co + 1) * k];
+                    let mut s: f64 = patch.iter().zip(wr).map(|(&a, &b)| a * b as f64).sum();
+                    if let Some(b) = bias {
+                        s += b[co] as f64;
+                    }
+                    let o = map_index(geo.output, (ho, wo, geo.cout), n, oy, ox, co);
+                    if let Some(r) = residual {
+                        s += r[o] as f64;
+                    }
+                    out[o] = geo.act.apply(s) as f32;
+                }
+            }
+        }
+    }
+    out
+}

@@ -1,0 +1,366 @@
+//! Matrix multiply / linear layer with fused bias, activation and residual (`shaders/matmul.wgsl`).
+
+use crate::device::AdapterClass;
+use crate::error::{Error, Result};
+use crate::graph::{Access, Binding, Dispatch, Graph, Params, TensorId};
+use crate::kernels::registry::{Define, KernelKey};
+use crate::tensor::DType;
+
+/// Activation applied in a kernel epilogue (`shaders/activation.wgsl`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Activation {
+    None,
+    Relu,
+    /// Exact erf GELU.
+    Gelu,
+    Sigmoid,
+}
+
+impl Activation {
+    pub fn code(self) -> u32 {
+        match self {
+            Activation::None => 0,
+            Activation::Relu => 1,
+            Activation::Gelu => 2,
+            Activation::Sigmoid => 3,
+        }
+    }
+
+    /// The CPU reference of the activation (f64).
+    pub fn apply(self, v: f64) -> f64 {
+        match self {
+            Activation::None => v,
+            Activation::Relu => v.max(0.0),
+            Activation::Gelu => 0.5 * v * (1.0 + erf(v / std::f64::consts::SQRT_2)),
+            Activation::Sigmoid => 1.0 / (1.0 + (-v).exp()),
+        }
+    }
+}
+
+/// erf in f64 for the CPU references (Abramowitz–Stegun 7.1.28-class accuracy is not enough for
+/// a reference, so use the series / continued fraction split).
+pub fn erf(x: f64) -> f64 {
+    let ax = x.abs();
+    let r = if ax < 2.5 {
+        // Maclaurin series: converges fast for |x| < 2.5 (terms fall below 1e-17 by n ~ 40).
+        let mut sum = ax;
+        let mut term = ax;
+        let x2 = ax * ax;
+        let mut n = 0.0;
+        loop {
+            n += 1.0;
+            term *= -x2 / n;
+            let add = term / (2.0 * n + 1.0);
+            sum += add;
+            if add.abs() < 1e-17 * sum.abs() {
+                break;
+            }
+        }
+        sum * 2.0 / std::f64::consts::PI.sqrt()
+    } else {
+        // erfc continued fraction (Lentz), accurate for |x| >= 2.5.
+        let x2 = ax * ax;
+        let mut f = ax;
+        let mut c = ax;
+        let mut d = 0.0;
+        for k in 1..200 {
+            let a = k as f64 * 0.5;
+            d = ax + a * d;
+            d = if d == 0.0 { 1e-300 } else { 1.0 / d };
+            c = ax + a / c;
+            let delta = c * d;
+            f *= delta;
+            if (delta - 1.0).abs() < 1e-16 {
+                break;
+            }
+        }
+        1.0 - (-x2).exp() / (f * std::f64::consts::PI.sqrt())
+    };
+    if x < 0.0 {
+        -r
+    } else {
+        r
+    }
+}
+
+/// Layout of the B operand.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BLayout {
+    /// B is [K, N].
+    KN,
+    /// B is [N, K] (`nn.Linear` weight as stored: y = x·Wᵀ).
+    NK,
+}
+
+/// Tile configuration: workgroup tile BM x BN, K step BK, per-invocation block TM x TN.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Tiles {
+    pub bm: u32,
+    pub bn: u32,
+    pub bk: u32,
+    pub tm: u32,
+    pub tn: u32,
+}
+
+impl Tiles {
+    /// The tiles for an adapter class. On a CPU rasteriser (lavapipe) each invocation is one SIMD
+    /// lane, so big 16x16 blocks amortise the barriers (measured ~2.5x the 4x4 design). GPUs get
+    /// 8x8 blocks in 16x16 workgroups (a 128x128 tile, 64 accumulators per thread).
+    pub fn for_class(class: AdapterClass) -> Self {
+        match class {
+            AdapterClass::Cpu => Tiles { bm: 128, bn: 128, bk: 8, tm: 16, tn: 16 },
+            AdapterClass::Gpu => Tiles { bm: 128, bn: 128, bk: 8, tm: 8, tn: 8 },
+        }
+    }
+
+    fn validate(&self) -> Result<()> {
+        let threads = (self.bm / self.tm) * (self.bn / self.tn);
+        let ok = self.bm % self.tm == 0
+            && self.tm % 4 == 0
+            && self.bm % 4 == 0
+            && self.bn % self.tn == 0
+            && self.tn % 4 == 0
+            && (self.bm * self.bk) % threads == 0
+            && (self.bn * self.bk) % threads == 0
+            && (self.bn * self.bk) % 4 == 0;
+        if ok {
+            Ok(())
+        } else {
+            Err(Error::Graph(format!("invalid matmul tiles {self:?}")))
+        }
+    }
+}
+
+/// Options of one matmul.
+#[derive(Clone, Copy, Debug)]
+pub struct MatmulOptions {
+    pub b_layout: BLayout,
+    pub act: Activation,
+    /// Override the adapter-class tiles (benchmarks and tests).
+    pub tiles: Option<Tiles>,
+}
+
+impl Default for MatmulOptions {
+    fn default() -> Self {
+        Self { b_layout: BLayout::NK, act: Activation::None, tiles: None }
+    }
+}
+
+fn dims(g: &Graph, a: TensorId, b: TensorId, layout: BLayout) -> Result<(usize, usize, usize, usize, bool)> {
+    let sa = g.shape(a).to_vec();
+    let sb = g.shape(b).to_vec();
+    let bad = || Error::Graph(format!("matmul: incompatible shapes A {sa:?}, B {sb:?} ({layout:?})"));
+    let (batch, m, k) = match sa.len() {
+        2 => (1, sa[0], sa[1]),
+        3 => (sa[0], sa[1], sa[2]),
+        _ => return Err(bad()),
+    };
+    let (bb, kb, n) = match (sb.len(), layout) {
+        (2, BLayout::KN) => (1, sb[0], sb[1]),
+        (2, BLayout::NK) => (1, sb[1], sb[0]),
+        (3, BLayout::KN) => (sb[0], sb[1], sb[2]),
+        (3, BLayout::NK) => (sb[0], sb[2], sb[1]),
+        _ => return Err(bad()),
+    };
+    if kb != k || (bb != 1 && bb != batch) {
+        return Err(bad());
+    }
+    Ok((batch, m, n, k, bb > 1))
+}
+
+/// C = act(A·op(B) + bias) + residual. A is [M, K] or [batch, M, K]; B per `b_layout`, optionally
+/// batched; bias [N]; residual has C's shape. Returns C ([M, N] or [batch, M, N]).
+pub fn matmul(
+    g: &mut Graph,
+    label: &str,
+    a: TensorId,
+    b: TensorId,
+    bias: Option<TensorId>,
+    residual: Option<TensorId>,
+    opts: MatmulOptions,
+) -> Result<TensorId> {
+    let (batch, m, n, k, b_batched) = dims(g, a, b, opts.b_layout)?;
+    if g.dtype(a) != DType::F32 || g.dtype(b) != DType::F32 {
+        return Err(Error::Graph(format!("{label}: matmul takes f32 operands")));
+    }
+    if let Some(bias) = bias {
+        if g.shape(bias) != [n] {
+            return Err(Error::Graph(format!("{label}: bias shape {:?}, expected [{n}]", g.shape(bias))));
+        }
+    }
+    let out_shape: Vec<usize> = if g.shape(a).len() == 3 { vec![batch, m, n] } else { vec![m, n] };
+    if let Some(r) = residual {
+        if g.shape(r) != out_shape.as_slice() {
+            return Err(Error::Graph(format!("{label}: residual shape {:?}, expected {out_shape:?}", g.shape(r))));
+        }
+    }
+    let c = g.tensor(label, &out_shape, DType::F32);
+    matmul_into(g, label, a, b, bias, residual, c, opts, (batch, m, n, k, b_batched))?;
+    Ok(c)
+}
+
+/// `y = act(x·Wᵀ + bias)` for x of shape [..., K] and W [N, K] (`nn.Linear`); y is [..., N].
+pub fn linear(g: &mut Graph, label: &str, x: TensorId, w: TensorId, bias: Option<TensorId>, act: Activation) -> Result<TensorId> {
+    linear_residual(g, label, x, w, bias, None, act)
+}
+
+/// `y = act(x·Wᵀ + bias) + residual`.
+pub fn linear_residual(
+    g: &mut Graph,
+    label: &str,
+    x: TensorId,
+    w: TensorId,
+    bias: Option<TensorId>,
+    residual: Option<TensorId>,
+    act: Activation,
+) -> Result<TensorId> {
+    let xs = g.shape(x).to_vec();
+    let ws = g.shape(w).to_vec();
+    if xs.is_empty() || ws.len() != 2 || ws[1] != *xs.last().unwrap() {
+        return Err(Error::Graph(format!("{label}: linear of x {xs:?} with weight {ws:?}")));
+    }
+    let k = ws[1];
+    let n = ws[0];
+    let m: usize = xs[..xs.len() - 1].iter().product();
+    let mut out_shape = xs.clone();
+    *out_shape.last_mut().unwrap() = n;
+    if let Some(r) = residual {
+        if g.shape(r) != out_shape.as_slice() {
+            return Err(Error::Graph(format!("{label}: residual shape {:?}, expected {out_shape:?}", g.shape(r))));
+        }
+    }
+    if let Some(bias) = bias {
+        if g.shape(bias) != [n] {
+            return Err(Error::Graph(format!("{label}: bias shape {:?}, expected [{n}]", g.shape(bias))));
+        }
+    }
+    let y = g.tensor(label, &out_shape, DType::F32);
+    let opts = MatmulOptions { b_layout: BLayout::NK, act, tiles: None };
+    matmul_into(g, label, x, w, bias, residual, y, opts, (1, m, n, k, false))?;
+    Ok(y)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn matmul_into(
+    g: &mut Graph,
+    label: &str,
+    a: TensorId,
+    b: TensorId,
+    bias: Option<TensorId>,
+    residual: Option<TensorId>,
+    c: TensorId,
+    opts: MatmulOptions,
+    (batch, m, n, k, b_batched): (usize, usize, usize, usize, bool),
+) -> Result<()> {
+    let tiles = opts.tiles.unwrap_or_else(|| Tiles::for_class(g.class));
+    tiles.validate()?;
+    let key = KernelKey::new(
+        "matmul",
+        "main",
+        vec![
+            Define::U32("BM", tiles.bm),
+            Define::U32("BN", tiles.bn),
+            Define::U32("BK", tiles.bk),
+            Define::U32("TM", tiles.tm),
+            Define::U32("TN", tiles.tn),
+            Define::Bool("B_TRANSPOSED", opts.b_layout == BLayout::NK),
+            Define::Bool("HAS_BIAS", bias.is_some()),
+            Define::Bool("HAS_RESIDUAL", residual.is_some()),
+            Define::U32("ACT", opts.act.code()),
+        ],
+    );
+    let (decl, step, store) = register_tile_code(tiles.tm, tiles.tn);
+    let key = key.with_generated("acc_decl", decl).with_generated("acc_step", step).with_generated("acc_store", store);
+    let params = Params::new()
+        .usize(m)
+        .usize(n)
+        .usize(k)
+        .usize(m * k)
+        .usize(if b_batched { n * k } else { 0 })
+        .usize(m * n)
+        .build();
+    let ph = g.placeholder();
+    let bindings = vec![
+        Binding { slot: 1, tensor: a, access: Access::Read },
+        Binding { slot: 2, tensor: b, access: Access::Read },
+        Binding { slot: 3, tensor: bias.unwrap_or(ph), access: Access::Read },
+        Binding { slot: 4, tensor: residual.unwrap_or(ph), access: Access::Read },
+        Binding { slot: 5, tensor: c, access: Access::Write },
+    ];
+    let workgroups = [(n as u32).div_ceil(tiles.bn), (m as u32).div_ceil(tiles.bm), batch as u32];
+    let flops = 2 * (batch * m * n * k) as u64;
+    let bytes = 4 * (batch * (m * k + m * n) + if b_batched { batch } else { 1 } * n * k) as u64;
+    g.dispatch(label, Dispatch { key, params, bindings, workgroups, flops, bytes })
+}
+
+/// Straight-line code for a TM x TN register block held in named vec4 accumulators
+/// (`acc_<i>_<j>` covers row i, columns 4j..4j+3): declarations, one k-step, and the stores.
+/// Shared with the convolution kernel, which uses the same register tile.
+pub fn register_tile_code(tm: u32, tn: u32) -> (String, String, String) {
+    use std::fmt::Write as _;
+    let tn4 = tn / 4;
+    let (mut decl, mut step, mut store) = (String::new(), String::new(), String::new());
+    for i in 0..tm {
+        for j in 0..tn4 {
+            let _ = writeln!(decl, "    var acc_{i}_{j} = vec4<f32>(0.0);");
+            let _ = writeln!(store, "    store4(c_base, r0 + {i}u, c0 + {}u, acc_{i}_{j});", 4 * j);
+        }
+    }
+    for j in 0..tn4 {
+        let _ = writeln!(step, "            let b_{j} = b_tile[b_row + {j}u];");
+    }
+    for i4 in 0..tm / 4 {
+        let _ = writeln!(step, "            let a4_{i4} = a_tile[a_row + {i4}u];");
+    }
+    const LANE: [&str; 4] = ["x", "y", "z", "w"];
+    for i in 0..tm {
+        let _ = writeln!(step, "            let a_{i} = vec4<f32>(a4_{}.{});", i / 4, LANE[(i % 4) as usize]);
+        for j in 0..tn4 {
+            let _ = writeln!(step, "            acc_{i}_{j} = fma(a_{i}, b_{j}, acc_{i}_{j});");
+        }
+    }
+    (decl, step, store)
+}
+
+/// CPU reference: the same function in f64 accumulation. `a` is [batch, m, k], `b` per layout
+/// (batched if its length is batch·n·k, else shared).
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_reference(
+    a: &[f32],
+    b: &[f32],
+    bias: Option<&[f32]>,
+    residual: Option<&[f32]>,
+    batch: usize,
+    m: usize,
+    n: usize,
+    k: usize,
+    layout: BLayout,
+    act: Activation,
+) -> Vec<f32> {
+    let b_batched = b.len() == batch * n * k && batch > 1;
+    let mut c = vec![0f32; batch * m * n];
+    for z in 0..batch {
+        let bb = if b_batched { &b[z * n * k..(z + 1) * n * k] } else { b };
+        for i in 0..m {
+            for j in 0..n {
+                let mut s = 0f64;
+                for l in 0..k {
+                    let bv = match layout {
+                        BLayout::KN => bb[l * n + j],
+                        BLayout::NK => bb[j * k + l],
+                    };
+                    s += a[z * m * k + i * k + l] as f64 * bv as f64;
+                }
+                if let Some(bias) = bias {
+                    s += bias[j] as f64;
+                }
+                let mut v = act.apply(s);
+                if let Some(r) = residual {
+                    v += r[z * m * n + i * n + j] as f64;
+                }
+                c[z * m * n + i * n + j] = v as f32;
+            }
+        }
+    }
+    c
+}

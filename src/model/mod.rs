@@ -1,0 +1,4 @@
+//! The SSR network, stage by stage, named as the paper and the spec name them.
+
+pub mod backbone;
+pub mod keys;

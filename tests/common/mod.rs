@@ -1,0 +1,92 @@
+//! Shared helpers of the integration tests: one GPU context per test binary, seeded random data,
+//! and the relative-error check of DEVELOPERS.md (NaN never passes).
+#![allow(dead_code)]
+
+use std::sync::OnceLock;
+
+use ssr_gpu::graph::{Graph, Plan, RunOutputs};
+use ssr_gpu::kernels::registry::KernelRegistry;
+use ssr_gpu::{DeviceOptions, GpuContext};
+
+pub struct Gpu {
+    pub ctx: GpuContext,
+    pub registry: KernelRegistry,
+}
+
+/// The context is created once per test binary and shared (lavapipe startup costs seconds).
+pub fn gpu() -> &'static Gpu {
+    static GPU: OnceLock<Gpu> = OnceLock::new();
+    GPU.get_or_init(|| {
+        let ctx = GpuContext::new(&DeviceOptions::default()).expect("no GPU adapter for the tests");
+        eprintln!("[ssr-gpu tests] adapter: {}", ctx.describe());
+        if let Ok(want) = std::env::var("SSR_GPU_REQUIRE_BACKEND") {
+            let have = format!("{:?}", ctx.adapter_info.backend);
+            assert!(have.eq_ignore_ascii_case(&want), "tests require backend {want}, got {have}");
+        }
+        let registry = KernelRegistry::new(&ctx);
+        Gpu { ctx, registry }
+    })
+}
+
+/// Compile `g`, poison outputs and intermediates with NaN, run with `inputs`.
+pub fn run(g: Graph, inputs: &[(&str, &[f32])]) -> (Plan, RunOutputs) {
+    let gpu = gpu();
+    let plan = g.compile(&gpu.ctx, &gpu.registry).expect("compile");
+    plan.poison(&gpu.ctx, f32::NAN);
+    let out = plan.run(&gpu.ctx, inputs).expect("run");
+    (plan, out)
+}
+
+/// Deterministic pseudo-random numbers (SplitMix64), fresh per seed.
+pub struct Rng(u64);
+
+impl Rng {
+    pub fn new(seed: u64) -> Self {
+        Rng(seed ^ 0x5EED_5EED_1234_5678)
+    }
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+    /// Uniform in [lo, hi).
+    pub fn uniform(&mut self, lo: f32, hi: f32) -> f32 {
+        let u = (self.next_u64() >> 40) as f32 / (1u64 << 24) as f32;
+        lo + (hi - lo) * u
+    }
+    pub fn vec(&mut self, n: usize, lo: f32, hi: f32) -> Vec<f32> {
+        (0..n).map(|_| self.uniform(lo, hi)).collect()
+    }
+}
+
+/// ‖a − b‖ / ‖b‖ in f64; infinite if any value is non-finite or the lengths differ.
+pub fn rel_error(a: &[f32], b: &[f32]) -> f64 {
+    if a.len() != b.len() {
+        return f64::INFINITY;
+    }
+    let mut num = 0f64;
+    let mut den = 0f64;
+    for (&x, &y) in a.iter().zip(b) {
+        if !x.is_finite() || !y.is_finite() {
+            return f64::INFINITY;
+        }
+        num += (x as f64 - y as f64).powi(2);
+        den += (y as f64).powi(2);
+    }
+    if den == 0.0 {
+        if num == 0.0 { 0.0 } else { f64::INFINITY }
+    } else {
+        (num / den).sqrt()
+    }
+}
+
+/// Assert the fp32 bound (1e-4) and that every element is finite.
+#[track_caller]
+pub fn assert_close(what: &str, got: &[f32], want: &[f32], bound: f64) {
+    let bad = got.iter().position(|v| !v.is_finite());
+    assert!(bad.is_none(), "{what}: element {} is {} (unwritten or overflow)", bad.unwrap(), got[bad.unwrap()]);
+    let e = rel_error(got, want);
+    assert!(e < bound, "{what}: relative error {e:e} >= {bound:e}");
+}

@@ -1,0 +1,32 @@
+//! Adapter selection errors are typed and name what was asked for; the context reports its backend.
+
+mod common;
+
+use ssr_gpu::device::{BackendChoice, DeviceOptions};
+use ssr_gpu::{Error, GpuContext};
+
+#[test]
+fn unknown_adapter_name_is_a_clear_error() {
+    let opts = DeviceOptions { adapter: Some("no-such-gpu-xyz".into()), backend: None };
+    match GpuContext::new(&opts) {
+        Err(Error::NoAdapter(msg)) => {
+            assert!(msg.contains("no-such-gpu-xyz") && msg.contains("adapters seen"), "{msg}")
+        }
+        other => panic!("expected NoAdapter, got {other:?}"),
+    }
+}
+
+#[test]
+fn unknown_backend_is_a_clear_error() {
+    let e = BackendChoice::parse("cuda").unwrap_err().to_string();
+    assert!(e.contains("unknown backend 'cuda'") && e.contains("vulkan"), "{e}");
+}
+
+#[test]
+fn context_reports_adapter_and_capabilities() {
+    let gpu = common::gpu();
+    let d = gpu.ctx.describe();
+    assert!(d.contains(&gpu.ctx.adapter_info.name));
+    assert!(gpu.ctx.caps.max_storage_buffer_binding_size >= 128 << 20);
+    gpu.ctx.check_errors().unwrap();
+}

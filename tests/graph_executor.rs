@@ -1,0 +1,134 @@
+//! The static graph executor: liveness-based buffer reuse, one submit per run, state carried by a
+//! copy op into an external buffer, determinism, and clear errors for bad runs.
+
+mod common;
+use common::*;
+
+use ssr_gpu::graph::Graph;
+use ssr_gpu::kernels::matmul::{self, matmul_reference, Activation, BLayout};
+use ssr_gpu::tensor::{DType, GpuTensor};
+
+/// x -> 5 chained linear layers (ReLU) -> identity -> y. Each intermediate is dead two ops later, so the pool
+/// needs two buffers where a naive plan allocates five.
+#[test]
+fn chain_reuses_intermediates_and_submits_once() {
+    let gpu = gpu();
+    let (m, d) = (37, 24);
+    let mut rng = Rng::new(7);
+    let x = rng.vec(m * d, -1.0, 1.0);
+    let ws: Vec<Vec<f32>> = (0..5).map(|_| rng.vec(d * d, -0.4, 0.4)).collect();
+
+    let mut g = Graph::new(&gpu.ctx);
+    let tx = g.input("x", &[m, d], DType::F32);
+    let mut cur = tx;
+    for (i, w) in ws.iter().enumerate() {
+        let tw = GpuTensor::from_f32(&gpu.ctx, "w", &[d, d], w, DType::F32).unwrap();
+        let tw = g.external(&format!("w{i}"), &tw);
+        cur = matmul::linear(&mut g, &format!("h{i}"), cur, tw, None, Activation::Relu).unwrap();
+    }
+    let eye = g_external_identity(&mut g, d);
+    let y = matmul::linear(&mut g, "y", cur, eye, None, Activation::None).unwrap();
+    g.mark_output(y).unwrap();
+
+    let plan = g.compile(&gpu.ctx, &gpu.registry).unwrap();
+    let s = plan.stats().clone();
+    assert_eq!(s.dispatches, 6);
+    assert!(s.pooled_bytes < s.intermediate_bytes, "no reuse: {s:?}");
+    assert_eq!(s.pooled_buffers, 2, "{s:?}");
+
+    plan.poison(&gpu.ctx, f32::NAN);
+    let before = plan.submits();
+    let out1 = plan.run(&gpu.ctx, &[("x", &x)]).unwrap();
+    assert_eq!(plan.submits() - before, 1, "a run must be exactly one submit");
+    let out2 = plan.run(&gpu.ctx, &[("x", &x)]).unwrap();
+    assert_eq!(out1.tensors["y"], out2.tensors["y"], "same inputs must give bit-identical outputs");
+
+    let mut want = x.clone();
+    for w in &ws {
+        want = matmul_reference(&want, w, None, None, 1, m, d, d, BLayout::NK, Activation::Relu);
+    }
+    assert_close("chain", &out1.tensors["y"], &want, 1e-4);
+}
+
+fn g_external_identity(g: &mut Graph, d: usize) -> ssr_gpu::graph::TensorId {
+    let mut eye = vec![0f32; d * d];
+    for i in 0..d {
+        eye[i * d + i] = 1.0;
+    }
+    let t = GpuTensor::from_f32(&gpu().ctx, "eye", &[d, d], &eye, DType::F32).unwrap();
+    g.external("eye", &t)
+}
+
+/// A state buffer owned outside the graph is updated by a copy op at the end of each run and read
+/// by the next run (how a session carries prev_bev).
+#[test]
+fn copy_into_external_state_carries_to_next_run() {
+    let gpu = gpu();
+    let d = 5;
+    let state = GpuTensor::from_f32(&gpu.ctx, "state", &[1, d], &[0.0; 5], DType::F32).unwrap();
+    let mut g = Graph::new(&gpu.ctx);
+    let x = g.input("x", &[1, d], DType::F32);
+    let s = g.external("state", &state);
+    let eye = g_external_identity(&mut g, d);
+    // y = x·I + state
+    let y = matmul::matmul(&mut g, "y", x, eye, None, Some(s), Default::default()).unwrap();
+    g.mark_output(y).unwrap();
+    g.copy("carry", y, s).unwrap();
+    let plan = g.compile(&gpu.ctx, &gpu.registry).unwrap();
+    let x1 = [1.0, 2.0, 3.0, 4.0, 5.0];
+    let r1 = plan.run(&gpu.ctx, &[("x", &x1)]).unwrap();
+    assert_eq!(r1.tensors["y"], x1.to_vec());
+    let r2 = plan.run(&gpu.ctx, &[("x", &x1)]).unwrap();
+    assert_eq!(r2.tensors["y"], vec![2.0, 4.0, 6.0, 8.0, 10.0]);
+    assert_eq!(state.to_f32(&gpu.ctx).unwrap(), vec![2.0, 4.0, 6.0, 8.0, 10.0]);
+}
+
+#[test]
+fn bad_runs_give_clear_errors() {
+    let gpu = gpu();
+    let mut g = Graph::new(&gpu.ctx);
+    let a = g.input("a", &[3, 4], DType::F32);
+    let b = g.input("b", &[4, 2], DType::F32);
+    let c = matmul::matmul(&mut g, "c", a, b, None, None, ssr_gpu::kernels::matmul::MatmulOptions {
+        b_layout: BLayout::KN,
+        ..Default::default()
+    })
+    .unwrap();
+    g.mark_output(c).unwrap();
+    let plan = g.compile(&gpu.ctx, &gpu.registry).unwrap();
+    let e = plan.run(&gpu.ctx, &[("a", &[0.0; 12])]).unwrap_err().to_string();
+    assert!(e.contains("missing graph inputs") && e.contains('b'), "{e}");
+    let e = plan.run(&gpu.ctx, &[("a", &[0.0; 11]), ("b", &[0.0; 8])]).unwrap_err().to_string();
+    assert!(e.contains("input 'a' has 11 values"), "{e}");
+    let e = plan.run(&gpu.ctx, &[("a", &[0.0; 12]), ("zz", &[0.0; 8])]).unwrap_err().to_string();
+    assert!(e.contains("missing graph inputs") || e.contains("no input 'zz'"), "{e}");
+}
+
+/// A kernel whose source does not compile is a typed error naming the kernel, not a panic.
+#[test]
+fn shader_compile_error_is_typed() {
+    use ssr_gpu::kernels::registry::{Define, KernelKey};
+    let gpu = gpu();
+    // A tile configuration whose constants make the WGSL invalid (division by zero in a const).
+    let key = KernelKey::new(
+        "matmul",
+        "main",
+        vec![
+            Define::U32("BM", 64),
+            Define::U32("BN", 64),
+            Define::U32("BK", 8),
+            Define::U32("TM", 0),
+            Define::U32("TN", 4),
+            Define::Bool("B_TRANSPOSED", true),
+            Define::Bool("HAS_BIAS", false),
+            Define::Bool("HAS_RESIDUAL", false),
+            Define::U32("ACT", 0),
+        ],
+    );
+    let e = gpu.registry.get(&gpu.ctx, &key).unwrap_err();
+    let msg = e.to_string();
+    assert!(msg.contains("matmul/main") && msg.contains("failed to compile"), "{msg}");
+    // The device is still usable afterwards.
+    let t = GpuTensor::from_f32(&gpu.ctx, "t", &[2], &[1.0, 2.0], DType::F32).unwrap();
+    assert_eq!(t.to_f32(&gpu.ctx).unwrap(), vec![1.0, 2.0]);
+}

@@ -1,0 +1,221 @@
+//! The conv2d (implicit GEMM) and max-pool kernels against their CPU references: every conv shape
+//! class of ResNet-50 (7×7/2 p3 with C_in = 3 read from NCHW, 3×3/1, 3×3/2, 1×1/1, 1×1/2) on
+//! awkward sizes (odd H/W, channel counts that are not tile multiples, batch 1 and 3), with and
+//! without residual and ReLU, NCHW output, every tile configuration; NaN-poisoned outputs.
+
+mod common;
+use common::*;
+
+use ssr_gpu::graph::Graph;
+use ssr_gpu::kernels::conv2d::{self, conv2d_reference, Conv2dOptions, FeatureMap, Layout, RefConv};
+use ssr_gpu::kernels::matmul::{Activation, Tiles};
+use ssr_gpu::kernels::pool::{max_pool2d, max_pool_reference};
+use ssr_gpu::tensor::DType;
+
+#[derive(Clone, Copy)]
+struct Case {
+    n: usize,
+    h: usize,
+    w: usize,
+    cin: usize,
+    cout: usize,
+    k: usize,
+    stride: usize,
+    pad: usize,
+    input: Layout,
+    output: Layout,
+    act: Activation,
+    bias: bool,
+    residual: bool,
+    tiles: Option<Tiles>,
+}
+
+fn case(n: usize, h: usize, w: usize, cin: usize, cout: usize, k: usize, stride: usize, pad: usize) -> Case {
+    Case {
+        n,
+        h,
+        w,
+        cin,
+        cout,
+        k,
+        stride,
+        pad,
+        input: Layout::Nhwc,
+        output: Layout::Nhwc,
+        act: Activation::None,
+        bias: true,
+        residual: false,
+        tiles: None,
+    }
+}
+
+fn check(seed: u64, c: Case) {
+    let gpu = gpu();
+    let mut rng = Rng::new(seed);
+    let kk = c.k * c.k * c.cin;
+    let x = rng.vec(c.n * c.h * c.w * c.cin, -1.0, 1.0);
+    let bound = (3.0 / kk as f32).sqrt();
+    let w = rng.vec(c.cout * kk, -bound, bound);
+    let b = rng.vec(c.cout, -0.5, 0.5);
+    let ho = (c.h + 2 * c.pad - c.k) / c.stride + 1;
+    let wo = (c.w + 2 * c.pad - c.k) / c.stride + 1;
+    let r = rng.vec(c.n * ho * wo * c.cout, -1.0, 1.0);
+
+    let mut g = Graph::new(&gpu.ctx);
+    let xs = FeatureMap::graph_shape(c.input, c.n, c.h, c.w, c.cin);
+    let tx = g.input("x", &xs, DType::F32);
+    let tw = g.input("w", &[c.cout, kk], DType::F32);
+    let tb = c.bias.then(|| g.input("b", &[c.cout], DType::F32));
+    let tr = c.residual.then(|| g.input("r", &FeatureMap::graph_shape(c.output, c.n, ho, wo, c.cout), DType::F32));
+    let fm = FeatureMap::wrap(&g, tx, c.input, c.n, c.h, c.w, c.cin).unwrap();
+    let mut opts = Conv2dOptions::square(c.k, c.stride, c.pad).act(c.act).output(c.output);
+    opts.tiles = c.tiles;
+    let y = conv2d::conv2d(&mut g, "y", fm, tw, tb, tr, opts).unwrap();
+    assert_eq!((y.h, y.w, y.c), (ho, wo, c.cout));
+    g.mark_output(y.id).unwrap();
+    let mut inputs: Vec<(&str, &[f32])> = vec![("x", &x), ("w", &w)];
+    if c.bias {
+        inputs.push(("b", &b));
+    }
+    if c.residual {
+        inputs.push(("r", &r));
+    }
+    let (_, out) = run(g, &inputs);
+    let geo = RefConv {
+        n: c.n,
+        h: c.h,
+        w: c.w,
+        cin: c.cin,
+        cout: c.cout,
+        kh: c.k,
+        kw: c.k,
+        stride: c.stride,
+        pad: c.pad,
+        input: c.input,
+        output: c.output,
+        act: c.act,
+    };
+    let want = conv2d_reference(&x, &w, c.bias.then_some(&b[..]), c.residual.then_some(&r[..]), geo);
+    let what = format!(
+        "conv n{} {}x{} {}->{} k{} s{} p{} {:?}->{:?} {:?} bias={} res={} tiles={:?}",
+        c.n, c.h, c.w, c.cin, c.cout, c.k, c.stride, c.pad, c.input, c.output, c.act, c.bias, c.residual, c.tiles
+    );
+    assert_close(&what, &out.tensors["y"], &want, 1e-4);
+}
+
+#[test]
+fn stem_7x7_s2_p3_from_nchw() {
+    for (i, &(n, h, w, cout)) in [(1, 37, 29, 64), (3, 21, 18, 10)].iter().enumerate() {
+        let mut c = case(n, h, w, 3, cout, 7, 2, 3);
+        c.input = Layout::Nchw;
+        c.act = Activation::Relu;
+        check(10 + i as u64, c);
+    }
+    // NHWC input too (same kernel, other address formula).
+    let mut c = case(1, 15, 13, 3, 20, 7, 2, 3);
+    c.act = Activation::Relu;
+    check(19, c);
+}
+
+#[test]
+fn conv_3x3_stride_1_and_2() {
+    let mut seed = 30;
+    for &(n, h, w, cin, cout, s) in &[(1, 13, 11, 20, 70, 1), (3, 9, 7, 33, 130, 1), (1, 17, 15, 24, 65, 2), (3, 8, 11, 19, 36, 2)] {
+        for (act, res) in [(Activation::None, false), (Activation::Relu, true)] {
+            let mut c = case(n, h, w, cin, cout, 3, s, 1);
+            c.act = act;
+            c.residual = res;
+            check(seed, c);
+            seed += 1;
+        }
+    }
+}
+
+#[test]
+fn conv_1x1_stride_1_and_2() {
+    let mut seed = 50;
+    for &(n, h, w, cin, cout, s) in &[(1, 11, 9, 37, 150, 1), (3, 7, 5, 64, 45, 1), (1, 13, 11, 70, 129, 2), (3, 9, 6, 24, 40, 2)] {
+        for (act, res, bias) in [(Activation::None, false, false), (Activation::Relu, true, true), (Activation::Relu, false, true)] {
+            let mut c = case(n, h, w, cin, cout, 1, s, 0);
+            c.act = act;
+            c.residual = res;
+            c.bias = bias;
+            check(seed, c);
+            seed += 1;
+        }
+    }
+}
+
+#[test]
+fn nchw_output_and_residual() {
+    // The FPN's output conv writes img_feats in NCHW; the residual follows the output layout.
+    let mut c = case(3, 5, 7, 40, 33, 3, 1, 1);
+    c.output = Layout::Nchw;
+    check(70, c);
+    c.residual = true;
+    c.act = Activation::Relu;
+    check(71, c);
+}
+
+#[test]
+fn every_tile_configuration() {
+    let tiles = [
+        Tiles { bm: 128, bn: 128, bk: 8, tm: 16, tn: 16 },
+        Tiles { bm: 256, bn: 64, bk: 8, tm: 16, tn: 16 },
+        Tiles { bm: 128, bn: 128, bk: 8, tm: 8, tn: 8 },
+        Tiles { bm: 128, bn: 64, bk: 8, tm: 8, tn: 8 },
+        Tiles { bm: 32, bn: 32, bk: 8, tm: 4, tn: 4 },
+    ];
+    for (i, t) in tiles.into_iter().enumerate() {
+        let mut c = case(2, 11, 9, 13, 70, 3, 2, 1);
+        c.tiles = Some(t);
+        c.residual = true;
+        c.act = Activation::Relu;
+        check(80 + i as u64, c);
+        let mut c = case(1, 19, 17, 3, 64, 7, 2, 3);
+        c.input = Layout::Nchw;
+        c.tiles = Some(t);
+        check(90 + i as u64, c);
+    }
+}
+
+#[test]
+fn rejects_bad_shapes() {
+    let gpu = gpu();
+    let mut g = Graph::new(&gpu.ctx);
+    let x = g.input("x", &[2 * 5 * 5, 8], DType::F32);
+    let fm = FeatureMap::wrap(&g, x, Layout::Nhwc, 2, 5, 5, 8).unwrap();
+    let w = g.input("w", &[16, 8 * 3 * 3 + 1], DType::F32);
+    let e = conv2d::conv2d(&mut g, "y", fm, w, None, None, Conv2dOptions::square(3, 1, 1)).unwrap_err();
+    assert!(e.to_string().contains("weight shape"), "{e}");
+    assert!(FeatureMap::wrap(&g, x, Layout::Nhwc, 2, 5, 4, 8).is_err());
+    let w = g.input("w2", &[16, 8 * 9], DType::F32);
+    let e = conv2d::conv2d(&mut g, "y", fm, w, None, None, Conv2dOptions::square(9, 1, 1)).unwrap_err();
+    assert!(e.to_string().contains("does not fit"), "{e}");
+}
+
+fn check_pool(seed: u64, n: usize, h: usize, w: usize, c: usize) {
+    let gpu = gpu();
+    let mut rng = Rng::new(seed);
+    // Negative values too: padding must act as -inf, not 0.
+    let x = rng.vec(n * h * w * c, -1.0, 1.0);
+    let mut g = Graph::new(&gpu.ctx);
+    let tx = g.input("x", &[n * h * w, c], DType::F32);
+    let fm = FeatureMap::wrap(&g, tx, Layout::Nhwc, n, h, w, c).unwrap();
+    let y = max_pool2d(&mut g, "y", fm, 3, 2, 1).unwrap();
+    assert_eq!((y.h, y.w), ((h - 1) / 2 + 1, (w - 1) / 2 + 1));
+    g.mark_output(y.id).unwrap();
+    let (_, out) = run(g, &[("x", &x)]);
+    let want = max_pool_reference(&x, (n, h, w, c), 3, 2, 1);
+    assert_eq!(out.tensors["y"].len(), want.len());
+    assert_close(&format!("max_pool n{n} {h}x{w}x{c}"), &out.tensors["y"], &want, 1e-7);
+    assert_eq!(out.tensors["y"], want, "max-pool must be exact");
+}
+
+#[test]
+fn max_pool_3x3_s2_p1_odd_sizes() {
+    check_pool(100, 1, 9, 7, 5);
+    check_pool(101, 3, 10, 13, 64);
+    check_pool(102, 2, 1, 1, 3);
+    check_pool(103, 1, 2, 3, 17);
+}

@@ -1,0 +1,96 @@
+//! The matmul kernel against its CPU reference: awkward sizes (not tile multiples, including 1),
+//! both B layouts, every epilogue, batches, and both tile configurations.
+
+mod common;
+use common::*;
+
+use ssr_gpu::graph::Graph;
+use ssr_gpu::kernels::matmul::{self, matmul_reference, Activation, BLayout, MatmulOptions, Tiles};
+use ssr_gpu::tensor::DType;
+
+#[allow(clippy::too_many_arguments)]
+fn check(seed: u64, batch: usize, m: usize, n: usize, k: usize, layout: BLayout, act: Activation, bias: bool, residual: bool, b_batched: bool, tiles: Option<Tiles>) {
+    let gpu = gpu();
+    let mut rng = Rng::new(seed);
+    let a = rng.vec(batch * m * k, -1.0, 1.0);
+    let nb = if b_batched { batch } else { 1 };
+    let b = rng.vec(nb * n * k, -1.0, 1.0);
+    let bias_v = rng.vec(n, -0.5, 0.5);
+    let res_v = rng.vec(batch * m * n, -1.0, 1.0);
+
+    let mut g = Graph::new(&gpu.ctx);
+    let a_shape: Vec<usize> = if batch > 1 { vec![batch, m, k] } else { vec![m, k] };
+    let mut b_shape: Vec<usize> = match layout { BLayout::KN => vec![k, n], BLayout::NK => vec![n, k] };
+    if b_batched {
+        b_shape.insert(0, batch);
+    }
+    let ta = g.input("a", &a_shape, DType::F32);
+    let tb = g.input("b", &b_shape, DType::F32);
+    let tbias = bias.then(|| g.input("bias", &[n], DType::F32));
+    let c_shape: Vec<usize> = if batch > 1 { vec![batch, m, n] } else { vec![m, n] };
+    let tres = residual.then(|| g.input("res", &c_shape, DType::F32));
+    let c = matmul::matmul(&mut g, "c", ta, tb, tbias, tres, MatmulOptions { b_layout: layout, act, tiles }).unwrap();
+    g.mark_output(c).unwrap();
+    let mut inputs: Vec<(&str, &[f32])> = vec![("a", &a), ("b", &b)];
+    if bias {
+        inputs.push(("bias", &bias_v));
+    }
+    if residual {
+        inputs.push(("res", &res_v));
+    }
+    let (_, out) = run(g, &inputs);
+    let want = matmul_reference(&a, &b, bias.then_some(&bias_v[..]), residual.then_some(&res_v[..]), batch, m, n, k, layout, act);
+    let what = format!("matmul b{batch} {m}x{n}x{k} {layout:?} {act:?} bias={bias} res={residual} tiles={tiles:?}");
+    assert_close(&what, &out.tensors["c"], &want, 1e-4);
+}
+
+const CPU_TILES: Tiles = Tiles { bm: 128, bn: 128, bk: 8, tm: 16, tn: 16 };
+const GPU_TILES: Tiles = Tiles { bm: 128, bn: 128, bk: 8, tm: 8, tn: 8 };
+const SMALL_TILES: Tiles = Tiles { bm: 32, bn: 32, bk: 8, tm: 4, tn: 4 };
+
+#[test]
+fn awkward_sizes_both_layouts() {
+    let mut seed = 1;
+    for &(m, n, k) in &[(1, 1, 1), (1, 7, 3), (5, 1, 9), (17, 33, 13), (130, 129, 31), (200, 70, 257)] {
+        for layout in [BLayout::KN, BLayout::NK] {
+            check(seed, 1, m, n, k, layout, Activation::None, false, false, false, None);
+            seed += 1;
+        }
+    }
+}
+
+#[test]
+fn epilogues() {
+    let mut seed = 100;
+    for act in [Activation::None, Activation::Relu, Activation::Gelu, Activation::Sigmoid] {
+        for (bias, res) in [(true, false), (false, true), (true, true)] {
+            check(seed, 1, 37, 45, 29, BLayout::NK, act, bias, res, false, None);
+            seed += 1;
+        }
+    }
+}
+
+#[test]
+fn batched_and_shared_b() {
+    check(200, 3, 19, 23, 11, BLayout::KN, Activation::None, false, false, true, None);
+    check(201, 3, 19, 23, 11, BLayout::NK, Activation::Relu, true, true, true, None);
+    check(202, 2, 40, 9, 16, BLayout::NK, Activation::None, true, false, false, None);
+}
+
+#[test]
+fn every_tile_configuration() {
+    for (i, t) in [CPU_TILES, GPU_TILES, SMALL_TILES].into_iter().enumerate() {
+        check(300 + i as u64, 1, 150, 260, 67, BLayout::NK, Activation::Gelu, true, true, false, Some(t));
+        check(310 + i as u64, 2, 3, 5, 300, BLayout::KN, Activation::None, false, false, true, Some(t));
+    }
+}
+
+#[test]
+fn rejects_mismatched_shapes() {
+    let gpu = gpu();
+    let mut g = Graph::new(&gpu.ctx);
+    let a = g.input("a", &[4, 5], DType::F32);
+    let b = g.input("b", &[6, 7], DType::F32);
+    let e = matmul::matmul(&mut g, "c", a, b, None, None, MatmulOptions::default()).unwrap_err();
+    assert!(e.to_string().contains("incompatible shapes"), "{e}");
+}
