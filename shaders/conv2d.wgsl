@@ -27,6 +27,11 @@ struct Params {
     w: u32,
     ho: u32,
     wo: u32,
+    // This dispatch sums k in [k_begin, k_end) (a K split: see conv2d.rs).
+    k_begin: u32,
+    k_end: u32,
+    _pad0: u32,
+    _pad1: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -80,15 +85,15 @@ fn main(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wg:
         acc[i] = vec4<f32>(0.0);
     }
 
-    for (var k0 = 0u; k0 < p.k; k0 += BK) {
+    for (var k0 = p.k_begin; k0 < p.k_end; k0 += BK) {
         // im2col for column gk of A: tap (ky, kx), channel ci.
         let gk = k0 + kk_a;
         let ci = gk % p.cin;
         let tap = gk / p.cin;
         let kx = i32(tap % KW);
         var ky = i32(tap / KW);
-        if (gk >= p.k) {
-            ky = -1000000; // past K: zeros
+        if (gk >= p.k_end) {
+            ky = -1000000; // past this K range: zeros
         }
         for (var l = 0u; l < A_LOADS; l++) {
             let iy = riy[l] + ky;
@@ -112,7 +117,7 @@ fn main(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wg:
             let gn = col0 + nn;
             let gkb = k0 + kk;
             var v = 0.0;
-            if (gn < p.n && gkb < p.k) {
+            if (gn < p.n && gkb < p.k_end) {
                 v = wt[gn * p.k + gkb];
             }
             let idx = kk * BN + nn;
@@ -138,7 +143,7 @@ fn main(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wg:
     for (var i = 0u; i < TM; i++) {
         let r = row0 + lid.y * TM + i;
         if (r >= p.m) {
-            break;
+            continue;
         }
         var obase = r * p.n;
         var ostride = 1u;

@@ -5,6 +5,7 @@
 mod common;
 use common::*;
 
+use ssr_gpu::device::AdapterClass;
 use ssr_gpu::graph::Graph;
 use ssr_gpu::kernels::elementwise::{self, binary_reference, unary_reference, BinaryOp};
 use ssr_gpu::kernels::norm::{self, concat_last_reference, group_norm1_reference, layer_norm_reference};
@@ -15,6 +16,22 @@ use ssr_gpu::tensor::{numel, DType};
 
 const BOUND: f64 = 1e-4;
 
+thread_local! {
+    /// Build graphs for the other adapter class (its workgroup shapes) than the one the tests run on.
+    static OTHER_CLASS: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+fn new_graph(ctx: &ssr_gpu::GpuContext) -> Graph {
+    let mut g = Graph::new(ctx);
+    if OTHER_CLASS.with(|f| f.get()) {
+        g.class = match g.class {
+            AdapterClass::Cpu => AdapterClass::Gpu,
+            AdapterClass::Gpu => AdapterClass::Cpu,
+        };
+    }
+    g
+}
+
 // ---------------------------------------------------------------- element-wise
 
 fn check_binary(seed: u64, sa: &[usize], sb: &[usize], op: BinaryOp, act: Activation) {
@@ -22,7 +39,7 @@ fn check_binary(seed: u64, sa: &[usize], sb: &[usize], op: BinaryOp, act: Activa
     let mut rng = Rng::new(seed);
     let a = rng.vec(numel(sa), -2.0, 2.0);
     let b = rng.vec(numel(sb), -2.0, 2.0);
-    let mut g = Graph::new(&gpu.ctx);
+    let mut g = new_graph(&gpu.ctx);
     let ta = g.input("a", sa, DType::F32);
     let tb = g.input("b", sb, DType::F32);
     let y = elementwise::binary(&mut g, "y", op, ta, tb, act).unwrap();
@@ -72,11 +89,11 @@ fn unary_activation_and_scale() {
     let gpu = gpu();
     let mut seed = 200;
     for &n in &[1usize, 3, 1023, 100_001] {
-        for (act, s) in [(Activation::Relu, 1.0), (Activation::Gelu, 1.0), (Activation::Sigmoid, 1.0), (Activation::None, -0.37), (Activation::Gelu, 0.5)] {
+        for (act, s) in [(Activation::Relu, 1.0), (Activation::Gelu, 1.0), (Activation::Sigmoid, 1.0), (Activation::None, -0.37), (Activation::Gelu, 2.5)] {
             let mut rng = Rng::new(seed);
             seed += 1;
             let x = rng.vec(n, -4.0, 4.0);
-            let mut g = Graph::new(&gpu.ctx);
+            let mut g = new_graph(&gpu.ctx);
             let tx = g.input("x", &[n], DType::F32);
             let y = elementwise::unary(&mut g, "y", tx, act, s).unwrap();
             g.mark_output(y).unwrap();
@@ -89,7 +106,7 @@ fn unary_activation_and_scale() {
 #[test]
 fn elementwise_shape_errors() {
     let gpu = gpu();
-    let mut g = Graph::new(&gpu.ctx);
+    let mut g = new_graph(&gpu.ctx);
     let a = g.input("a", &[4, 5], DType::F32);
     let b = g.input("b", &[4], DType::F32);
     let e = elementwise::add(&mut g, "y", a, b).unwrap_err().to_string();
@@ -108,7 +125,7 @@ fn check_layer_norm(seed: u64, rows: usize, c: usize, affine: (bool, bool), offs
     let x = rng.vec(rows * c, offset - 1.0, offset + 1.0);
     let gm = rng.vec(c, 0.5, 1.5);
     let bt = rng.vec(c, -0.5, 0.5);
-    let mut g = Graph::new(&gpu.ctx);
+    let mut g = new_graph(&gpu.ctx);
     let tx = g.input("x", &[rows, c], DType::F32);
     let tg = affine.0.then(|| g.input("g", &[c], DType::F32));
     let tb = affine.1.then(|| g.input("b", &[c], DType::F32));
@@ -145,7 +162,7 @@ fn layer_norm_sizes() {
 #[test]
 fn layer_norm_shape_errors() {
     let gpu = gpu();
-    let mut g = Graph::new(&gpu.ctx);
+    let mut g = new_graph(&gpu.ctx);
     let x = g.input("x", &[10, 256], DType::F32);
     let gm = g.input("g", &[255], DType::F32);
     let e = norm::layer_norm(&mut g, "y", x, Some(gm), None, 1e-5).unwrap_err().to_string();
@@ -160,7 +177,7 @@ fn check_group_norm(seed: u64, l: usize, c: usize, affine: bool, offset: f32) {
     let x = rng.vec(l * c, offset - 1.0, offset + 1.0);
     let gm = rng.vec(c, 0.5, 1.5);
     let bt = rng.vec(c, -0.5, 0.5);
-    let mut g = Graph::new(&gpu.ctx);
+    let mut g = new_graph(&gpu.ctx);
     let tx = g.input("x", &[l, c], DType::F32);
     let (tg, tb) = if affine { (Some(g.input("g", &[c], DType::F32)), Some(g.input("b", &[c], DType::F32))) } else { (None, None) };
     let y = norm::group_norm1(&mut g, "y", tx, tg, tb, 1e-6).unwrap();
@@ -186,7 +203,7 @@ fn check_group_norm_concat(seed: u64, l: usize, ca: usize, cb: usize, offset: f3
     let c = ca + cb;
     let gm = rng.vec(c, 0.5, 1.5);
     let bt = rng.vec(c, -0.5, 0.5);
-    let mut g = Graph::new(&gpu.ctx);
+    let mut g = new_graph(&gpu.ctx);
     let ta = g.input("a", &[l, ca], DType::F32);
     let tb = g.input("b", &[l, cb], DType::F32);
     let tg = g.input("g", &[c], DType::F32);
@@ -231,7 +248,7 @@ fn group_norm_concat() {
 #[test]
 fn group_norm_shape_errors() {
     let gpu = gpu();
-    let mut g = Graph::new(&gpu.ctx);
+    let mut g = new_graph(&gpu.ctx);
     let a = g.input("a", &[10, 256], DType::F32);
     let b = g.input("b", &[11, 256], DType::F32);
     let e = norm::group_norm1_concat(&mut g, "y", a, b, None, None, 1e-6).unwrap_err().to_string();
@@ -248,7 +265,7 @@ fn check_softmax(seed: u64, rows: usize, len: usize, scale: f32, variant: Softma
     let gpu = gpu();
     let mut rng = Rng::new(seed);
     let x = rng.vec(rows * len, -30.0, 30.0);
-    let mut g = Graph::new(&gpu.ctx);
+    let mut g = new_graph(&gpu.ctx);
     let tx = g.input("x", &[rows, len], DType::F32);
     let y = softmax::softmax_variant(&mut g, "y", tx, scale, variant).unwrap();
     g.mark_output(y).unwrap();
@@ -277,7 +294,7 @@ fn softmax_rows() {
     let gpu = gpu();
     let mut rng = Rng::new(seed);
     let x = rng.vec(8 * 16 * 64, -3.0, 3.0);
-    let mut g = Graph::new(&gpu.ctx);
+    let mut g = new_graph(&gpu.ctx);
     let tx = g.input("x", &[8, 16, 64], DType::F32);
     let y = softmax::softmax(&mut g, "y", tx, 0.176_776_7).unwrap();
     g.mark_output(y).unwrap();
@@ -288,7 +305,7 @@ fn softmax_rows() {
 #[test]
 fn softmax_shape_errors() {
     let gpu = gpu();
-    let mut g = Graph::new(&gpu.ctx);
+    let mut g = new_graph(&gpu.ctx);
     let x = g.input("x", &[4, 0], DType::F32);
     let e = softmax::softmax(&mut g, "y", x, 1.0).unwrap_err().to_string();
     assert!(e.contains("softmax of a tensor of shape [4, 0]"), "{e}");
@@ -300,7 +317,7 @@ fn check_permute(seed: u64, shape: &[usize], perm: &[usize], variant: PermuteVar
     let gpu = gpu();
     let mut rng = Rng::new(seed);
     let x = rng.vec(numel(shape), -1.0, 1.0);
-    let mut g = Graph::new(&gpu.ctx);
+    let mut g = new_graph(&gpu.ctx);
     let tx = g.input("x", shape, DType::F32);
     let y = permute::permute_variant(&mut g, "y", tx, perm, variant).unwrap();
     g.mark_output(y).unwrap();
@@ -363,10 +380,106 @@ fn permute_transposes_gather_and_tiled() {
 #[test]
 fn permute_shape_errors() {
     let gpu = gpu();
-    let mut g = Graph::new(&gpu.ctx);
+    let mut g = new_graph(&gpu.ctx);
     let x = g.input("x", &[2, 3, 4], DType::F32);
     let e = permute::permute(&mut g, "y", x, &[0, 0, 1]).unwrap_err().to_string();
     assert!(e.contains("[0, 0, 1] is not a permutation of the axes of [2, 3, 4]"), "{e}");
     let e = permute::permute_variant(&mut g, "y2", x, &[1, 0, 2], PermuteVariant::Tiled).unwrap_err().to_string();
     assert!(e.contains("not a batched 2-D transpose"), "{e}");
+}
+
+// ---------------------------------------------------------------- the other adapter class
+
+/// The variants the other adapter class selects (workgroup sizes, elements per invocation),
+/// run on whatever adapter the tests have: GPU-class shapes on lavapipe, and vice versa.
+#[test]
+fn other_adapter_class_variants() {
+    OTHER_CLASS.with(|f| f.set(true));
+    check_binary(900, &[6, 240, 256], &[6, 1, 256], BinaryOp::Add, Activation::Relu);
+    check_binary(901, &[3, 1, 5], &[4, 1], BinaryOp::Mul, Activation::Gelu);
+    check_layer_norm(902, 37, 257, (true, true), 1.0);
+    check_layer_norm(903, 1, 1, (false, false), 0.0);
+    check_group_norm(904, 1000, 257, true, 100.0);
+    check_group_norm(905, 1, 1, true, 0.0);
+    check_group_norm_concat(906, 333, 100, 7, 10.0);
+    check_softmax(907, 16, 10000, 1.0, SoftmaxVariant::Auto);
+    check_softmax(908, 100, 33, 0.5, SoftmaxVariant::Auto);
+    check_softmax(909, 3, 5, 1.0, SoftmaxVariant::WorkgroupPerRow);
+    check_permute(910, &[2, 3, 38, 64], &[0, 2, 3, 1], PermuteVariant::Auto);
+    check_permute(911, &[3, 50, 33], &[0, 2, 1], PermuteVariant::Tiled);
+    check_permute(912, &[2, 3, 4, 5], &[3, 1, 0, 2], PermuteVariant::Auto);
+}
+
+// ---------------------------------------------------------------- timings (not a check)
+
+fn time_graph(what: &str, g: Graph, inputs: &[(&str, &[f32])]) {
+    let gpu = gpu();
+    let mut plan = g.compile(&gpu.ctx, &gpu.registry).expect("compile");
+    let profiled = plan.enable_profiling(&gpu.ctx);
+    plan.run(&gpu.ctx, inputs).expect("run");
+    let reps = 5;
+    let t = std::time::Instant::now();
+    let mut gpu_ns = 0u64;
+    for _ in 0..reps {
+        let out = plan.run(&gpu.ctx, inputs).expect("run");
+        gpu_ns += out.stage_ns.iter().map(|(_, ns)| ns).sum::<u64>();
+    }
+    let wall = t.elapsed().as_secs_f64() * 1e3 / reps as f64;
+    let kernels = if profiled { format!("{:.2} ms", gpu_ns as f64 * 1e-6 / reps as f64) } else { "n/a".into() };
+    eprintln!("{what}: {wall:.2} ms per run (wall, with transfers), kernels {kernels}");
+}
+
+/// Wall time per run of the model-size core ops (`cargo test --release --test kernels_core --
+/// --ignored --nocapture`), upload of the inputs and readback of a 16-value output included.
+#[test]
+#[ignore]
+fn core_kernel_timings() {
+    let gpu = gpu();
+    let mut rng = Rng::new(9);
+    let big = rng.vec(10000 * 512, -1.0, 1.0);
+    let chan = rng.vec(512, 0.5, 1.5);
+    // Each graph ends in a tiny LayerNorm-free probe: mark a 16-value softmax of the result's
+    // first row as output would add work, so just mark the result itself (readback included).
+    let mut g = new_graph(&gpu.ctx);
+    let a = g.input("a", &[10000, 256], DType::F32);
+    let b = g.input("b", &[256], DType::F32);
+    let y = elementwise::mul(&mut g, "y", a, b).unwrap();
+    g.mark_output(y).unwrap();
+    time_graph("mul [10000,256]*[256]", g, &[("a", &big[..2_560_000]), ("b", &chan[..256])]);
+
+    let mut g = new_graph(&gpu.ctx);
+    let a = g.input("a", &[10000, 256], DType::F32);
+    let y = norm::layer_norm(&mut g, "y", a, None, None, 1e-5).unwrap();
+    g.mark_output(y).unwrap();
+    time_graph("layer_norm [10000,256]", g, &[("a", &big[..2_560_000])]);
+
+    let mut g = new_graph(&gpu.ctx);
+    let a = g.input("a", &[10000, 256], DType::F32);
+    let b = g.input("b", &[10000, 256], DType::F32);
+    let gm = g.input("g", &[512], DType::F32);
+    let y = norm::group_norm1_concat(&mut g, "y", a, b, Some(gm), Some(gm), 1e-6).unwrap();
+    g.mark_output(y).unwrap();
+    time_graph("group_norm1 concat [10000,256+256]", g, &[("a", &big[..2_560_000]), ("b", &big[2_560_000..]), ("g", &chan)]);
+
+    let mut g = new_graph(&gpu.ctx);
+    let a = g.input("a", &[16, 10000], DType::F32);
+    let y = softmax::softmax(&mut g, "y", a, 1.0).unwrap();
+    g.mark_output(y).unwrap();
+    time_graph("softmax [16,10000]", g, &[("a", &big[..160_000])]);
+
+    for v in [PermuteVariant::Gather, PermuteVariant::Tiled] {
+        let mut g = new_graph(&gpu.ctx);
+        let a = g.input("a", &[10000, 256], DType::F32);
+        let y = permute::permute_variant(&mut g, "y", a, &[1, 0], v).unwrap();
+        g.mark_output(y).unwrap();
+        time_graph(&format!("transpose [10000,256] {v:?}"), g, &[("a", &big[..2_560_000])]);
+    }
+    let img = rng.vec(6 * 3 * 384 * 640, 0.0, 1.0);
+    for v in [PermuteVariant::Gather, PermuteVariant::Tiled] {
+        let mut g = new_graph(&gpu.ctx);
+        let a = g.input("a", &[6, 3, 384, 640], DType::F32);
+        let y = permute::permute_variant(&mut g, "y", a, &[0, 2, 3, 1], v).unwrap();
+        g.mark_output(y).unwrap();
+        time_graph(&format!("NCHW->NHWC [6,3,384,640] {v:?}"), g, &[("a", &img)]);
+    }
 }

@@ -93,12 +93,23 @@ pub struct Conv2dOptions {
     pub output: Layout,
     /// Override the tile choice of [`conv_tiles`].
     pub tiles: Option<Tiles>,
+    /// Most K summed by one dispatch (default [`MAX_K_PER_DISPATCH`]); a longer K is split.
+    pub max_k_per_dispatch: usize,
 }
 
 impl Conv2dOptions {
     /// A k×k convolution, NHWC output, no activation.
     pub fn square(k: usize, stride: usize, pad: usize) -> Self {
-        Self { kh: k, kw: k, stride, pad, act: Activation::None, output: Layout::Nhwc, tiles: None }
+        Self {
+            kh: k,
+            kw: k,
+            stride,
+            pad,
+            act: Activation::None,
+            output: Layout::Nhwc,
+            tiles: None,
+            max_k_per_dispatch: MAX_K_PER_DISPATCH,
+        }
     }
 
     pub fn act(mut self, act: Activation) -> Self {
@@ -116,6 +127,14 @@ impl Conv2dOptions {
         self
     }
 }
+
+/// Longest K one dispatch sums. On lavapipe (Mesa 22.3, LLVM 15) the 16x16-per-invocation
+/// kernel stops storing after the first output row of each invocation once a dispatch runs more
+/// than ~450 K steps (K ≳ 3600: seen at K = 4032..4608, fine at K ≤ 3456; the 4x4 tiles are not
+/// affected); ResNet's layer4 3×3 conv has K = 4608. Longer K is therefore split into chunks of at
+/// most this length that chain through the residual input: chunk i adds chunk i−1's partial sum,
+/// only the last adds the bias and applies the activation. Costs one extra M×N write + read.
+pub const MAX_K_PER_DISPATCH: usize = 2304;
 
 /// Tile shape of a conv with `cout` output channels. On a CPU rasteriser each invocation is one
 /// SIMD lane, so blocks of 16x16 outputs per invocation win (as for the matmul); narrow layers
@@ -201,49 +220,63 @@ pub fn conv2d(
     let tiles = opts.tiles.unwrap_or_else(|| conv_tiles(g.class, cout));
     validate_tiles(&tiles).map_err(|e| Error::Graph(format!("{label}: {e}")))?;
 
+    // K split (see MAX_K_PER_DISPATCH): chunk boundaries on multiples of BK.
+    let bk = tiles.bk as usize;
+    let chunks = k.div_ceil(opts.max_k_per_dispatch.max(bk));
+    let chunk = k.div_ceil(chunks).div_ceil(bk) * bk;
+    let ranges: Vec<(usize, usize)> = (0..k).step_by(chunk).map(|b| (b, (b + chunk).min(k))).collect();
     let y = g.tensor(label, &out_shape, DType::F32);
-    let key = KernelKey::new(
-        "conv2d",
-        "main",
-        vec![
-            Define::U32("BM", tiles.bm),
-            Define::U32("BN", tiles.bn),
-            Define::U32("BK", tiles.bk),
-            Define::U32("TM", tiles.tm),
-            Define::U32("TN", tiles.tn),
-            Define::U32("KH", opts.kh as u32),
-            Define::U32("KW", opts.kw as u32),
-            Define::U32("STRIDE", opts.stride as u32),
-            Define::I32("PAD", opts.pad as i32),
-            Define::Bool("INPUT_NCHW", x.layout == Layout::Nchw),
-            Define::Bool("OUTPUT_NCHW", opts.output == Layout::Nchw),
-            Define::Bool("HAS_BIAS", bias.is_some()),
-            Define::Bool("HAS_RESIDUAL", residual.is_some()),
-            Define::U32("ACT", opts.act.code()),
-        ],
-    );
-    let params = Params::new()
-        .usize(m)
-        .usize(cout)
-        .usize(k)
-        .usize(x.c)
-        .usize(x.h)
-        .usize(x.w)
-        .usize(ho)
-        .usize(wo)
-        .build();
-    let ph = g.placeholder();
-    let bindings = vec![
-        Binding { slot: 1, tensor: x.id, access: Access::Read },
-        Binding { slot: 2, tensor: w, access: Access::Read },
-        Binding { slot: 3, tensor: bias.unwrap_or(ph), access: Access::Read },
-        Binding { slot: 4, tensor: residual.unwrap_or(ph), access: Access::Read },
-        Binding { slot: 5, tensor: y, access: Access::Write },
-    ];
-    let workgroups = [(cout as u32).div_ceil(tiles.bn), (m as u32).div_ceil(tiles.bm), 1];
-    let flops = conv_flops(m, cout, k);
-    let bytes = 4 * (x.numel() + cout * k + m * cout * if residual.is_some() { 2 } else { 1 }) as u64;
-    g.dispatch(label, Dispatch { key, params, bindings, workgroups, flops, bytes })?;
+    let mut prev = residual;
+    for (i, &(kb, ke)) in ranges.iter().enumerate() {
+        let last = i + 1 == ranges.len();
+        let out = if last { y } else { g.tensor(&format!("{label} (K {kb}..{ke})"), &out_shape, DType::F32) };
+        let key = KernelKey::new(
+            "conv2d",
+            "main",
+            vec![
+                Define::U32("BM", tiles.bm),
+                Define::U32("BN", tiles.bn),
+                Define::U32("BK", tiles.bk),
+                Define::U32("TM", tiles.tm),
+                Define::U32("TN", tiles.tn),
+                Define::U32("KH", opts.kh as u32),
+                Define::U32("KW", opts.kw as u32),
+                Define::U32("STRIDE", opts.stride as u32),
+                Define::I32("PAD", opts.pad as i32),
+                Define::Bool("INPUT_NCHW", x.layout == Layout::Nchw),
+                Define::Bool("OUTPUT_NCHW", opts.output == Layout::Nchw),
+                Define::Bool("HAS_BIAS", last && bias.is_some()),
+                Define::Bool("HAS_RESIDUAL", prev.is_some()),
+                Define::U32("ACT", if last { opts.act.code() } else { Activation::None.code() }),
+            ],
+        );
+        let params = Params::new()
+            .usize(m)
+            .usize(cout)
+            .usize(k)
+            .usize(x.c)
+            .usize(x.h)
+            .usize(x.w)
+            .usize(ho)
+            .usize(wo)
+            .usize(kb)
+            .usize(ke)
+            .build();
+        let ph = g.placeholder();
+        let bindings = vec![
+            Binding { slot: 1, tensor: x.id, access: Access::Read },
+            Binding { slot: 2, tensor: w, access: Access::Read },
+            Binding { slot: 3, tensor: if last { bias.unwrap_or(ph) } else { ph }, access: Access::Read },
+            Binding { slot: 4, tensor: prev.unwrap_or(ph), access: Access::Read },
+            Binding { slot: 5, tensor: out, access: Access::Write },
+        ];
+        let workgroups = [(cout as u32).div_ceil(tiles.bn), (m as u32).div_ceil(tiles.bm), 1];
+        let flops = conv_flops(m, cout, ke - kb);
+        let bytes = 4 * (x.numel() + cout * (ke - kb) + m * cout * if prev.is_some() { 2 } else { 1 }) as u64;
+        let op_label = if ranges.len() == 1 { label.to_string() } else { format!("{label} (K {kb}..{ke})") };
+        g.dispatch(&op_label, Dispatch { key, params, bindings, workgroups, flops, bytes })?;
+        prev = Some(out);
+    }
     Ok(FeatureMap { id: y, n: x.n, h: ho, w: wo, c: cout, layout: opts.output })
 }
 

@@ -9,5 +9,7 @@ pub mod softmax;
 pub mod permute;
 pub mod conv2d;
 pub mod pool;
+pub mod deformable;
+pub mod attention;
 
 pub use matmul::Activation;

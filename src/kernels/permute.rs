@@ -90,7 +90,7 @@ pub fn permute_into(g: &mut Graph, label: &str, x: TensorId, perm: &[usize], var
 
     // Batched 2-D transpose: y[b, r, c] = x[b, c, r], i.e. strides [R·C, 1, R] (b optional).
     let k = dims.len();
-    let transpose = if k >= 2 && k <= 3 && st[k - 2] == 1 && st[k - 1] == dims[k - 2] {
+    let transpose = if (2..=3).contains(&k) && st[k - 2] == 1 && st[k - 1] == dims[k - 2] {
         let (r, c) = (dims[k - 2], dims[k - 1]);
         (k == 2 || st[0] == r * c).then_some((if k == 3 { dims[0] } else { 1 }, r, c))
     } else {

@@ -20,6 +20,8 @@ fn shader_source(name: &str) -> Option<&'static str> {
         "permute" => include_str!("../../shaders/permute.wgsl"),
         "conv2d" => include_str!("../../shaders/conv2d.wgsl"),
         "max_pool" => include_str!("../../shaders/max_pool.wgsl"),
+        "deformable_sampling" => include_str!("../../shaders/deformable_sampling.wgsl"),
+        "attention" => include_str!("../../shaders/attention.wgsl"),
         _ => return None,
     })
 }

@@ -185,6 +185,16 @@ fn add_conv(
 /// H, W ≥ 1). Returns `img_feats`, NCHW `[N, 256, H5, W5]` (the tensor is named "img_feats").
 /// Stages: "backbone.stem", "backbone.layer1".."backbone.layer4", "fpn".
 pub fn build_backbone(g: &mut Graph, w: &BackboneWeights, img_nchw: TensorId) -> Result<TensorId> {
+    let c5 = build_resnet(g, w, img_nchw, 4)?;
+    g.set_stage("fpn");
+    let lat = add_conv(g, "fpn.lateral", c5, &w.lateral, None, Activation::None, Layout::Nhwc)?;
+    let out = add_conv(g, "img_feats", lat, &w.fpn, None, Activation::None, Layout::Nchw)?;
+    Ok(out.id)
+}
+
+/// The ResNet part only, up to and including stage `stages` (0: stem + max-pool, 4: C5).
+/// Returns the NHWC map (for per-stage tests and debugging).
+pub fn build_resnet(g: &mut Graph, w: &BackboneWeights, img_nchw: TensorId, stages: usize) -> Result<FeatureMap> {
     let x = FeatureMap::from_nchw(g, img_nchw)?;
     if x.c != 3 {
         return Err(Error::Graph(format!("backbone: the images must have 3 channels, got shape {:?}", g.shape(img_nchw))));
@@ -192,7 +202,7 @@ pub fn build_backbone(g: &mut Graph, w: &BackboneWeights, img_nchw: TensorId) ->
     g.set_stage("backbone.stem");
     let stem = add_conv(g, "backbone.stem.conv1", x, &w.stem, None, Activation::Relu, Layout::Nhwc)?;
     let mut x = max_pool2d(g, "backbone.stem.maxpool", stem, 3, 2, 1)?;
-    for (s, blocks) in w.layers.iter().enumerate() {
+    for (s, blocks) in w.layers.iter().enumerate().take(stages) {
         g.set_stage(&format!("backbone.layer{}", s + 1));
         for (b, blk) in blocks.iter().enumerate() {
             let p = format!("backbone.layer{}.{b}", s + 1);
@@ -205,10 +215,7 @@ pub fn build_backbone(g: &mut Graph, w: &BackboneWeights, img_nchw: TensorId) ->
             x = add_conv(g, &format!("{p}.conv3"), y2, &blk.conv3, Some(shortcut), Activation::Relu, Layout::Nhwc)?;
         }
     }
-    g.set_stage("fpn");
-    let lat = add_conv(g, "fpn.lateral", x, &w.lateral, None, Activation::None, Layout::Nhwc)?;
-    let out = add_conv(g, "img_feats", lat, &w.fpn, None, Activation::None, Layout::Nchw)?;
-    Ok(out.id)
+    Ok(x)
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -322,13 +329,28 @@ fn ref_max_pool(x: &RefMap) -> RefMap {
 /// `[n, 256, h5, w5]` (returned with its shape). Reads the original (unfolded) weights by their
 /// checkpoint names and applies BatchNorm in f64; plain loops, so keep the input small.
 pub fn backbone_reference(w: &Weights, img: &[f32], n: usize, h: usize, wd: usize) -> Result<(Vec<f32>, [usize; 4])> {
+    let x = resnet_reference_map(w, img, n, h, wd, 4)?;
+    let lat = ref_conv_bias(w, &x, "img_neck.lateral_convs.0.conv", FPN_CHANNELS, 1, 0)?;
+    let out = ref_conv_bias(w, &lat, "img_neck.fpn_convs.0.conv", FPN_CHANNELS, 3, 1)?;
+    let shape = [out.n, out.c, out.h, out.w];
+    Ok((out.v, shape))
+}
+
+/// CPU reference of [`build_resnet`]: the map after stage `stages` (0: stem + max-pool, 4: C5),
+/// NCHW, with its shape [n, c, h, w].
+pub fn resnet_reference(w: &Weights, img: &[f32], n: usize, h: usize, wd: usize, stages: usize) -> Result<(Vec<f32>, [usize; 4])> {
+    let x = resnet_reference_map(w, img, n, h, wd, stages)?;
+    Ok((x.v, [x.n, x.c, x.h, x.w]))
+}
+
+fn resnet_reference_map(w: &Weights, img: &[f32], n: usize, h: usize, wd: usize, stages: usize) -> Result<RefMap> {
     if img.len() != n * 3 * h * wd {
         return Err(Error::InvalidArgument(format!("backbone_reference: {} values for [{n}, 3, {h}, {wd}]", img.len())));
     }
     let x = RefMap { n, c: 3, h, w: wd, v: img.to_vec() };
     let x = ref_conv_bn(w, &x, "img_backbone.conv1.weight", "img_backbone.bn1", 64, 7, 2, 3, None, true)?;
     let mut x = ref_max_pool(&x);
-    for s in 0..4 {
+    for s in 0..stages.min(4) {
         let planes = STAGE_PLANES[s];
         for b in 0..STAGE_BLOCKS[s] {
             let p = format!("img_backbone.layer{}.{b}", s + 1);
@@ -345,8 +367,5 @@ pub fn backbone_reference(w: &Weights, img: &[f32], n: usize, h: usize, wd: usiz
             x = y3;
         }
     }
-    let lat = ref_conv_bias(w, &x, "img_neck.lateral_convs.0.conv", FPN_CHANNELS, 1, 0)?;
-    let out = ref_conv_bias(w, &lat, "img_neck.fpn_convs.0.conv", FPN_CHANNELS, 3, 1)?;
-    let shape = [out.n, out.c, out.h, out.w];
-    Ok((out.v, shape))
+    Ok(x)
 }

@@ -2,3 +2,5 @@
 
 pub mod backbone;
 pub mod keys;
+pub mod planning_head;
+pub mod future_predictor;

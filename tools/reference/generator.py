@@ -239,8 +239,6 @@ def _entry_for(name: str, shape) -> dict:
             b = math.sqrt(6.0 / (fan_in + fan_out))   # xavier (BEVFormer init)
         else:
             b = 1.0 / math.sqrt(fan_in)               # torch Linear default bound
-            if "can_bus_mlp.0" in name:
-                b = 1.0 / math.sqrt(fan_in)
         return u(-b, b)
     if leaf == "bias" and len(shape) == 1:
         return u(-0.05, 0.05)
