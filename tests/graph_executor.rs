@@ -109,7 +109,7 @@ fn bad_runs_give_clear_errors() {
 fn shader_compile_error_is_typed() {
     use ssr_gpu::kernels::registry::{Define, KernelKey};
     let gpu = gpu();
-    // A tile configuration whose constants make the WGSL invalid (division by zero in a const).
+    // A kernel whose constants make the WGSL invalid (a division by a zero constant).
     let key = KernelKey::new(
         "matmul",
         "main",
@@ -124,11 +124,43 @@ fn shader_compile_error_is_typed() {
             Define::Bool("HAS_RESIDUAL", false),
             Define::U32("ACT", 0),
         ],
-    );
+    )
+    .with_generated("acc_decl", String::new())
+    .with_generated("acc_step", String::new())
+    .with_generated("acc_store", String::new());
     let e = gpu.registry.get(&gpu.ctx, &key).unwrap_err();
     let msg = e.to_string();
     assert!(msg.contains("matmul/main") && msg.contains("failed to compile"), "{msg}");
+    // An entry point the file does not have is the same kind of error.
+    let e = gpu.registry.get(&gpu.ctx, &KernelKey::new("activation", "main", vec![])).unwrap_err().to_string();
+    assert!(e.contains("activation/main") && e.contains("failed to compile"), "{e}");
     // The device is still usable afterwards.
     let t = GpuTensor::from_f32(&gpu.ctx, "t", &[2], &[1.0, 2.0], DType::F32).unwrap();
     assert_eq!(t.to_f32(&gpu.ctx).unwrap(), vec![1.0, 2.0]);
+}
+
+/// The driver pipeline cache is persisted to disk and a second registry starts from it.
+#[test]
+fn pipeline_cache_persists_to_disk() {
+    use ssr_gpu::kernels::registry::{KernelRegistry};
+    let gpu = gpu();
+    let dir = tempfile::tempdir().unwrap();
+    let build = |reg: &KernelRegistry| {
+        let mut g = Graph::new(&gpu.ctx);
+        let a = g.input("a", &[3, 4], DType::F32);
+        let b = g.input("b", &[5, 4], DType::F32);
+        let c = matmul::linear(&mut g, "c", a, b, None, Activation::Gelu).unwrap();
+        g.mark_output(c).unwrap();
+        let plan = g.compile(&gpu.ctx, reg).unwrap();
+        plan.run(&gpu.ctx, &[("a", &[0.5; 12]), ("b", &[0.25; 20])]).unwrap().tensors["c"].clone()
+    };
+    let r1 = KernelRegistry::with_disk_cache(&gpu.ctx, dir.path());
+    let out1 = build(&r1);
+    let written = r1.save_cache().unwrap();
+    if gpu.ctx.caps.pipeline_cache && gpu.ctx.adapter_info.backend == wgpu::Backend::Vulkan {
+        assert!(written > 0, "Vulkan with PIPELINE_CACHE must persist something");
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+    }
+    let r2 = KernelRegistry::with_disk_cache(&gpu.ctx, dir.path());
+    assert_eq!(build(&r2), out1);
 }

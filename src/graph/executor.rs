@@ -22,6 +22,17 @@ pub struct PlanStats {
     pub pooled_buffers: usize,
     pub dispatches: usize,
     pub flops: u64,
+    /// Per stage, in execution order: (stage, dispatches, FLOPs, compulsory bytes).
+    pub stages: Vec<StageWork>,
+}
+
+/// The work of one graph stage, for the per-stage performance table.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct StageWork {
+    pub stage: String,
+    pub dispatches: usize,
+    pub flops: u64,
+    pub bytes: u64,
 }
 
 /// What one run returns.
@@ -138,6 +149,7 @@ impl Plan {
         let mut steps: Vec<Step> = Vec::new();
         let mut flops = 0u64;
         let mut dispatches = 0usize;
+        let mut stages: Vec<StageWork> = Vec::new();
         let mut pi = 0usize;
         for op in &g.ops {
             match &op.kind {
@@ -175,6 +187,19 @@ impl Plan {
                     let cd = CompiledDispatch { pipeline, bind_group, workgroups: d.workgroups };
                     flops += d.flops;
                     dispatches += 1;
+                    match stages.last_mut() {
+                        Some(w) if w.stage == op.stage => {
+                            w.dispatches += 1;
+                            w.flops += d.flops;
+                            w.bytes += d.bytes;
+                        }
+                        _ => stages.push(StageWork {
+                            stage: op.stage.clone(),
+                            dispatches: 1,
+                            flops: d.flops,
+                            bytes: d.bytes,
+                        }),
+                    }
                     match steps.last_mut() {
                         Some(Step::Pass { stage, ops }) if *stage == op.stage => ops.push(cd),
                         _ => steps.push(Step::Pass { stage: op.stage.clone(), ops: vec![cd] }),
@@ -200,6 +225,7 @@ impl Plan {
             pooled_buffers: slots.len(),
             dispatches,
             flops,
+            stages,
         };
         ctx.check_errors()?;
         Ok(Self {

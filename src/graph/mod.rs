@@ -9,7 +9,7 @@
 pub mod executor;
 pub mod planner;
 
-pub use executor::{Plan, PlanStats, RunOutputs};
+pub use executor::{Plan, PlanStats, RunOutputs, StageWork};
 
 use crate::device::{AdapterClass, GpuContext};
 use crate::error::{Error, Result};

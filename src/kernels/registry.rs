@@ -151,6 +151,17 @@ impl KernelKey {
 pub struct KernelRegistry {
     pipelines: Mutex<HashMap<KernelKey, Arc<wgpu::ComputePipeline>>>,
     cache: Option<wgpu::PipelineCache>,
+    /// Where the pipeline cache is persisted, if anywhere.
+    cache_file: Option<std::path::PathBuf>,
+}
+
+/// Default directory of the on-disk pipeline cache: `$SSR_GPU_CACHE_DIR`, else
+/// `$XDG_CACHE_HOME/ssr-gpu`, else `~/.cache/ssr-gpu`.
+pub fn default_cache_dir() -> Option<std::path::PathBuf> {
+    let env = |k: &str| std::env::var_os(k).filter(|v| !v.is_empty()).map(std::path::PathBuf::from);
+    env("SSR_GPU_CACHE_DIR")
+        .or_else(|| env("XDG_CACHE_HOME").map(|d| d.join("ssr-gpu")))
+        .or_else(|| env("HOME").map(|h| h.join(".cache").join("ssr-gpu")))
 }
 
 impl KernelRegistry {
@@ -175,7 +186,38 @@ impl KernelRegistry {
         } else {
             None
         };
-        Self { pipelines: Mutex::new(HashMap::new()), cache }
+        Self { pipelines: Mutex::new(HashMap::new()), cache, cache_file: None }
+    }
+
+    /// A registry whose driver pipeline cache is loaded from, and saved to, a file in `dir` keyed
+    /// by the adapter (wgpu's `pipeline_cache_key`). Backends without a pipeline cache (all but
+    /// Vulkan today) get a plain registry. A missing, stale or corrupt file only means a cold start:
+    /// wgpu validates the data and falls back to an empty cache.
+    pub fn with_disk_cache(ctx: &GpuContext, dir: &std::path::Path) -> Self {
+        let key = if ctx.caps.pipeline_cache { wgpu::util::pipeline_cache_key(&ctx.adapter_info) } else { None };
+        let Some(key) = key else {
+            return Self::new(ctx);
+        };
+        let file = dir.join(format!("{key}.bin"));
+        let data = std::fs::read(&file).ok();
+        let mut r = Self::with_cache_data(ctx, data.as_deref());
+        r.cache_file = Some(file);
+        r
+    }
+
+    /// Write the pipeline cache to its file (write to a temporary name, then rename). Returns the
+    /// bytes written, or 0 when there is nothing to persist.
+    pub fn save_cache(&self) -> std::io::Result<usize> {
+        let (Some(file), Some(data)) = (&self.cache_file, self.cache_data()) else {
+            return Ok(0);
+        };
+        if let Some(dir) = file.parent() {
+            std::fs::create_dir_all(dir)?;
+        }
+        let tmp = file.with_extension(format!("tmp{}", std::process::id()));
+        std::fs::write(&tmp, &data)?;
+        std::fs::rename(&tmp, file)?;
+        Ok(data.len())
     }
 
     /// Bytes to persist for the next start (None if the backend has no pipeline cache).

@@ -100,7 +100,10 @@ class SSR(nn.Module):
         prev_bev [N, C] or None. Returns a dict of outputs and intermediates."""
         dt, dev = self.dtype, self.device
         head = self.pts_bbox_head
-        img_t = torch.as_tensor(np.asarray(img, dtype=np.float32)).to(dev, dt)
+        if isinstance(img, torch.Tensor):                           # already on the device (benchmarks)
+            img_t = img.to(dev, dt)
+        else:
+            img_t = torch.as_tensor(np.asarray(img, dtype=np.float32)).to(dev, dt)
         cmd = np.asarray(command, dtype=np.float32).reshape(-1)
         nz = np.nonzero(cmd)[0]
         if nz.size == 0:
