@@ -7,12 +7,16 @@
 //! checkpoint strictly, [`model`] describes the network.
 
 pub mod device;
+pub mod engine;
 pub mod error;
+pub mod eval;
 pub mod graph;
+pub mod io;
 pub mod kernels;
 pub mod model;
 pub mod synthetic;
 pub mod tensor;
+pub mod viz;
 pub mod weights;
 
 pub use device::{DeviceOptions, GpuContext};

@@ -59,9 +59,35 @@ enum Command {
         scene: Option<PathBuf>,
         #[arg(long)]
         out: PathBuf,
+        /// Also write the Future Feature Predictor's `future_bev` (needs its weights).
+        #[arg(long)]
+        future_bev: bool,
+        /// Add intermediate tensors to each output bundle (comma-separated, e.g.
+        /// img_feats,bev_layer0,bev_layer1,scene_tokens_decoded).
+        #[arg(long, value_delimiter = ',')]
+        dump: Vec<String>,
+        /// With --scene: also write per frame the attention grid, BEV plot and front-camera PNGs.
+        #[arg(long)]
+        png: bool,
+        /// With --scene: no progress bar or progress lines (the JSON lines are still printed).
+        #[arg(long)]
+        quiet: bool,
     },
-    /// The main job on the bundled default input.
-    Demo,
+    /// The main job on the bundled default input: `infer --scene assets/demo_scene --png`.
+    Demo {
+        /// Weights; default: $SSR_GPU_WEIGHTS, else the synthetic seed-7 weights generated from
+        /// tests/golden/seed7/recipe.json (the plans are then meaningless, the pipeline is real).
+        #[arg(long, env = "SSR_GPU_WEIGHTS")]
+        weights: Option<PathBuf>,
+        /// Scene directory (default: the bundled assets/demo_scene).
+        #[arg(long)]
+        scene: Option<PathBuf>,
+        /// Output directory.
+        #[arg(long, default_value = "out/demo")]
+        out: PathBuf,
+        #[arg(long)]
+        quiet: bool,
+    },
     /// Latency benchmark of the whole frame and per stage.
     Bench {
         #[arg(long)]
@@ -69,12 +95,25 @@ enum Command {
         #[arg(long, default_value_t = 10)]
         frames: usize,
     },
-    /// Open-loop planning metrics (L2, collision rate).
+    /// Open-loop planning metrics (L2, collision rate; ssr-head.md §6): score given plans with
+    /// --predictions, or run the model with --weights first.
     Eval {
+        /// Run the model on the scenes' cameras first, then score its plans.
         #[arg(long)]
         weights: Option<PathBuf>,
+        /// Plans to score: {"predictions": {"<token>": [[x, y] x 6]}} (e.g. OUT/predictions.json
+        /// of `infer --scene`).
         #[arg(long)]
+        predictions: Option<PathBuf>,
+        /// Scene directory (or its scene.json) whose frames carry `gt`; repeatable.
+        #[arg(long, num_args = 1..)]
         scene: Vec<PathBuf>,
+        /// Write the metrics as JSON.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Write an L2-vs-horizon plot.
+        #[arg(long)]
+        png: Option<PathBuf>,
     },
 }
 
@@ -95,11 +134,159 @@ fn main() -> ExitCode {
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Info { weights, json } => info(&cli.device, weights, json),
-        Command::Infer { .. } => anyhow::bail!("`infer` is not implemented yet (the model graph lands with issues 4-6)"),
-        Command::Demo => anyhow::bail!("`demo` is not implemented yet (it lands with the end-to-end model, issue 7)"),
+        Command::Infer { weights, tensors, scene, out, future_bev, dump, png, quiet } => match scene.as_deref() {
+            Some(dir) if tensors.is_empty() => infer_scene(&cli.device, &weights, dir, &out, future_bev, dump, png, quiet),
+            Some(_) => anyhow::bail!("give either --tensors or --scene, not both"),
+            None => infer(&cli.device, &weights, &tensors, None, &out, future_bev, dump),
+        },
+        Command::Demo { weights, scene, out, quiet } => demo(&cli.device, weights, scene, &out, quiet),
         Command::Bench { .. } => anyhow::bail!("`bench` is not implemented yet (issue 8); `cargo bench` measures kernels"),
-        Command::Eval { .. } => anyhow::bail!("`eval` is not implemented yet (issue 10)"),
+        Command::Eval { weights, predictions, scene, out, png } => eval(&cli.device, weights, predictions, &scene, out, png),
     }
+}
+
+/// `infer --tensors F1 F2 … --out DIR`: one session over the frames in the given order, one
+/// `DIR/<stem>.out.safetensors` per frame (io.md §3, §5).
+fn infer(
+    dev: &DeviceArgs,
+    weights: &std::path::Path,
+    tensors: &[PathBuf],
+    scene: Option<&std::path::Path>,
+    out: &std::path::Path,
+    future_bev: bool,
+    dump: Vec<String>,
+) -> anyhow::Result<()> {
+    use ssr_gpu::engine::{Engine, EngineOptions};
+    use ssr_gpu::io::frame_bundle::{output_path, read_frame_bundle, write_output_bundle};
+    if scene.is_some() {
+        anyhow::bail!("`infer --scene` is not implemented yet; convert the scene to frame bundles and use --tensors");
+    }
+    if tensors.is_empty() {
+        anyhow::bail!("`infer` needs --tensors F1.safetensors [F2 …] (or --scene DIR)");
+    }
+    std::fs::create_dir_all(out).map_err(|e| anyhow::anyhow!("cannot create output directory {}: {e}", out.display()))?;
+    let dump: Vec<String> = dump.into_iter().map(|d| d.trim().to_string()).filter(|d| !d.is_empty()).collect();
+    let opts = EngineOptions { device: dev.options()?, future_bev, dumps: dump };
+    let t0 = std::time::Instant::now();
+    let engine = Engine::new(weights, opts)?;
+    eprintln!("engine ready on {} in {:.1} s", engine.context().describe(), t0.elapsed().as_secs_f64());
+    let mut session = engine.session()?;
+    for f in tensors {
+        let frame = read_frame_bundle(f)?;
+        let t = std::time::Instant::now();
+        let o = session.run(&frame).map_err(|e| anyhow::anyhow!("{}: {e}", f.display()))?;
+        let path = output_path(out, f);
+        write_output_bundle(&path, &o)?;
+        let end = &o.trajectory[10..12];
+        println!(
+            "{} -> {} ({:.1} s, command {}, history {}, plan end ({:.2}, {:.2}) m)",
+            f.display(),
+            path.display(),
+            t.elapsed().as_secs_f64(),
+            o.k_cmd,
+            o.history,
+            end[0],
+            end[1]
+        );
+    }
+    Ok(())
+}
+
+/// `demo`: the bundled scene (found next to the sources or the working directory) through
+/// `infer --scene … --png`, with synthetic weights when none are given.
+fn demo(dev: &DeviceArgs, weights: Option<PathBuf>, scene: Option<PathBuf>, out: &std::path::Path, quiet: bool) -> anyhow::Result<()> {
+    let find = |rel: &str| {
+        [PathBuf::from(rel), PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(rel)].into_iter().find(|p| p.exists())
+    };
+    let scene = match scene {
+        Some(s) => s,
+        None => find("assets/demo_scene").ok_or_else(|| anyhow::anyhow!("bundled scene assets/demo_scene not found; pass --scene DIR"))?,
+    };
+    let _tmp;
+    let weights = match weights {
+        Some(w) => w,
+        None => {
+            let recipe_path = find("tests/golden/seed7/recipe.json")
+                .ok_or_else(|| anyhow::anyhow!("no --weights given and tests/golden/seed7/recipe.json not found"))?;
+            let recipe = ssr_gpu::synthetic::Recipe::load(&recipe_path).map_err(|e| anyhow::anyhow!("{}: {e}", recipe_path.display()))?;
+            let dir = std::env::temp_dir().join(format!("ssr-gpu-demo-{}", std::process::id()));
+            std::fs::create_dir_all(&dir)?;
+            let w = dir.join("weights.safetensors");
+            if !quiet {
+                eprintln!("no --weights: generating the synthetic seed-7 weights (plans will be meaningless) ...");
+            }
+            ssr_gpu::synthetic::write_weights_safetensors(&recipe, &w).map_err(|e| anyhow::anyhow!("writing {}: {e}", w.display()))?;
+            _tmp = TempDirGuard(dir);
+            w
+        }
+    };
+    infer_scene(dev, &weights, &scene, out, false, Vec::new(), true, quiet)
+}
+
+struct TempDirGuard(PathBuf);
+impl Drop for TempDirGuard {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// `infer --scene DIR --out OUT [--png] [--quiet]`: scene directory (io.md §4) → one session
+/// over its frames; a JSON line per frame on stdout, outputs as `ssr_gpu::io::scene_run` lists.
+#[allow(clippy::too_many_arguments)]
+fn infer_scene(
+    dev: &DeviceArgs,
+    weights: &std::path::Path,
+    dir: &std::path::Path,
+    out: &std::path::Path,
+    future_bev: bool,
+    dump: Vec<String>,
+    png: bool,
+    quiet: bool,
+) -> anyhow::Result<()> {
+    use std::io::IsTerminal;
+    use ssr_gpu::engine::{Engine, EngineOptions};
+    use ssr_gpu::io::{scene::Scene, scene_run::run_scene};
+    let scene = Scene::load(dir)?;
+    let dump: Vec<String> = dump.into_iter().map(|d| d.trim().to_string()).filter(|d| !d.is_empty()).collect();
+    let opts = EngineOptions { device: dev.options()?, future_bev, dumps: dump };
+    let t0 = std::time::Instant::now();
+    let engine = Engine::new(weights, opts)?;
+    if !quiet {
+        eprintln!("engine ready on {} in {:.1} s", engine.context().describe(), t0.elapsed().as_secs_f64());
+    }
+    let mut session = engine.session()?;
+    let n = scene.frames.len();
+    let bar = (!quiet && std::io::stderr().is_terminal()).then(|| {
+        let b = indicatif::ProgressBar::new(n as u64);
+        b.set_style(
+            indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} frames  {elapsed_precise}  {msg}")
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        );
+        b
+    });
+    let reports = run_scene(&mut session, &scene, out, png, |r| {
+        let line = r.to_json().to_string();
+        match &bar {
+            Some(b) => {
+                b.suspend(|| println!("{line}"));
+                b.set_message(format!("{} {:.0} ms", r.token, r.run_ms));
+                b.inc(1);
+            }
+            None => {
+                println!("{line}");
+                if !quiet {
+                    eprintln!("frame {}/{n} {} ({}): {:.0} ms", r.index + 1, r.token, r.command, r.load_ms + r.run_ms + r.write_ms);
+                }
+            }
+        }
+    })?;
+    if let Some(b) = bar {
+        b.finish_and_clear();
+    }
+    if !quiet {
+        eprintln!("{} frames -> {} (results.jsonl, predictions.json{})", reports.len(), out.display(), if png { ", PNGs" } else { "" });
+    }
+    Ok(())
 }
 
 fn info(dev: &DeviceArgs, weights: Option<PathBuf>, json: bool) -> anyhow::Result<()> {
@@ -155,4 +342,57 @@ fn info(dev: &DeviceArgs, weights: Option<PathBuf>, json: bool) -> anyhow::Resul
         print!("{s}");
     }
     Ok(())
+}
+
+/// `eval`: score plans against the scenes' ground truth (ssr-head.md §6, io.md §5).
+fn eval(
+    dev: &DeviceArgs,
+    weights: Option<PathBuf>,
+    predictions: Option<PathBuf>,
+    scenes: &[PathBuf],
+    out: Option<PathBuf>,
+    png: Option<PathBuf>,
+) -> anyhow::Result<()> {
+    use ssr_gpu::eval;
+    let report = match (weights, predictions) {
+        (Some(_), Some(_)) => anyhow::bail!(
+            "give either --weights (run the model on the scenes, then score) or --predictions (score given plans), not both"
+        ),
+        (None, None) => anyhow::bail!("eval needs --predictions PRED.json (score given plans) or --weights W.safetensors (run the model first)"),
+        (None, Some(p)) => eval::evaluate_files(&p, scenes)?,
+        (Some(w), None) => {
+            let preds = predict_scenes(dev, &w, scenes)?;
+            eval::evaluate_predictions(&preds, scenes)?
+        }
+    };
+    eval::write_outputs(&report, out.as_deref(), png.as_deref())?;
+    print!("{}", eval::render_table(&report));
+    for p in out.iter().chain(png.iter()) {
+        println!("wrote {}", p.display());
+    }
+    Ok(())
+}
+
+/// `eval --weights`: one engine, a fresh session per scene directory (temporal state never crosses
+/// scene files), the selected plan of every frame.
+fn predict_scenes(dev: &DeviceArgs, weights: &std::path::Path, scenes: &[PathBuf]) -> anyhow::Result<ssr_gpu::eval::Predictions> {
+    use ssr_gpu::engine::{Engine, EngineOptions};
+    use ssr_gpu::io::{preprocess::load_frame, scene::Scene};
+    let engine = Engine::new(weights, EngineOptions { device: dev.options()?, ..Default::default() })?;
+    let mut preds = ssr_gpu::eval::Predictions { path: weights.to_path_buf(), ..Default::default() };
+    for dir in scenes {
+        let scene = Scene::load(dir)?;
+        let mut session = engine.session()?;
+        for i in 0..scene.frames.len() {
+            let token = scene.frames[i].token.clone();
+            let lf = load_frame(&scene, i, false)?;
+            let o = session.run(&lf.frame).map_err(|e| anyhow::anyhow!("{}: frame {token:?}: {e}", dir.display()))?;
+            anyhow::ensure!(o.trajectory.len() == 12, "frame {token:?}: the engine returned {} trajectory values, expected 12", o.trajectory.len());
+            let traj: [[f64; 2]; 6] = std::array::from_fn(|t| [o.trajectory[2 * t] as f64, o.trajectory[2 * t + 1] as f64]);
+            eprintln!("{} frame {}/{} {token}: plan end ({:.2}, {:.2}) m", dir.display(), i + 1, scene.frames.len(), traj[5][0], traj[5][1]);
+            preds.order.push(token.clone());
+            preds.by_token.insert(token, traj);
+        }
+    }
+    Ok(preds)
 }

@@ -63,10 +63,8 @@ fn check(seed: u64, lq: usize, lk: usize, heads: usize, dh: usize, fused: bool) 
 
 #[test]
 fn sequence_lengths_1_16_18() {
-    let mut seed = 1;
-    for &(lq, lk) in &[(1, 1), (16, 16), (18, 16), (1, 18), (18, 18), (16, 1), (5, 33)] {
+    for (seed, &(lq, lk)) in (1..).zip(&[(1, 1), (16, 16), (18, 16), (1, 18), (18, 18), (16, 1), (5, 33)]) {
         check(seed, lq, lk, 8, 32, false);
-        seed += 1;
     }
 }
 

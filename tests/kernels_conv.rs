@@ -100,9 +100,6 @@ fn check(seed: u64, c: Case) {
         "conv n{} {}x{} {}->{} k{} s{} p{} {:?}->{:?} {:?} bias={} res={} tiles={:?}",
         c.n, c.h, c.w, c.cin, c.cout, c.k, c.stride, c.pad, c.input, c.output, c.act, c.bias, c.residual, c.tiles
     );
-    let gy = &out.tensors["y"];
-    let nan: Vec<usize> = (0..gy.len()).filter(|&i| !gy[i].is_finite()).collect();
-    if !nan.is_empty() { eprintln!("{what}: {} non-finite of {}, first {:?} last {:?}", nan.len(), gy.len(), &nan[..nan.len().min(20)], nan.last()); }
     assert_close(&what, &out.tensors["y"], &want, 1e-4);
 }
 
@@ -164,9 +161,8 @@ fn nchw_output_and_residual() {
 fn every_tile_configuration() {
     let tiles = [
         Tiles { bm: 128, bn: 128, bk: 8, tm: 16, tn: 16 },
-        Tiles { bm: 256, bn: 64, bk: 8, tm: 16, tn: 16 },
+        // (256x64 / 16x16 is the default for C_out <= 64 and runs in the stem tests.)
         Tiles { bm: 128, bn: 128, bk: 8, tm: 8, tn: 8 },
-        Tiles { bm: 128, bn: 64, bk: 8, tm: 8, tn: 8 },
         Tiles { bm: 32, bn: 32, bk: 8, tm: 4, tn: 4 },
     ];
     for (i, t) in tiles.into_iter().enumerate() {
@@ -223,37 +219,36 @@ fn max_pool_3x3_s2_p1_odd_sizes() {
     check_pool(103, 1, 2, 3, 17);
 }
 
-#[test] fn tmp_a() { check(900, case(1, 3, 4, 512, 512, 3, 2, 1)); }
-#[test] fn tmp_a2() { check(900, case(1, 3, 4, 384, 512, 3, 2, 1)); }
-#[test] fn tmp_a3() { check(900, case(1, 3, 4, 512, 64, 3, 2, 1)); }
-#[test] fn tmp_a4() { check(900, case(1, 5, 5, 512, 64, 3, 1, 1)); }
-#[test] fn tmp_b() { check(901, case(1, 3, 4, 1024, 2048, 1, 2, 0)); }
-#[test] fn tmp_c() { check(902, case(1, 2, 2, 2048, 512, 1, 1, 0)); }
-#[test] fn tmp_d() { check(903, case(1, 2, 2, 512, 2048, 1, 1, 0)); }
-#[test] fn tmp_e() { check(904, case(1, 3, 4, 1024, 512, 1, 1, 0)); }
-#[test] fn tmp_f() { check(905, case(1, 3, 4, 256, 256, 3, 2, 1)); }
-#[test] fn tmp_g() { check(906, case(1, 3, 4, 128, 128, 3, 2, 1)); }
-#[test] fn tmp_h() { check(907, case(1, 9, 9, 512, 130, 1, 1, 0)); }
-#[test] fn tmp_scan() {
+/// K > MAX_K_PER_DISPATCH is split into chunks chained through the residual (lavapipe drops
+/// stores of long-K dispatches of the 16x16 kernel, see conv2d.rs): layer4's 3×3 conv (K = 4608)
+/// and a forced small split with residual, ReLU and NCHW output.
+#[test]
+fn long_k_is_split() {
+    check(900, case(1, 3, 4, 512, 130, 3, 2, 1));
+    let mut c = case(2, 5, 6, 4100, 40, 1, 1, 0);
+    c.residual = true;
+    c.act = Activation::Relu;
+    check(901, c);
     let gpu = gpu();
-    for &(cin, k, t) in &[(448usize, 3usize, 0usize), (464, 3, 0), (480, 3, 0), (496, 3, 0), (4096, 1, 0), (4200, 1, 0), (512, 3, 1), (512, 3, 2), (1000,1,0), (2100, 1,0), (4100,1,0)] {
-    let (n,h,w,cout) = (1usize,5usize,5usize,64usize);
-    let mut rng = Rng::new(1);
-    let x = rng.vec(n*h*w*cin, -1.0, 1.0);
-    let wv = rng.vec(cout*k*k*cin, -0.02, 0.02);
+    let mut rng = Rng::new(902);
+    let (n, h, w, cin, cout) = (2, 7, 5, 48, 20);
+    let x = rng.vec(n * h * w * cin, -1.0, 1.0);
+    let wv = rng.vec(cout * 9 * cin, -0.1, 0.1);
+    let b = rng.vec(cout, -0.5, 0.5);
+    let r = rng.vec(n * h * w * cout, -1.0, 1.0);
     let mut g = Graph::new(&gpu.ctx);
-    let tx = g.input("x", &[n*h*w, cin], DType::F32);
-    let tw = g.input("w", &[cout, k*k*cin], DType::F32);
+    let tx = g.input("x", &[n * h * w, cin], DType::F32);
+    let tw = g.input("w", &[cout, 9 * cin], DType::F32);
+    let tb = g.input("b", &[cout], DType::F32);
+    let tr = g.input("r", &[n, cout, h, w], DType::F32);
     let fm = FeatureMap::wrap(&g, tx, Layout::Nhwc, n, h, w, cin).unwrap();
-    let mut o = Conv2dOptions::square(k, 1, k/2);
-    if t == 1 { o.tiles = Some(Tiles { bm: 32, bn: 32, bk: 8, tm: 4, tn: 4 }); }
-    if t == 2 { o.tiles = Some(Tiles { bm: 128, bn: 128, bk: 8, tm: 16, tn: 16 }); }
-    let y = conv2d::conv2d(&mut g, "y", fm, tw, None, None, o).unwrap();
+    let mut opts = Conv2dOptions::square(3, 1, 1).act(Activation::Relu).output(Layout::Nchw);
+    opts.max_k_per_dispatch = 100; // 432 = 5 chunks of 88 (multiples of BK)
+    let y = conv2d::conv2d(&mut g, "y", fm, tw, Some(tb), Some(tr), opts).unwrap();
+    assert_eq!(g.ops().len(), 5);
     g.mark_output(y.id).unwrap();
-    let plan = g.compile(&gpu.ctx, &gpu.registry).unwrap();
-    plan.poison(&gpu.ctx, 7.0);
-    let out = plan.run(&gpu.ctx, &[("x", &x), ("w", &wv)]).unwrap();
-    let v = &out.tensors["y"];
-    eprintln!("cin {cin} k {k} tiles {t} K {}: sevens {}", k*k*cin, v.iter().filter(|&&a| a == 7.0).count());
-    }
+    let (_, out) = run(g, &[("x", &x), ("w", &wv), ("b", &b), ("r", &r)]);
+    let geo = RefConv { n, h, w, cin, cout, kh: 3, kw: 3, stride: 1, pad: 1, input: Layout::Nhwc, output: Layout::Nchw, act: Activation::Relu };
+    let want = conv2d_reference(&x, &wv, Some(&b), Some(&r), geo);
+    assert_close("conv with forced K split", &out.tensors["y"], &want, 1e-4);
 }

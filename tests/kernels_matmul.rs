@@ -94,3 +94,12 @@ fn rejects_mismatched_shapes() {
     let e = matmul::matmul(&mut g, "c", a, b, None, None, MatmulOptions::default()).unwrap_err();
     assert!(e.to_string().contains("incompatible shapes"), "{e}");
 }
+
+/// Long reductions: the TokenLearner's pooling T = A·X has K = 10000, layer4's 3×3 conv as a GEMM
+/// K = 4608. (A 16×16-per-invocation conv kernel was seen to stop writing rows past K ≈ 3600 on
+/// lavapipe; the matmul must not.)
+#[test]
+fn long_k() {
+    check(400, 1, 16, 512, 10000, BLayout::KN, Activation::None, false, false, false, None);
+    check(401, 1, 130, 70, 4608, BLayout::NK, Activation::Relu, true, true, false, None);
+}

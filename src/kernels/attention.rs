@@ -47,6 +47,7 @@ fn rows_cols(g: &Graph, label: &str, what: &str, c: Cols, width: usize) -> Resul
 
 /// `o[i, h·D + d] = Σ_j softmax_j(scale · q[i, h·D..]·k[j, h·D..]) · v[j, h·D + d]`.
 /// q is `[Lq, ≥ H·D]`, k and v `[Lk, ≥ H·D]` (column windows); returns o `[Lq, H·D]`.
+#[allow(clippy::too_many_arguments)]
 pub fn attention(g: &mut Graph, label: &str, q: Cols, k: Cols, v: Cols, heads: usize, head_dim: usize, scale: f32) -> Result<TensorId> {
     let e = heads * head_dim;
     if heads == 0 || head_dim == 0 {
@@ -106,6 +107,7 @@ pub fn attention_into(g: &mut Graph, label: &str, q: Cols, k: Cols, v: Cols, hea
 }
 
 /// CPU reference (f64) on contiguous q `[lq, H·D]`, k and v `[lk, H·D]`.
+#[allow(clippy::too_many_arguments)]
 pub fn attention_reference(q: &[f32], k: &[f32], v: &[f32], lq: usize, lk: usize, heads: usize, head_dim: usize, scale: f32) -> Vec<f32> {
     let e = heads * head_dim;
     let mut o = vec![0f32; lq * e];

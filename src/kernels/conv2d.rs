@@ -156,6 +156,7 @@ fn validate_tiles(t: &Tiles) -> Result<()> {
         && t.bm % t.tm == 0
         && t.bn % t.tn == 0
         && t.tn % 4 == 0
+        && t.tm % 4 == 0
         && threads > 0
         && threads <= 256
         && threads % t.bk == 0
@@ -230,6 +231,7 @@ pub fn conv2d(
     for (i, &(kb, ke)) in ranges.iter().enumerate() {
         let last = i + 1 == ranges.len();
         let out = if last { y } else { g.tensor(&format!("{label} (K {kb}..{ke})"), &out_shape, DType::F32) };
+        let (row_decl, acc_decl, a_load, acc_step, acc_store) = generated_code(&tiles);
         let key = KernelKey::new(
             "conv2d",
             "main",
@@ -249,7 +251,12 @@ pub fn conv2d(
                 Define::Bool("HAS_RESIDUAL", prev.is_some()),
                 Define::U32("ACT", if last { opts.act.code() } else { Activation::None.code() }),
             ],
-        );
+        )
+        .with_generated("row_decl", row_decl)
+        .with_generated("acc_decl", acc_decl)
+        .with_generated("a_load", a_load)
+        .with_generated("acc_step", acc_step)
+        .with_generated("acc_store", acc_store);
         let params = Params::new()
             .usize(m)
             .usize(cout)
@@ -278,6 +285,48 @@ pub fn conv2d(
         prev = Some(out);
     }
     Ok(FeatureMap { id: y, n: x.n, h: ho, w: wo, c: cout, layout: opts.output })
+}
+
+/// Straight-line code for the `//!gen` markers of `shaders/conv2d.wgsl`: per-row state
+/// (`row_decl`), accumulators (`acc_decl`), the im2col loads of one K step (`a_load`), the FMA
+/// block of one k (`acc_step`) and the epilogue stores (`acc_store`). Named variables instead of
+/// loop-indexed private arrays, which lavapipe lowers to per-lane gathers/scatters.
+fn generated_code(t: &Tiles) -> (String, String, String, String, String) {
+    use std::fmt::Write as _;
+    let threads = (t.bm / t.tm) * (t.bn / t.tn);
+    let a_loads = t.bm * t.bk / threads;
+    let row_step = threads / t.bk;
+    let tn4 = t.tn / 4;
+    let (mut rows, mut decl, mut load, mut step, mut store) = (String::new(), String::new(), String::new(), String::new(), String::new());
+    for l in 0..a_loads {
+        let off = l * row_step;
+        let _ = writeln!(rows, "    let gr_{l} = row0 + r_a + {off}u;");
+        let _ = writeln!(rows, "    let rb_{l} = (gr_{l} / howo) * hw * p.cin;");
+        let _ = writeln!(rows, "    let pix_{l} = gr_{l} % howo;");
+        let _ = writeln!(rows, "    let iy_{l} = select(i32((pix_{l} / p.wo) * STRIDE) - PAD, -1000000, gr_{l} >= p.m);");
+        let _ = writeln!(rows, "    let ix_{l} = i32((pix_{l} % p.wo) * STRIDE) - PAD;");
+        let _ = writeln!(load, "        set_a(a_col + {off}u, load_a(rb_{l}, iy_{l} + ky, ix_{l} + kx, ci));");
+    }
+    for i in 0..t.tm {
+        for j in 0..tn4 {
+            let _ = writeln!(decl, "    var acc_{i}_{j} = vec4<f32>(0.0);");
+            let _ = writeln!(store, "    store4(r0 + {i}u, c0 + {}u, acc_{i}_{j});", 4 * j);
+        }
+    }
+    for j in 0..tn4 {
+        let _ = writeln!(step, "            let b_{j} = b_tile[b_row + {j}u];");
+    }
+    for q in 0..t.tm / 4 {
+        let _ = writeln!(step, "            let a4_{q} = a_tile[a_row + {q}u];");
+    }
+    const LANE: [&str; 4] = ["x", "y", "z", "w"];
+    for i in 0..t.tm {
+        let _ = writeln!(step, "            let a_{i} = vec4<f32>(a4_{}.{});", i / 4, LANE[(i % 4) as usize]);
+        for j in 0..tn4 {
+            let _ = writeln!(step, "            acc_{i}_{j} = fma(a_{i}, b_{j}, acc_{i}_{j});");
+        }
+    }
+    (rows, decl, load, step, store)
 }
 
 /// FLOPs of a convolution as a GEMM: 2·M·N·K (M = output pixels, N = C_out, K = KH·KW·C_in).

@@ -75,11 +75,11 @@ fn infer(g: &Graph, label: &str, offlog: TensorId, value_numel: usize, heads: us
         return Err(Error::Graph(format!("{label}: offlog shape {so:?}, expected [n, {}]", heads * ROW_PER_HEAD)));
     }
     let (h, w) = hw;
-    if h == 0 || w == 0 || heads == 0 || value_numel % (maps * h * w * heads) != 0 {
+    if h == 0 || w == 0 || heads == 0 || !value_numel.is_multiple_of(maps * h * w * heads) {
         return Err(Error::Graph(format!("{label}: value of {value_numel} values is not {maps} maps of {h}x{w}x({heads} heads)")));
     }
     let head_dim = value_numel / (maps * h * w * heads);
-    if head_dim == 0 || head_dim % 4 != 0 {
+    if head_dim == 0 || !head_dim.is_multiple_of(4) {
         return Err(Error::Graph(format!("{label}: head dim {head_dim} must be a positive multiple of 4")));
     }
     Ok(DeformShape { n: so[0], heads, head_dim, h, w })
@@ -142,6 +142,7 @@ const FLOPS_PER_POINT_CHANNEL: u64 = 10;
 /// TSA sampling (§8.2 steps 4–8): `offlog` [n, heads·24], `ref_2d` [2, n, 2] (hybird_ref_2d),
 /// `value0` / `value1` the projected slot maps (each h·w·C values, row-major y·w + x).
 /// Returns `(S_0 + S_1)/2` as [n, C].
+#[allow(clippy::too_many_arguments)]
 pub fn deformable_tsa(
     g: &mut Graph,
     label: &str,
@@ -159,7 +160,8 @@ pub fn deformable_tsa(
     let ph = g.placeholder();
     let c = s.channels() as u64;
     let flops = s.n as u64 * c * 8 * FLOPS_PER_POINT_CHANNEL;
-    let bytes = 4 * (s.n as u64 * (heads * ROW_PER_HEAD) as u64 + s.n as u64 * c * (1 + 8 * 4));
+    // Compulsory traffic: offlog + refs read, output written, both slot maps read once.
+    let bytes = 4 * (s.n as u64 * (heads * ROW_PER_HEAD + 4) as u64 + s.n as u64 * c + 2 * (s.h * s.w) as u64 * c);
     dispatch(g, label, false, s, 0, [offlog, ref_2d, value0, value1, ph, ph], flops, bytes)
 }
 
@@ -190,7 +192,8 @@ pub fn deformable_sca(
     let c = s.channels() as u64;
     // Work depends on the hit mask; count the typical ~1.1 cameras per query as 1.
     let flops = s.n as u64 * c * 8 * FLOPS_PER_POINT_CHANNEL;
-    let bytes = 4 * (s.n as u64 * (heads * ROW_PER_HEAD) as u64 + s.n as u64 * c * (1 + 8 * 4) + (cams * s.h * s.w) as u64 * c);
+    // Compulsory traffic: offlog, refs, hit, count read, output written, every camera map read once.
+    let bytes = 4 * (s.n as u64 * (heads * ROW_PER_HEAD + 1 + cams * 9) as u64 + s.n as u64 * c + (cams * s.h * s.w) as u64 * c);
     dispatch(g, label, true, s, cams, [offlog, ref_cam, value, ph, hit, count], flops, bytes)
 }
 
@@ -229,6 +232,7 @@ fn softmax64(l: &[f32]) -> Vec<f64> {
 
 /// CPU reference of [`deformable_tsa`] (f64 accumulation). Locations are formed in f32 as on the
 /// GPU (`ref + off / W`), then sampled in f64.
+#[allow(clippy::needless_range_loop)]
 pub fn deformable_tsa_reference(offlog: &[f32], ref_2d: &[f32], value0: &[f32], value1: &[f32], s: DeformShape) -> Vec<f32> {
     let (n, nh, dh) = (s.n, s.heads, s.head_dim);
     let c = s.channels();
@@ -258,7 +262,7 @@ pub fn deformable_tsa_reference(offlog: &[f32], ref_2d: &[f32], value0: &[f32], 
 }
 
 /// CPU reference of [`deformable_sca`] (f64 accumulation).
-#[allow(clippy::too_many_arguments)]
+#[allow(clippy::too_many_arguments, clippy::needless_range_loop)]
 pub fn deformable_sca_reference(
     offlog: &[f32],
     ref_cam: &[f32],

@@ -4,3 +4,6 @@ pub mod backbone;
 pub mod keys;
 pub mod planning_head;
 pub mod future_predictor;
+pub mod bev_encoder;
+pub mod geometry;
+pub mod scene_state;

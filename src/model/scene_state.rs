@@ -51,8 +51,8 @@ impl SceneState {
         let tmp_angle = can_bus[17];
         let mut cb = *can_bus;
         if self.has_prev_bev {
-            for k in 0..3 {
-                cb[k] -= self.prev_pos[k];
+            for (v, p) in cb.iter_mut().zip(self.prev_pos) {
+                *v -= p;
             }
             cb[17] -= self.prev_angle;
         } else {

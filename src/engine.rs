@@ -1,0 +1,365 @@
+//! The public library API: an [`Engine`] owns the device, the pipelines and every weight (uploaded
+//! once); each [`Session`] owns one temporal state (its own `prev_bev` buffer, scene bookkeeping
+//! and intermediates) and runs frames through the whole model — backbone + FPN, BEV encoder,
+//! planning head and, when enabled, the Future Feature Predictor — in **one** queue submit per
+//! frame.
+//!
+//! ```no_run
+//! use ssr_gpu::engine::{Engine, EngineOptions, Frame};
+//! # fn main() -> ssr_gpu::Result<()> {
+//! let engine = Engine::new("weights.safetensors".as_ref(), EngineOptions::default())?;
+//! let mut session = engine.session()?;
+//! # let frame: Frame = unimplemented!();
+//! let out = session.run(&frame)?;
+//! println!("plan: {:?}", out.trajectory);
+//! # Ok(()) }
+//! ```
+
+use std::collections::HashMap;
+use std::path::Path;
+use std::sync::Arc;
+
+use crate::device::{DeviceOptions, GpuContext};
+use crate::error::{Error, Result};
+use crate::graph::{Graph, Plan, TensorId};
+use crate::kernels::registry::KernelRegistry;
+use crate::model::backbone::{build_backbone, BackboneWeights};
+use crate::model::bev_encoder::{build_bev_encoder, EncoderFrameInputs, EncoderWeights};
+use crate::model::future_predictor::{build_future_predictor, command_onehot, FfpWeights, COMMAND_ONEHOT_INPUT};
+use crate::model::keys::model_keys;
+use crate::model::planning_head::{self as head, build_planning_head, command_index, cumulative_trajectories, HeadWeights, NAVI_GATE_INPUT};
+use crate::model::scene_state::SceneState;
+use crate::tensor::{DType, GpuTensor};
+use crate::weights::{LoadOptions, Weights};
+
+/// Cameras, channels, padded height and width of `Frame::img`.
+pub const IMG_SHAPE: [usize; 4] = [6, 3, 384, 640];
+/// Name of the image graph input.
+pub const IMG_INPUT: &str = "img";
+
+/// Intermediate tensors that `EngineOptions::dumps` may name (io.md §3 `--dump`), with shapes.
+pub const DUMP_NAMES: [&str; 10] = [
+    "img_feats",
+    "bev_layer0",
+    "bev_layer1",
+    "scene_tokens_decoded",
+    "ego_fut_preds",
+    "scene_pos",
+    "can_bus_mlp",
+    "q0",
+    "layer0_tsa_out",
+    "layer0_sca_out",
+];
+
+/// How to build an [`Engine`].
+#[derive(Clone, Debug, Default)]
+pub struct EngineOptions {
+    pub device: DeviceOptions,
+    /// Also compute the Future Feature Predictor's `future_bev` (needs its 42 weight keys).
+    pub future_bev: bool,
+    /// Intermediate tensors to return in [`Outputs::dumps`] (names from [`DUMP_NAMES`]).
+    pub dumps: Vec<String>,
+}
+
+/// One frame of model input (io.md §2).
+#[derive(Clone, Debug)]
+pub struct Frame {
+    /// [6, 3, 384, 640] normalised, resized, padded images.
+    pub img: Vec<f32>,
+    /// Per camera, row-major 4×4, for the resized image.
+    pub lidar2img: [[f64; 16]; 6],
+    /// Absolute can_bus (layout after `get_data_info`); deltas are computed by the session.
+    pub can_bus: [f64; 18],
+    /// One-hot command: 0 = turn right, 1 = turn left, 2 = go straight.
+    pub command: [f32; 3],
+    /// Scene token; `None` means "same scene as the previous frame of this session".
+    pub scene_token: Option<String>,
+}
+
+/// What one frame produces (io.md §3). All tensors are flat row-major f32.
+#[derive(Clone, Debug, Default)]
+pub struct Outputs {
+    /// [6, 2] cumulative positions of the selected mode (`trajectories[k_cmd]`), metres.
+    pub trajectory: Vec<f32>,
+    /// [3, 6, 2] cumulative positions of all modes.
+    pub trajectories: Vec<f32>,
+    /// [3, 6, 2] per-step deltas as the head outputs them.
+    pub ego_fut_preds: Vec<f32>,
+    /// [10000, 256] encoder output B_t.
+    pub bev: Vec<f32>,
+    /// [16, 256] TokenLearner content tokens Q0 (before the latent decoder).
+    pub scene_tokens: Vec<f32>,
+    /// [16, 10000] TokenLearner attention maps.
+    pub token_attention: Vec<f32>,
+    /// [10000, 256] predicted future BEV, when the engine was built with `future_bev`.
+    pub future_bev: Option<Vec<f32>>,
+    /// Requested intermediates: name → (shape, values).
+    pub dumps: HashMap<String, (Vec<usize>, Vec<f32>)>,
+    /// The command index used.
+    pub k_cmd: usize,
+    /// Whether this frame used the previous frame's BEV.
+    pub history: bool,
+    /// GPU time per stage in ns (only with [`Session::set_profiling`] and timestamp support).
+    pub stage_ns: Vec<(String, u64)>,
+}
+
+struct Inner {
+    ctx: GpuContext,
+    registry: KernelRegistry,
+    backbone: BackboneWeights,
+    encoder: EncoderWeights,
+    head: HeadWeights,
+    ffp: Option<FfpWeights>,
+    dumps: Vec<String>,
+}
+
+/// Device, pipelines and weights, shared by all sessions.
+#[derive(Clone)]
+pub struct Engine {
+    inner: Arc<Inner>,
+}
+
+impl std::fmt::Debug for Engine {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Engine").field("adapter", &self.inner.ctx.describe()).field("future_bev", &self.inner.ffp.is_some()).finish()
+    }
+}
+
+impl Engine {
+    /// Open `weights_path` strictly (io.md §1) and build the engine.
+    pub fn new(weights_path: &Path, opts: EngineOptions) -> Result<Engine> {
+        let w = Weights::open(weights_path, &model_keys(), &LoadOptions { future_predictor: opts.future_bev })?;
+        Self::from_weights(&w, opts)
+    }
+
+    /// Build from already opened weights (validated by the caller).
+    pub fn from_weights(w: &Weights, opts: EngineOptions) -> Result<Engine> {
+        for d in &opts.dumps {
+            if !DUMP_NAMES.contains(&d.as_str()) {
+                return Err(Error::InvalidArgument(format!("unknown dump '{d}'; available: {}", DUMP_NAMES.join(", "))));
+            }
+        }
+        let ctx = GpuContext::new(&opts.device)?;
+        let registry = KernelRegistry::new(&ctx);
+        let backbone = BackboneWeights::load(&ctx, w)?;
+        let encoder = EncoderWeights::load(&ctx, w)?;
+        let head = HeadWeights::load(&ctx, w)?;
+        let ffp = if opts.future_bev { Some(FfpWeights::load(&ctx, w)?) } else { None };
+        ctx.check_errors()?;
+        let mut dumps = opts.dumps.clone();
+        dumps.dedup();
+        Ok(Engine { inner: Arc::new(Inner { ctx, registry, backbone, encoder, head, ffp, dumps }) })
+    }
+
+    pub fn context(&self) -> &GpuContext {
+        &self.inner.ctx
+    }
+
+    pub fn future_bev(&self) -> bool {
+        self.inner.ffp.is_some()
+    }
+
+    /// A new session with its own temporal state (starts without history).
+    pub fn session(&self) -> Result<Session> {
+        let prev_bev = GpuTensor::empty(&self.inner.ctx, "session prev_bev", &[head::N_BEV, head::C], DType::F32)?;
+        Ok(Session { engine: self.inner.clone(), prev_bev, state: SceneState::new(), plans: [None, None], profiling: false })
+    }
+}
+
+/// A compiled frame graph (one per history mode) and where its outputs are.
+struct FramePlan {
+    plan: Plan,
+    /// Output name in the plan → dump name.
+    dumps: Vec<(String, String, Vec<usize>)>,
+    names: OutputNames,
+}
+
+struct OutputNames {
+    bev: String,
+    ego: String,
+    scene_tokens: String,
+    token_attention: String,
+    future_bev: Option<String>,
+}
+
+/// One temporal stream of frames (one scene after another).
+pub struct Session {
+    engine: Arc<Inner>,
+    prev_bev: GpuTensor,
+    state: SceneState,
+    /// [no history, history], compiled on first use.
+    plans: [Option<FramePlan>; 2],
+    profiling: bool,
+}
+
+impl Session {
+    /// Record per-stage GPU timestamps (reported in [`Outputs::stage_ns`]).
+    pub fn set_profiling(&mut self, on: bool) {
+        self.profiling = on;
+        if on {
+            for p in self.plans.iter_mut().flatten() {
+                p.plan.enable_profiling(&self.engine.ctx);
+            }
+        }
+    }
+
+    /// Forget the temporal state (the next frame starts without history).
+    pub fn reset(&mut self) {
+        self.state.reset();
+    }
+
+    /// Number of queue submits made by this session's plans (one per frame).
+    pub fn submits(&self) -> u64 {
+        self.plans.iter().flatten().map(|p| p.plan.submits()).sum()
+    }
+
+    /// Dispatches of the compiled graphs ([no history, history]; 0 where not compiled yet).
+    pub fn dispatches(&self) -> [usize; 2] {
+        [0, 1].map(|i| self.plans[i].as_ref().map_or(0, |p| p.plan.stats().dispatches))
+    }
+
+    fn build(&self, history: bool) -> Result<FramePlan> {
+        let e = &*self.engine;
+        let mut g = Graph::new(&e.ctx);
+        g.set_stage("backbone");
+        let img = g.input(IMG_INPUT, &IMG_SHAPE, DType::F32);
+        let feats = build_backbone(&mut g, &e.backbone, img)?;
+        let prev = g.external("session prev_bev", &self.prev_bev);
+        let enc = build_bev_encoder(&mut g, &e.encoder, feats, prev, history)?;
+        let h = build_planning_head(&mut g, &e.head, enc.bev)?;
+        let fb = match &e.ffp {
+            Some(fw) => Some(build_future_predictor(&mut g, fw, enc.bev, h.scene_tokens_decoded, h.ego_fut_preds)?),
+            None => None,
+        };
+        g.set_stage("state");
+        g.copy("state.prev_bev <- bev", enc.bev, prev)?;
+        let mut marked: Vec<TensorId> = Vec::new();
+        let mut mark = |g: &mut Graph, t: TensorId| -> Result<String> {
+            if !marked.contains(&t) {
+                g.mark_output(t)?;
+                marked.push(t);
+            }
+            Ok(g.name(t).to_string())
+        };
+        let names = OutputNames {
+            bev: mark(&mut g, enc.bev)?,
+            ego: mark(&mut g, h.ego_fut_preds)?,
+            scene_tokens: mark(&mut g, h.scene_tokens)?,
+            token_attention: mark(&mut g, h.token_attention)?,
+            future_bev: match fb {
+                Some(t) => Some(mark(&mut g, t)?),
+                None => None,
+            },
+        };
+        let mut dumps = Vec::new();
+        for d in &e.dumps {
+            let t = match d.as_str() {
+                "img_feats" => feats,
+                "bev_layer0" => enc.bev_layer0,
+                "bev_layer1" => enc.bev_layer1,
+                "scene_tokens_decoded" => h.scene_tokens_decoded,
+                "ego_fut_preds" => h.ego_fut_preds,
+                "scene_pos" => h.scene_pos,
+                "can_bus_mlp" => enc.can_bus_mlp,
+                "q0" => enc.q0,
+                "layer0_tsa_out" => enc.layer0_tsa_out,
+                "layer0_sca_out" => enc.layer0_sca_out,
+                other => return Err(Error::InvalidArgument(format!("unknown dump '{other}'"))),
+            };
+            let shape = if d == "ego_fut_preds" { vec![3, 6, 2] } else { g.shape(t).to_vec() };
+            dumps.push((mark(&mut g, t)?, d.clone(), shape));
+        }
+        let mut plan = g.compile(&e.ctx, &e.registry)?;
+        if self.profiling {
+            plan.enable_profiling(&e.ctx);
+        }
+        Ok(FramePlan { plan, dumps, names })
+    }
+
+    /// Run one frame: validate, update the temporal state, run the whole model in one submit.
+    pub fn run(&mut self, frame: &Frame) -> Result<Outputs> {
+        let k_cmd = validate(frame)?;
+        let token = frame.scene_token.clone().unwrap_or_default();
+        let saved = self.state.clone();
+        let step = self.state.begin_frame(&token, &frame.can_bus);
+        let result = self.run_step(frame, k_cmd, step.history, &step.can_bus);
+        match result {
+            Ok(out) => {
+                self.state.commit_frame();
+                Ok(out)
+            }
+            Err(e) => {
+                self.state = saved;
+                Err(e)
+            }
+        }
+    }
+
+    fn run_step(&mut self, frame: &Frame, k_cmd: usize, history: bool, can_bus: &[f64; 18]) -> Result<Outputs> {
+        let slot = history as usize;
+        if self.plans[slot].is_none() {
+            self.plans[slot] = Some(self.build(history)?);
+        }
+        let e = &*self.engine;
+        let fp = self.plans[slot].as_ref().expect("compiled above");
+        let enc_in = EncoderFrameInputs::new(&frame.lidar2img, can_bus);
+        let gate = e.head.navi_gate(k_cmd)?;
+        let onehot = command_onehot(k_cmd);
+        let mut inputs: Vec<(&str, &[f32])> = vec![(IMG_INPUT, &frame.img), (NAVI_GATE_INPUT, gate)];
+        inputs.extend(enc_in.as_inputs());
+        if e.ffp.is_some() {
+            inputs.push((COMMAND_ONEHOT_INPUT, &onehot));
+        }
+        let mut run = fp.plan.run(&e.ctx, &inputs)?;
+        let n = &fp.names;
+        let mut dumps = HashMap::new();
+        for (out_name, dump, shape) in &fp.dumps {
+            let v = run.tensors.get(out_name).cloned().unwrap_or_default();
+            dumps.insert(dump.clone(), (shape.clone(), v));
+        }
+        let t = &mut run.tensors;
+        let ego = take(t, &n.ego)?;
+        let trajectories = cumulative_trajectories(&ego);
+        let trajectory = trajectories[k_cmd * head::FUT_TS * 2..(k_cmd + 1) * head::FUT_TS * 2].to_vec();
+        Ok(Outputs {
+            trajectory,
+            trajectories,
+            bev: take(t, &n.bev)?,
+            scene_tokens: take(t, &n.scene_tokens)?,
+            token_attention: take(t, &n.token_attention)?,
+            future_bev: match &n.future_bev {
+                Some(f) => Some(take(t, f)?),
+                None => None,
+            },
+            ego_fut_preds: ego,
+            dumps,
+            k_cmd,
+            history,
+            stage_ns: std::mem::take(&mut run.stage_ns),
+        })
+    }
+}
+
+fn take(t: &mut HashMap<String, Vec<f32>>, name: &str) -> Result<Vec<f32>> {
+    t.remove(name).ok_or_else(|| Error::Graph(format!("output '{name}' missing from the run")))
+}
+
+/// Check a frame (io.md §2): lengths, finiteness, a valid one-hot command. Returns k_cmd.
+pub fn validate(frame: &Frame) -> Result<usize> {
+    let n: usize = IMG_SHAPE.iter().product();
+    if frame.img.len() != n {
+        return Err(Error::InvalidInput(format!("img has {} values, expected {n} for shape {IMG_SHAPE:?}", frame.img.len())));
+    }
+    if let Some(i) = frame.img.iter().position(|v| !v.is_finite()) {
+        return Err(Error::InvalidInput(format!("img[{i}] is {} (must be finite)", frame.img[i])));
+    }
+    for (c, m) in frame.lidar2img.iter().enumerate() {
+        if let Some(i) = m.iter().position(|v| !v.is_finite()) {
+            return Err(Error::InvalidInput(format!("lidar2img of camera {c}, element {i} is {} (must be finite)", m[i])));
+        }
+    }
+    if let Some(i) = frame.can_bus.iter().position(|v| !v.is_finite()) {
+        return Err(Error::InvalidInput(format!("can_bus[{i}] is {} (must be finite)", frame.can_bus[i])));
+    }
+    command_index(&frame.command)
+}

@@ -1,0 +1,262 @@
+//! The whole model through the public API against the seed-7 goldens (tests/README.md): frames 1,
+//! 2, 3 through ONE session (frame 2 uses frame 1's BEV, frame 3 resets the scene), a second
+//! session interleaved in the same engine (sessions must not share state), input validation with
+//! typed errors, and the `ssr-gpu infer` command line.
+//!
+//! Cost: the default tests run 4 full frames (~286 GFLOP each; 30–90 s per frame on lavapipe).
+//! The CLI run over two frames is `#[ignore]`d; run it with
+//! `cargo test --release --test end_to_end -- --ignored cli_infer_two_frames`.
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use ssr_gpu::engine::{Engine, EngineOptions, Frame, Session};
+use ssr_gpu::synthetic::{generate_frame, write_frame_safetensors, write_weights_safetensors, Recipe};
+use ssr_gpu::weights::Weights;
+use ssr_gpu::Error;
+
+fn case_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/golden/seed7")
+}
+
+struct Case {
+    dir: tempfile::TempDir,
+    recipe: Recipe,
+    engine: Engine,
+}
+
+impl Case {
+    fn weights_path(&self) -> PathBuf {
+        self.dir.path().join("weights.safetensors")
+    }
+    fn frame(&self, name: &str) -> Frame {
+        let f = generate_frame(self.recipe.frame(name).unwrap(), self.recipe.seed).unwrap();
+        Frame { img: f.img, lidar2img: f.lidar2img, can_bus: f.can_bus, command: f.command, scene_token: Some(f.scene_token) }
+    }
+}
+
+/// Weights written once per test binary from the recipe; one engine with the FFP and the dumps.
+fn case() -> &'static Case {
+    static CASE: OnceLock<Case> = OnceLock::new();
+    CASE.get_or_init(|| {
+        let recipe = Recipe::load(case_dir().join("recipe.json")).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let wp = dir.path().join("weights.safetensors");
+        write_weights_safetensors(&recipe, &wp).unwrap();
+        let dumps = ["img_feats", "bev_layer0", "bev_layer1", "scene_tokens_decoded", "ego_fut_preds"].map(String::from).to_vec();
+        let engine = Engine::new(&wp, EngineOptions { future_bev: true, dumps, ..Default::default() }).unwrap();
+        eprintln!("engine: {engine:?}");
+        Case { dir, recipe, engine }
+    })
+}
+
+/// The golden file: (subsampled tensor, full shape, axis/stride of the subsample).
+struct Goldens {
+    w: Weights,
+    index: serde_json::Value,
+}
+
+impl Goldens {
+    fn load() -> Self {
+        let w = Weights::open_unchecked(&case_dir().join("golden.safetensors")).unwrap();
+        let index = serde_json::from_str(&w.metadata()["index"]).unwrap();
+        Goldens { w, index }
+    }
+    /// Golden `frame.name` (if stored) and the same subsample of `full`.
+    fn pair(&self, frame: &str, name: &str, full: &[f32]) -> Option<(Vec<f32>, Vec<f32>)> {
+        let key = format!("{frame}.{name}");
+        let want = self.w.get_f32(&key).ok()?.into_owned();
+        let e = &self.index[&key];
+        let shape: Vec<usize> = e["full_shape"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as usize).collect();
+        assert_eq!(full.len(), shape.iter().product::<usize>(), "{key}: full shape {shape:?}");
+        let got = match (e.get("axis").and_then(|a| a.as_u64()), e.get("stride").and_then(|s| s.as_u64())) {
+            (Some(axis), Some(stride)) => take_strided(full, &shape, axis as usize, stride as usize),
+            _ => full.to_vec(),
+        };
+        Some((got, want))
+    }
+}
+
+/// np.take(x, range(0, n, stride), axis).
+fn take_strided(x: &[f32], shape: &[usize], axis: usize, stride: usize) -> Vec<f32> {
+    let outer: usize = shape[..axis].iter().product();
+    let n = shape[axis];
+    let inner: usize = shape[axis + 1..].iter().product();
+    let mut out = Vec::new();
+    for o in 0..outer {
+        for i in (0..n).step_by(stride) {
+            let b = (o * n + i) * inner;
+            out.extend_from_slice(&x[b..b + inner]);
+        }
+    }
+    out
+}
+
+fn rel_error(a: &[f32], b: &[f32]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    let (mut num, mut den) = (0f64, 0f64);
+    for (&x, &y) in a.iter().zip(b) {
+        if !x.is_finite() {
+            return f64::INFINITY;
+        }
+        num += (x as f64 - y as f64).powi(2);
+        den += (y as f64).powi(2);
+    }
+    (num / den.max(1e-300)).sqrt()
+}
+
+fn check_frame(g: &Goldens, session: &mut Session, case: &Case, name: &str, want_history: bool) {
+    let t0 = std::time::Instant::now();
+    let out = session.run(&case.frame(name)).unwrap();
+    let wall = t0.elapsed();
+    assert_eq!(out.history, want_history, "{name}: history");
+    let mut split: Vec<(String, f64)> = Vec::new();
+    for (s, ns) in &out.stage_ns {
+        let top = s.split('.').next().unwrap_or_default().to_string();
+        match split.iter_mut().find(|(n, _)| *n == top) {
+            Some(e) => e.1 += *ns as f64 * 1e-9,
+            None => split.push((top, *ns as f64 * 1e-9)),
+        }
+    }
+    eprintln!("{name}: wall {:.1} s; GPU by stage (s): {split:?}", wall.as_secs_f64());
+    let mut tensors: Vec<(&str, &[f32])> = vec![
+        ("bev", &out.bev),
+        ("scene_tokens", &out.scene_tokens),
+        ("token_attention", &out.token_attention),
+        ("trajectories", &out.trajectories),
+        ("trajectory", &out.trajectory),
+        ("future_bev", out.future_bev.as_deref().unwrap()),
+    ];
+    for (d, (_, v)) in &out.dumps {
+        tensors.push((d.as_str(), v));
+    }
+    let mut failures = Vec::new();
+    for (t, full) in tensors {
+        if let Some((got, want)) = g.pair(name, t, full) {
+            let e = rel_error(&got, &want);
+            let max_abs = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+            eprintln!("{name}.{t}: rel error {e:.3e} (max |diff| {max_abs:.3e}, {} values)", got.len());
+            if e.is_nan() || e >= 1e-4 {
+                failures.push(format!("{name}.{t}: rel error {e:e}"));
+            }
+            if (t == "trajectory" || t == "trajectories") && (max_abs.is_nan() || max_abs >= 1e-3) {
+                failures.push(format!("{name}.{t}: max error {max_abs} m >= 1 mm"));
+            }
+        }
+    }
+    assert!(failures.is_empty(), "{failures:#?}");
+}
+
+/// Frames 1, 2, 3 through one session vs the goldens, with a second session of the same engine
+/// running frame 3 between frames 1 and 2 of the first (it must neither see nor clobber its state).
+#[test]
+fn seed7_one_session_matches_goldens_and_sessions_are_independent() {
+    let case = case();
+    let g = Goldens::load();
+    let mut a = case.engine.session().unwrap();
+    a.set_profiling(true);
+    let mut b = case.engine.session().unwrap();
+    check_frame(&g, &mut a, case, "frame1", false);
+    check_frame(&g, &mut b, case, "frame3", false);
+    check_frame(&g, &mut a, case, "frame2", true);
+    check_frame(&g, &mut a, case, "frame3", false);
+    // One submit per frame.
+    assert_eq!(a.submits(), 3);
+    assert_eq!(b.submits(), 1);
+}
+
+#[test]
+fn invalid_frames_are_typed_errors() {
+    let case = case();
+    let mut s = case.engine.session().unwrap();
+    let good = case.frame("frame1");
+    let mut f = good.clone();
+    f.command = [0.0; 3];
+    assert!(matches!(s.run(&f), Err(Error::InvalidInput(m)) if m.contains("all zeros")));
+    let mut f = good.clone();
+    f.img[12345] = f32::NAN;
+    assert!(matches!(s.run(&f), Err(Error::InvalidInput(m)) if m.contains("img[12345]")));
+    let mut f = good.clone();
+    f.img.pop();
+    assert!(matches!(s.run(&f), Err(Error::InvalidInput(m)) if m.contains("values")));
+    let mut f = good.clone();
+    f.can_bus[4] = f64::INFINITY;
+    assert!(matches!(s.run(&f), Err(Error::InvalidInput(m)) if m.contains("can_bus[4]")));
+    let mut f = good;
+    f.lidar2img[2][5] = f64::NAN;
+    assert!(matches!(s.run(&f), Err(Error::InvalidInput(m)) if m.contains("camera 2")));
+    assert_eq!(s.submits(), 0, "nothing may run on invalid input");
+    let e = Engine::from_weights(
+        &Weights::open_unchecked(&case.weights_path()).unwrap(),
+        EngineOptions { dumps: vec!["nope".into()], ..Default::default() },
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("unknown dump"), "{e}");
+}
+
+fn cli() -> std::process::Command {
+    std::process::Command::new(env!("CARGO_BIN_EXE_ssr-gpu"))
+}
+
+/// A bad bundle makes `infer` exit non-zero with a message, without running the model.
+#[test]
+fn cli_infer_rejects_bad_bundle() {
+    let case = case();
+    let dir = tempfile::tempdir().unwrap();
+    let mut f = generate_frame(case.recipe.frame("frame1").unwrap(), case.recipe.seed).unwrap();
+    f.command = [0.0; 3];
+    let p = dir.path().join("bad.safetensors");
+    write_frame_safetensors(&f, &p).unwrap();
+    let out = cli()
+        .args(["infer", "--weights"])
+        .arg(case.weights_path())
+        .arg("--tensors")
+        .arg(&p)
+        .arg("--out")
+        .arg(dir.path().join("out"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(err.contains("all zeros"), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+}
+
+/// `ssr-gpu infer --weights W --tensors f1 f2 --out DIR` as a subprocess; the bundles must match
+/// the goldens. Two full frames: run with `--ignored`.
+#[test]
+#[ignore]
+fn cli_infer_two_frames() {
+    let case = case();
+    let g = Goldens::load();
+    let dir = tempfile::tempdir().unwrap();
+    let mut inputs = Vec::new();
+    for name in ["frame1", "frame2"] {
+        let f = generate_frame(case.recipe.frame(name).unwrap(), case.recipe.seed).unwrap();
+        let p = dir.path().join(format!("{name}.safetensors"));
+        write_frame_safetensors(&f, &p).unwrap();
+        inputs.push(p);
+    }
+    let out_dir = dir.path().join("out");
+    let st = cli()
+        .args(["infer", "--weights"])
+        .arg(case.weights_path())
+        .arg("--tensors")
+        .args(&inputs)
+        .arg("--out")
+        .arg(&out_dir)
+        .args(["--future-bev", "--dump", "bev_layer0,scene_tokens_decoded"])
+        .status()
+        .unwrap();
+    assert!(st.success());
+    for name in ["frame1", "frame2"] {
+        let w = Weights::open_unchecked(&out_dir.join(format!("{name}.out.safetensors"))).unwrap();
+        for t in ["trajectory", "trajectories", "bev", "scene_tokens", "token_attention", "future_bev", "bev_layer0", "scene_tokens_decoded"] {
+            let full = w.get_f32(t).unwrap().into_owned();
+            let (got, want) = g.pair(name, t, &full).unwrap();
+            let e = rel_error(&got, &want);
+            eprintln!("cli {name}.{t}: rel error {e:.3e}");
+            assert!(e < 1e-4, "cli {name}.{t}: {e}");
+        }
+    }
+}
