@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# The main job on the bundled default input: set-up, build, run `ssr-gpu demo`.
-# Until the end-to-end model lands (issue 7) the demo subcommand reports that plainly, so this
-# script shows the adapter report instead.
+# The main job on the bundled default input: set-up, build, then `ssr-gpu demo` — the bundled
+# 3-frame scene (assets/demo_scene) through the whole model, with synthetic weights unless
+# `--weights FILE` is passed. Outputs (JSON lines, bundles, PNGs) go to out/demo/.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
@@ -10,4 +10,4 @@ if [ -z "${XDG_RUNTIME_DIR:-}" ] || [ ! -d "${XDG_RUNTIME_DIR}" ]; then
 fi
 cargo build --release --locked
 ./target/release/ssr-gpu info
-./target/release/ssr-gpu demo "$@" || echo "(demo: see README 'What works today')"
+./target/release/ssr-gpu demo "$@"

@@ -12,6 +12,8 @@ export SSR_GPU_REQUIRE_BACKEND="${SSR_GPU_REQUIRE_BACKEND:-Vulkan}"
 cargo build --release --locked
 ./target/release/ssr-gpu info
 cargo test --locked
+# The main job on the bundled scene (3 full frames, synthetic weights), as README's demo command.
+./target/release/ssr-gpu demo --quiet --out "$(mktemp -d)/demo" > /dev/null
 cargo bench --locked --no-run
 if [ -d tools/tests ]; then
     (cd tools && python3 -m pytest -q tests)

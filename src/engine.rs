@@ -218,6 +218,12 @@ impl Session {
         [0, 1].map(|i| self.plans[i].as_ref().map_or(0, |p| p.plan.stats().dispatches))
     }
 
+    /// Per-stage dispatches, FLOPs and bytes of the compiled graph of one history mode (None until
+    /// that mode has run once).
+    pub fn stage_work(&self, history: bool) -> Option<&[crate::graph::StageWork]> {
+        self.plans[history as usize].as_ref().map(|p| p.plan.stats().stages.as_slice())
+    }
+
     fn build(&self, history: bool) -> Result<FramePlan> {
         let e = &*self.engine;
         let mut g = Graph::new(&e.ctx);

@@ -6,6 +6,7 @@
 //! their CPU references, [`graph`] plans and executes a static graph, [`weights`] loads the
 //! checkpoint strictly, [`model`] describes the network.
 
+pub mod bench;
 pub mod device;
 pub mod engine;
 pub mod error;

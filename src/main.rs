@@ -89,11 +89,26 @@ enum Command {
         quiet: bool,
     },
     /// Latency benchmark of the whole frame and per stage.
+    /// Whole-frame latency (median, p90, FPS) and a per-stage GPU-time table with GFLOP/s and GB/s.
+    /// Without --weights it uses the synthetic seed-7 weights and frames (tests/golden/seed7).
     Bench {
-        #[arg(long)]
+        #[arg(long, env = "SSR_GPU_WEIGHTS")]
         weights: Option<PathBuf>,
+        /// Frame bundles to cycle through (default: the synthetic seed-7 frames 1 and 2).
+        #[arg(long, num_args = 1..)]
+        tensors: Vec<PathBuf>,
+        /// Timed frames.
         #[arg(long, default_value_t = 10)]
         frames: usize,
+        /// Untimed frames after the first (graph compile) frame.
+        #[arg(long, default_value_t = 2)]
+        warmup: usize,
+        /// Also run the Future Feature Predictor.
+        #[arg(long)]
+        future_bev: bool,
+        /// Write the report as JSON to this file.
+        #[arg(long)]
+        json: Option<PathBuf>,
     },
     /// Open-loop planning metrics (L2, collision rate; ssr-head.md §6): score given plans with
     /// --predictions, or run the model with --weights first.
@@ -140,7 +155,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             None => infer(&cli.device, &weights, &tensors, None, &out, future_bev, dump),
         },
         Command::Demo { weights, scene, out, quiet } => demo(&cli.device, weights, scene, &out, quiet),
-        Command::Bench { .. } => anyhow::bail!("`bench` is not implemented yet (issue 8); `cargo bench` measures kernels"),
+        Command::Bench { weights, tensors, frames, warmup, future_bev, json } => {
+            bench(&cli.device, weights, &tensors, frames, warmup, future_bev, json)
+        }
         Command::Eval { weights, predictions, scene, out, png } => eval(&cli.device, weights, predictions, &scene, out, png),
     }
 }
@@ -195,32 +212,85 @@ fn infer(
 /// `demo`: the bundled scene (found next to the sources or the working directory) through
 /// `infer --scene … --png`, with synthetic weights when none are given.
 fn demo(dev: &DeviceArgs, weights: Option<PathBuf>, scene: Option<PathBuf>, out: &std::path::Path, quiet: bool) -> anyhow::Result<()> {
-    let find = |rel: &str| {
-        [PathBuf::from(rel), PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(rel)].into_iter().find(|p| p.exists())
-    };
     let scene = match scene {
         Some(s) => s,
-        None => find("assets/demo_scene").ok_or_else(|| anyhow::anyhow!("bundled scene assets/demo_scene not found; pass --scene DIR"))?,
+        None => find_repo_file("assets/demo_scene").ok_or_else(|| anyhow::anyhow!("bundled scene assets/demo_scene not found; pass --scene DIR"))?,
     };
-    let _tmp;
-    let weights = match weights {
-        Some(w) => w,
-        None => {
-            let recipe_path = find("tests/golden/seed7/recipe.json")
-                .ok_or_else(|| anyhow::anyhow!("no --weights given and tests/golden/seed7/recipe.json not found"))?;
-            let recipe = ssr_gpu::synthetic::Recipe::load(&recipe_path).map_err(|e| anyhow::anyhow!("{}: {e}", recipe_path.display()))?;
-            let dir = std::env::temp_dir().join(format!("ssr-gpu-demo-{}", std::process::id()));
-            std::fs::create_dir_all(&dir)?;
-            let w = dir.join("weights.safetensors");
-            if !quiet {
-                eprintln!("no --weights: generating the synthetic seed-7 weights (plans will be meaningless) ...");
-            }
-            ssr_gpu::synthetic::write_weights_safetensors(&recipe, &w).map_err(|e| anyhow::anyhow!("writing {}: {e}", w.display()))?;
-            _tmp = TempDirGuard(dir);
-            w
-        }
-    };
+    let (weights, _tmp) = weights_or_synthetic(weights, quiet)?;
     infer_scene(dev, &weights, &scene, out, false, Vec::new(), true, quiet)
+}
+
+/// Find a file shipped in the repository, from the working directory or the build's source tree.
+fn find_repo_file(rel: &str) -> Option<PathBuf> {
+    [PathBuf::from(rel), PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(rel)].into_iter().find(|p| p.exists())
+}
+
+fn synthetic_recipe() -> anyhow::Result<ssr_gpu::synthetic::Recipe> {
+    let path = find_repo_file("tests/golden/seed7/recipe.json")
+        .ok_or_else(|| anyhow::anyhow!("no --weights given and tests/golden/seed7/recipe.json not found"))?;
+    ssr_gpu::synthetic::Recipe::load(&path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
+}
+
+/// The given weights file, or the synthetic seed-7 weights written to a temporary directory that
+/// lives as long as the returned guard.
+fn weights_or_synthetic(weights: Option<PathBuf>, quiet: bool) -> anyhow::Result<(PathBuf, Option<TempDirGuard>)> {
+    if let Some(w) = weights {
+        return Ok((w, None));
+    }
+    let recipe = synthetic_recipe()?;
+    let dir = std::env::temp_dir().join(format!("ssr-gpu-synthetic-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let guard = TempDirGuard(dir.clone());
+    let w = dir.join("weights.safetensors");
+    if !quiet {
+        eprintln!(
+            "no --weights: using SYNTHETIC weights (seed 7, generated in-process), so the plans are meaningless.\n\
+             For real plans convert the released checkpoint once:\n\
+             \x20 python tools/convert_checkpoint.py ssr.pth weights/ssr.safetensors\n\
+             and pass --weights weights/ssr.safetensors (or set SSR_GPU_WEIGHTS)."
+        );
+    }
+    ssr_gpu::synthetic::write_weights_safetensors(&recipe, &w).map_err(|e| anyhow::anyhow!("writing {}: {e}", w.display()))?;
+    Ok((w, Some(guard)))
+}
+
+/// `bench`: one engine, one session, frames cycled; prints the latency and per-stage table.
+fn bench(
+    dev: &DeviceArgs,
+    weights: Option<PathBuf>,
+    tensors: &[PathBuf],
+    frames: usize,
+    warmup: usize,
+    future_bev: bool,
+    json: Option<PathBuf>,
+) -> anyhow::Result<()> {
+    use ssr_gpu::engine::{Engine, EngineOptions, Frame};
+    let (weights, _tmp) = weights_or_synthetic(weights, false)?;
+    let inputs: Vec<Frame> = if tensors.is_empty() {
+        let recipe = synthetic_recipe()?;
+        recipe
+            .frames
+            .iter()
+            .filter(|f| f.name == "frame1" || f.name == "frame2")
+            .map(|f| {
+                let d = ssr_gpu::synthetic::generate_frame(f, recipe.seed).map_err(|e| anyhow::anyhow!(e))?;
+                Ok(Frame { img: d.img, lidar2img: d.lidar2img, can_bus: d.can_bus, command: d.command, scene_token: Some(d.scene_token) })
+            })
+            .collect::<anyhow::Result<_>>()?
+    } else {
+        tensors.iter().map(|p| Ok(ssr_gpu::io::frame_bundle::read_frame_bundle(p)?)).collect::<anyhow::Result<_>>()?
+    };
+    let t = std::time::Instant::now();
+    let engine = Engine::new(&weights, EngineOptions { device: dev.options()?, future_bev, dumps: Vec::new() })?;
+    let build_ms = t.elapsed().as_secs_f64() * 1e3;
+    let report = ssr_gpu::bench::run(&engine, &inputs, &ssr_gpu::bench::BenchOptions { warmup, frames }, build_ms)?;
+    print!("{}", report.table());
+    if let Some(path) = json {
+        let tmp = path.with_extension("json.tmp");
+        std::fs::write(&tmp, serde_json::to_string_pretty(&report)?)?;
+        std::fs::rename(&tmp, &path)?;
+    }
+    Ok(())
 }
 
 struct TempDirGuard(PathBuf);

@@ -3,9 +3,8 @@
 //! session interleaved in the same engine (sessions must not share state), input validation with
 //! typed errors, and the `ssr-gpu infer` command line.
 //!
-//! Cost: the default tests run 4 full frames (~286 GFLOP each; 30–90 s per frame on lavapipe).
-//! The CLI run over two frames is `#[ignore]`d; run it with
-//! `cargo test --release --test end_to_end -- --ignored cli_infer_two_frames`.
+//! Cost: the tests run 6 full frames (~286 GFLOP each; 30–90 s per frame on lavapipe): 4 through
+//! the library, 2 through the `infer --tensors` command line.
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -223,9 +222,8 @@ fn cli_infer_rejects_bad_bundle() {
 }
 
 /// `ssr-gpu infer --weights W --tensors f1 f2 --out DIR` as a subprocess; the bundles must match
-/// the goldens. Two full frames: run with `--ignored`.
+/// the goldens. Two full frames.
 #[test]
-#[ignore]
 fn cli_infer_two_frames() {
     let case = case();
     let g = Goldens::load();

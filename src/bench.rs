@@ -1,0 +1,161 @@
+//! `ssr-gpu bench`: whole-frame latency (median, p90, FPS) and a per-stage table from GPU
+//! timestamps, with each stage's FLOPs and compulsory bytes so its GFLOP/s and GB/s can be read
+//! against the floor.
+
+use std::time::Instant;
+
+use crate::engine::{Engine, Frame};
+use crate::error::{Error, Result};
+use crate::graph::StageWork;
+
+/// What to run.
+#[derive(Clone, Debug)]
+pub struct BenchOptions {
+    pub warmup: usize,
+    pub frames: usize,
+}
+
+/// One row of the per-stage table.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct StageRow {
+    pub stage: String,
+    pub dispatches: usize,
+    /// Median GPU time over the timed frames (ms).
+    pub median_ms: f64,
+    pub gflop: f64,
+    pub mbytes: f64,
+    pub gflops_per_s: f64,
+    pub gbytes_per_s: f64,
+}
+
+/// The result of a benchmark run.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct BenchReport {
+    pub adapter: String,
+    pub backend: String,
+    pub timing: &'static str,
+    pub engine_build_ms: f64,
+    /// First frame, including the graph compilation of the session (pipelines, bind groups).
+    pub first_frame_ms: f64,
+    pub frames: usize,
+    pub median_ms: f64,
+    pub p90_ms: f64,
+    pub fps: f64,
+    pub frame_gflop: f64,
+    pub stages: Vec<StageRow>,
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let i = ((sorted.len() - 1) as f64 * q).round() as usize;
+    sorted[i.min(sorted.len() - 1)]
+}
+
+/// Run `frames` cyclically through one session (so every frame after the first has history, as in
+/// a driving stream), `opts.warmup` untimed frames first. `engine_build_ms` is the caller's
+/// measurement of `Engine::new`.
+pub fn run(engine: &Engine, frames: &[Frame], opts: &BenchOptions, engine_build_ms: f64) -> Result<BenchReport> {
+    if frames.is_empty() || opts.frames == 0 {
+        return Err(Error::InvalidArgument("bench needs at least one frame to time".into()));
+    }
+    let ctx = engine.context();
+    let mut session = engine.session()?;
+    let timestamps = ctx.caps.timestamps;
+    session.set_profiling(timestamps);
+
+    let t0 = Instant::now();
+    session.run(&frames[0])?;
+    let first_frame_ms = t0.elapsed().as_secs_f64() * 1e3;
+
+    let mut wall = Vec::with_capacity(opts.frames);
+    let mut per_stage: Vec<(String, Vec<f64>)> = Vec::new();
+    for i in 0..opts.warmup + opts.frames {
+        let f = &frames[(i + 1) % frames.len()];
+        let t = Instant::now();
+        let out = session.run(f)?;
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        if i < opts.warmup {
+            continue;
+        }
+        wall.push(ms);
+        // Sum passes of the same stage within the frame, then collect per stage.
+        let mut frame_stage: Vec<(String, f64)> = Vec::new();
+        for (name, ns) in &out.stage_ns {
+            match frame_stage.iter_mut().find(|(n, _)| n == name) {
+                Some(e) => e.1 += *ns as f64 * 1e-6,
+                None => frame_stage.push((name.clone(), *ns as f64 * 1e-6)),
+            }
+        }
+        for (name, ms) in frame_stage {
+            match per_stage.iter_mut().find(|(n, _)| *n == name) {
+                Some(e) => e.1.push(ms),
+                None => per_stage.push((name, vec![ms])),
+            }
+        }
+    }
+    wall.sort_by(|a, b| a.total_cmp(b));
+    let median_ms = percentile(&wall, 0.5);
+
+    let work: Vec<StageWork> = session.stage_work(true).map(|w| w.to_vec()).unwrap_or_default();
+    let mut stages = Vec::new();
+    for w in &work {
+        let mut times = per_stage.iter().find(|(n, _)| *n == w.stage).map(|e| e.1.clone()).unwrap_or_default();
+        times.sort_by(|a, b| a.total_cmp(b));
+        let ms = percentile(&times, 0.5);
+        let (gflop, mb) = (w.flops as f64 * 1e-9, w.bytes as f64 * 1e-6);
+        stages.push(StageRow {
+            stage: w.stage.clone(),
+            dispatches: w.dispatches,
+            median_ms: ms,
+            gflop,
+            mbytes: mb,
+            gflops_per_s: gflop / (ms * 1e-3),
+            gbytes_per_s: mb * 1e-3 / (ms * 1e-3),
+        });
+    }
+    Ok(BenchReport {
+        adapter: ctx.adapter_info.name.clone(),
+        backend: format!("{:?}", ctx.adapter_info.backend),
+        timing: if timestamps { "GPU timestamps per stage; wall clock per frame" } else { "wall clock only (no timestamp queries)" },
+        engine_build_ms,
+        first_frame_ms,
+        frames: wall.len(),
+        median_ms,
+        p90_ms: percentile(&wall, 0.9),
+        fps: 1e3 / median_ms,
+        frame_gflop: work.iter().map(|w| w.flops as f64).sum::<f64>() * 1e-9,
+        stages,
+    })
+}
+
+impl BenchReport {
+    /// The human-readable table.
+    pub fn table(&self) -> String {
+        use std::fmt::Write as _;
+        let mut s = String::new();
+        let _ = writeln!(s, "adapter: {} ({})", self.adapter, self.backend);
+        let _ = writeln!(s, "engine build {:.0} ms, first frame (incl. graph compile) {:.0} ms", self.engine_build_ms, self.first_frame_ms);
+        let _ = writeln!(
+            s,
+            "{} frames: median {:.2} ms, p90 {:.2} ms, {:.2} FPS, {:.1} GFLOP/frame ({:.2} GFLOP/s)",
+            self.frames,
+            self.median_ms,
+            self.p90_ms,
+            self.fps,
+            self.frame_gflop,
+            self.frame_gflop / (self.median_ms * 1e-3)
+        );
+        let _ = writeln!(s, "timing: {}", self.timing);
+        let _ = writeln!(s, "{:<28} {:>5} {:>10} {:>9} {:>9} {:>9} {:>8}", "stage", "disp", "GPU ms", "GFLOP", "GFLOP/s", "MB", "GB/s");
+        for r in &self.stages {
+            let _ = writeln!(
+                s,
+                "{:<28} {:>5} {:>10.3} {:>9.3} {:>9.2} {:>9.1} {:>8.2}",
+                r.stage, r.dispatches, r.median_ms, r.gflop, r.gflops_per_s, r.mbytes, r.gbytes_per_s
+            );
+        }
+        s
+    }
+}

@@ -1,0 +1,38 @@
+#!/usr/bin/env bash
+# One prepared GPU benchmark (issue 8): on a machine with an NVIDIA GPU, Vulkan and PyTorch,
+# build the release binary, run `ssr-gpu bench` (fp32) and the PyTorch reference eagerly on the
+# SAME synthetic weights and frames, and print one comparison. Fits in a few minutes.
+#
+#   bash tools/bench_gpu.sh [FRAMES]          # default 50 timed frames each
+#
+# Outputs go to ${OUT:-/tmp/ssr-bench}: ssr-gpu.json, pytorch.json, summary.txt.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+FRAMES="${1:-50}"
+OUT="${OUT:-/tmp/ssr-bench}"
+mkdir -p "$OUT"
+CASE="$OUT/case"
+
+command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
+cargo build --release --locked 2>&1 | tail -1
+python3 tools/make_case.py --seed 7 --out "$CASE" --frames 2 >/dev/null
+
+./target/release/ssr-gpu info | tee "$OUT/info.txt"
+./target/release/ssr-gpu bench --weights "$CASE/weights.safetensors" \
+    --tensors "$CASE/frame1.safetensors" "$CASE/frame2.safetensors" \
+    --frames "$FRAMES" --warmup 5 --json "$OUT/ssr-gpu.json" | tee "$OUT/ssr-gpu.txt"
+python3 tools/bench_reference.py --weights "$CASE/weights.safetensors" \
+    --tensors "$CASE/frame1.safetensors" "$CASE/frame2.safetensors" \
+    --device cuda --warmup 5 --frames "$FRAMES" --json "$OUT/pytorch.json" | tee "$OUT/pytorch.txt"
+
+python3 - "$OUT" <<'PY' | tee "$OUT/summary.txt"
+import json, sys
+out = sys.argv[1]
+g = json.load(open(f"{out}/ssr-gpu.json"))
+t = json.load(open(f"{out}/pytorch.json"))
+print(f"device: {g['adapter']} ({g['backend']}) / torch {t['torch']} on {t['device']}")
+print(f"{'':24} {'median ms':>10} {'p90 ms':>9} {'FPS':>8}")
+print(f"{'ssr-gpu fp32':24} {g['median_ms']:>10.2f} {g['p90_ms']:>9.2f} {g['fps']:>8.1f}")
+print(f"{'PyTorch eager fp32':24} {t['median_ms']:>10.2f} {t['p90_ms']:>9.2f} {t['fps']:>8.1f}")
+print(f"speed-up vs PyTorch eager: {t['median_ms'] / g['median_ms']:.2f}x")
+PY
