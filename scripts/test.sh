@@ -14,6 +14,8 @@ cargo build --release --locked
 cargo test --locked
 # The main job on the bundled scene (3 full frames, synthetic weights), as README's demo command.
 ./target/release/ssr-gpu demo --quiet --out "$(mktemp -d)/demo" > /dev/null
+# A short benchmark run: the per-stage table must come out on this adapter.
+./target/release/ssr-gpu bench --frames 1 --warmup 0
 cargo bench --locked --no-run
 if [ -d tools/tests ]; then
     (cd tools && python3 -m pytest -q tests)
