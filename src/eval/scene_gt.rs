@@ -152,60 +152,11 @@ fn err(file: &Path, msg: impl Into<String>) -> EvalError {
     }
 }
 
-/// Marker that stands for a bare `NaN` / `Infinity` / `-Infinity` token (as Python's `json.dump`
-/// writes them) so that the error can name the field that holds it.
-const NONFINITE: &str = "\u{0}non-finite:";
-
-/// Replaces bare non-finite tokens outside strings by marker strings; `None` if there is none.
-fn mark_nonfinite(text: &str) -> Option<String> {
-    let b = text.as_bytes();
-    let mut out = String::with_capacity(text.len() + 16);
-    let (mut i, mut in_str, mut esc, mut found) = (0usize, false, false, false);
-    let mut last = 0usize;
-    while i < b.len() {
-        let c = b[i];
-        if in_str {
-            if esc {
-                esc = false;
-            } else if c == b'\\' {
-                esc = true;
-            } else if c == b'"' {
-                in_str = false;
-            }
-            i += 1;
-            continue;
-        }
-        if c == b'"' {
-            in_str = true;
-            i += 1;
-            continue;
-        }
-        let tok = ["-Infinity", "Infinity", "NaN"]
-            .into_iter()
-            .find(|t| b[i..].starts_with(t.as_bytes()));
-        if let Some(t) = tok {
-            out.push_str(&text[last..i]);
-            out.push_str(&format!("\"{}{t}\"", NONFINITE.replace('\u{0}', "\\u0000")));
-            i += t.len();
-            last = i;
-            found = true;
-            continue;
-        }
-        i += 1;
-    }
-    if !found {
-        return None;
-    }
-    out.push_str(&text[last..]);
-    Some(out)
-}
 
 /// The path (`a.b[3][1]`) and token of the first non-finite marker in `v`.
 fn find_nonfinite(v: &Value, path: &str) -> Option<(String, String)> {
     match v {
-        Value::String(s) if s.starts_with(NONFINITE) => {
-            Some((path.to_string(), s[NONFINITE.len()..].to_string()))
-        }
+        Value::String(s) => crate::io::json_non_finite::marked(s).map(|t| (path.to_string(), t.to_string())),
         Value::Array(a) => a
             .iter()
             .enumerate()
@@ -235,7 +186,7 @@ fn read_json_with(
     match serde_json::from_str(&text) {
         Ok(v) => Ok(v),
         Err(e) => {
-            if let Some(fixed) = mark_nonfinite(&text) {
+            if let Some(fixed) = crate::io::json_non_finite::mark_tokens(&text) {
                 if let Ok(v) = serde_json::from_str::<Value>(&fixed) {
                     if let Some((path, tok)) = find_nonfinite(&v, "") {
                         return Err(err(file, describe(&v, &path, &tok)));

@@ -1,6 +1,7 @@
-//! File formats of io.md: frame bundles in, output bundles out.
+//! File formats of io.md: frame bundles, output bundles, scene directories, image pre-processing.
 
 pub mod frame_bundle;
+pub mod json_non_finite;
 pub mod preprocess;
 pub mod scene;
 pub mod scene_run;

@@ -212,7 +212,7 @@ impl Scene {
             Ok(v) => v,
             Err(e) => {
                 // Python's json.dump writes bare NaN/Infinity; accept them only to report them well.
-                let fixed = mark_non_finite_tokens(text);
+                let fixed = super::json_non_finite::mark_tokens(text);
                 match fixed.as_deref().map(serde_json::from_str::<Value>) {
                     Some(Ok(v)) => v,
                     _ => {
@@ -257,53 +257,6 @@ impl Scene {
     }
 }
 
-const NON_FINITE_MARK: &str = "\u{1}non-finite:";
-
-/// Replace bare `NaN`, `Infinity`, `-Infinity` outside strings by marked strings; `None` if there
-/// were none.
-fn mark_non_finite_tokens(text: &str) -> Option<String> {
-    let b = text.as_bytes();
-    let mut out = String::with_capacity(text.len() + 32);
-    let (mut i, mut last, mut in_str, mut esc, mut any) = (0usize, 0usize, false, false, false);
-    while i < b.len() {
-        let c = b[i];
-        if in_str {
-            if esc {
-                esc = false;
-            } else if c == b'\\' {
-                esc = true;
-            } else if c == b'"' {
-                in_str = false;
-            }
-            i += 1;
-            continue;
-        }
-        if c == b'"' {
-            in_str = true;
-            i += 1;
-            continue;
-        }
-        let tok = ["-Infinity", "Infinity", "NaN"].into_iter().find(|t| b[i..].starts_with(t.as_bytes()));
-        if let Some(t) = tok {
-            out.push_str(&text[last..i]);
-            out.push('"');
-            out.push_str(&NON_FINITE_MARK.replace('\u{1}', "\\u0001"));
-            out.push_str(t);
-            out.push('"');
-            i += t.len();
-            last = i;
-            any = true;
-            continue;
-        }
-        i += 1;
-    }
-    if !any {
-        return None;
-    }
-    out.push_str(&text[last..]);
-    Some(out)
-}
-
 struct Ctx<'a> {
     label: &'a str,
     frame: usize,
@@ -329,8 +282,8 @@ impl Ctx<'_> {
                 Some(x) if x.is_finite() => Ok(x),
                 _ => Err(self.err(field, format!("{n} is not a finite number"))),
             },
-            Value::String(s) if s.starts_with(NON_FINITE_MARK) => {
-                Err(self.err(field, format!("non-finite value {} (must be finite)", &s[NON_FINITE_MARK.len()..])))
+            Value::String(s) if super::json_non_finite::marked(s).is_some() => {
+                Err(self.err(field, format!("non-finite value {} (must be finite)", super::json_non_finite::marked(s).unwrap_or_default())))
             }
             other => Err(self.err(field, format!("expected a number, got {}", kind(other)))),
         }
