@@ -232,31 +232,24 @@ pub fn conv2d(
         let last = i + 1 == ranges.len();
         let out = if last { y } else { g.tensor(&format!("{label} (K {kb}..{ke})"), &out_shape, DType::F32) };
         let (row_decl, acc_decl, a_load, acc_step, acc_store) = generated_code(&tiles);
-        let key = KernelKey::new(
-            "conv2d",
-            "main",
-            vec![
-                Define::U32("BM", tiles.bm),
-                Define::U32("BN", tiles.bn),
-                Define::U32("BK", tiles.bk),
-                Define::U32("TM", tiles.tm),
-                Define::U32("TN", tiles.tn),
-                Define::U32("KH", opts.kh as u32),
-                Define::U32("KW", opts.kw as u32),
-                Define::U32("STRIDE", opts.stride as u32),
-                Define::I32("PAD", opts.pad as i32),
-                Define::Bool("INPUT_NCHW", x.layout == Layout::Nchw),
-                Define::Bool("OUTPUT_NCHW", opts.output == Layout::Nchw),
-                Define::Bool("HAS_BIAS", last && bias.is_some()),
-                Define::Bool("HAS_RESIDUAL", prev.is_some()),
-                Define::U32("ACT", if last { opts.act.code() } else { Activation::None.code() }),
-            ],
-        )
-        .with_generated("row_decl", row_decl)
-        .with_generated("acc_decl", acc_decl)
-        .with_generated("a_load", a_load)
-        .with_generated("acc_step", acc_step)
-        .with_generated("acc_store", acc_store);
+        let mut defines = tiles.defines();
+        defines.extend([
+            Define::U32("KH", opts.kh as u32),
+            Define::U32("KW", opts.kw as u32),
+            Define::U32("STRIDE", opts.stride as u32),
+            Define::I32("PAD", opts.pad as i32),
+            Define::Bool("INPUT_NCHW", x.layout == Layout::Nchw),
+            Define::Bool("OUTPUT_NCHW", opts.output == Layout::Nchw),
+            Define::Bool("HAS_BIAS", last && bias.is_some()),
+            Define::Bool("HAS_RESIDUAL", prev.is_some()),
+            Define::U32("ACT", if last { opts.act.code() } else { Activation::None.code() }),
+        ]);
+        let key = KernelKey::new("conv2d", "main", defines)
+            .with_generated("row_decl", row_decl)
+            .with_generated("acc_decl", acc_decl)
+            .with_generated("a_load", a_load)
+            .with_generated("acc_step", acc_step)
+            .with_generated("acc_store", acc_store);
         let params = Params::new()
             .usize(m)
             .usize(cout)
@@ -297,13 +290,15 @@ fn generated_code(t: &Tiles) -> (String, String, String, String, String) {
     let a_loads = t.bm * t.bk / threads;
     let row_step = threads / t.bk;
     let tn4 = t.tn / 4;
-    let (mut rows, mut decl, mut load, mut step, mut store) = (String::new(), String::new(), String::new(), String::new(), String::new());
+    let (mut rows, mut decl, mut load, mut step, mut store) =
+        (String::new(), String::new(), String::new(), String::new(), String::new());
     for l in 0..a_loads {
         let off = l * row_step;
         let _ = writeln!(rows, "    let gr_{l} = row0 + r_a + {off}u;");
         let _ = writeln!(rows, "    let rb_{l} = (gr_{l} / howo) * hw * p.cin;");
         let _ = writeln!(rows, "    let pix_{l} = gr_{l} % howo;");
-        let _ = writeln!(rows, "    let iy_{l} = select(i32((pix_{l} / p.wo) * STRIDE) - PAD, -1000000, gr_{l} >= p.m);");
+        let _ =
+            writeln!(rows, "    let iy_{l} = select(i32((pix_{l} / p.wo) * STRIDE) - PAD, -1000000, gr_{l} >= p.m);");
         let _ = writeln!(rows, "    let ix_{l} = i32((pix_{l} % p.wo) * STRIDE) - PAD;");
         let _ = writeln!(load, "        set_a(a_col + {off}u, load_a(rb_{l}, iy_{l} + ky, ix_{l} + kx, ci));");
     }
@@ -378,7 +373,13 @@ pub struct RefConv {
 
 /// CPU reference of [`conv2d`] (f64 accumulation): `x` in `geo.input` layout, `w` as
 /// `[C_out, KH, KW, C_in]`, residual in the output layout. Returns the output in `geo.output`.
-pub fn conv2d_reference(x: &[f32], w: &[f32], bias: Option<&[f32]>, residual: Option<&[f32]>, geo: RefConv) -> Vec<f32> {
+pub fn conv2d_reference(
+    x: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    residual: Option<&[f32]>,
+    geo: RefConv,
+) -> Vec<f32> {
     let ho = (geo.h + 2 * geo.pad - geo.kh) / geo.stride + 1;
     let wo = (geo.w + 2 * geo.pad - geo.kw) / geo.stride + 1;
     let k = geo.kh * geo.kw * geo.cin;

@@ -113,6 +113,17 @@ impl Tiles {
         }
     }
 
+    /// The header constants BM, BN, BK, TM, TN of a kernel variant using these tiles.
+    pub fn defines(&self) -> Vec<Define> {
+        vec![
+            Define::U32("BM", self.bm),
+            Define::U32("BN", self.bn),
+            Define::U32("BK", self.bk),
+            Define::U32("TM", self.tm),
+            Define::U32("TN", self.tn),
+        ]
+    }
+
     fn validate(&self) -> Result<()> {
         let threads = (self.bm / self.tm) * (self.bn / self.tn);
         let ok = self.bm % self.tm == 0
@@ -200,7 +211,14 @@ pub fn matmul(
 }
 
 /// `y = act(x·Wᵀ + bias)` for x of shape [..., K] and W [N, K] (`nn.Linear`); y is [..., N].
-pub fn linear(g: &mut Graph, label: &str, x: TensorId, w: TensorId, bias: Option<TensorId>, act: Activation) -> Result<TensorId> {
+pub fn linear(
+    g: &mut Graph,
+    label: &str,
+    x: TensorId,
+    w: TensorId,
+    bias: Option<TensorId>,
+    act: Activation,
+) -> Result<TensorId> {
     linear_residual(g, label, x, w, bias, None, act)
 }
 
@@ -254,21 +272,14 @@ fn matmul_into(
 ) -> Result<()> {
     let tiles = opts.tiles.unwrap_or_else(|| Tiles::for_class(g.class));
     tiles.validate()?;
-    let key = KernelKey::new(
-        "matmul",
-        "main",
-        vec![
-            Define::U32("BM", tiles.bm),
-            Define::U32("BN", tiles.bn),
-            Define::U32("BK", tiles.bk),
-            Define::U32("TM", tiles.tm),
-            Define::U32("TN", tiles.tn),
-            Define::Bool("B_TRANSPOSED", opts.b_layout == BLayout::NK),
-            Define::Bool("HAS_BIAS", bias.is_some()),
-            Define::Bool("HAS_RESIDUAL", residual.is_some()),
-            Define::U32("ACT", opts.act.code()),
-        ],
-    );
+    let mut defines = tiles.defines();
+    defines.extend([
+        Define::Bool("B_TRANSPOSED", opts.b_layout == BLayout::NK),
+        Define::Bool("HAS_BIAS", bias.is_some()),
+        Define::Bool("HAS_RESIDUAL", residual.is_some()),
+        Define::U32("ACT", opts.act.code()),
+    ]);
+    let key = KernelKey::new("matmul", "main", defines);
     let (decl, step, store) = register_tile_code(tiles.tm, tiles.tn);
     let key = key.with_generated("acc_decl", decl).with_generated("acc_step", step).with_generated("acc_store", store);
     let params = Params::new()
