@@ -104,7 +104,7 @@ fn rel_error(a: &[f32], b: &[f32]) -> f64 {
     (num / den.max(1e-300)).sqrt()
 }
 
-fn check_frame(g: &Goldens, session: &mut Session, case: &Case, name: &str, want_history: bool) {
+fn check_frame(g: &Goldens, session: &mut Session, case: &Case, name: &str, want_history: bool) -> ssr_gpu::engine::Outputs {
     let t0 = std::time::Instant::now();
     let out = session.run(&case.frame(name)).unwrap();
     let wall = t0.elapsed();
@@ -144,6 +144,7 @@ fn check_frame(g: &Goldens, session: &mut Session, case: &Case, name: &str, want
         }
     }
     assert!(failures.is_empty(), "{failures:#?}");
+    out
 }
 
 /// Frames 1, 2, 3 through one session vs the goldens, with a second session of the same engine
@@ -156,9 +157,16 @@ fn seed7_one_session_matches_goldens_and_sessions_are_independent() {
     a.set_profiling(true);
     let mut b = case.engine.session().unwrap();
     check_frame(&g, &mut a, case, "frame1", false);
-    check_frame(&g, &mut b, case, "frame3", false);
+    let b3 = check_frame(&g, &mut b, case, "frame3", false);
     check_frame(&g, &mut a, case, "frame2", true);
-    check_frame(&g, &mut a, case, "frame3", false);
+    let a3 = check_frame(&g, &mut a, case, "frame3", false);
+    // The same frame without history in two sessions (different buffers, different plans, the
+    // other run with profiling passes) must give bit-identical results: the kernels are
+    // deterministic (no atomics, fixed reduction orders).
+    assert_eq!(a3.bev, b3.bev, "frame3 bev differs between sessions");
+    assert_eq!(a3.trajectories, b3.trajectories, "frame3 trajectories differ between sessions");
+    assert_eq!(a3.token_attention, b3.token_attention);
+    assert_eq!(a3.future_bev, b3.future_bev);
     // One submit per frame.
     assert_eq!(a.submits(), 3);
     assert_eq!(b.submits(), 1);
