@@ -161,7 +161,7 @@ fn nchw_output_and_residual() {
 fn every_tile_configuration() {
     let tiles = [
         Tiles { bm: 128, bn: 128, bk: 8, tm: 16, tn: 16 },
-        // (256x64 / 16x16 is the default for C_out <= 64 and runs in the stem tests.)
+        // (256x64 / 32x8 is the default for C_out <= 64 and runs in the stem tests.)
         Tiles { bm: 128, bn: 128, bk: 8, tm: 8, tn: 8 },
         Tiles { bm: 32, bn: 32, bk: 8, tm: 4, tn: 4 },
     ];

@@ -139,11 +139,15 @@ pub const MAX_K_PER_DISPATCH: usize = 2304;
 /// Tile shape of a conv with `cout` output channels. On a CPU rasteriser each invocation is one
 /// SIMD lane, so blocks of 16x16 outputs per invocation win (as for the matmul); narrow layers
 /// (C_out ≤ 64: the stem and layer1's 64-channel convs) get a 256x64 tile instead of 128x128, so
-/// half of every tile is not spent on columns past C_out. GPUs get 8x8 blocks.
+/// half of every tile is not spent on columns past C_out. That tile keeps 8 invocations across
+/// (32x8 blocks): lavapipe packs 8 consecutive invocations of a row into one SIMD batch, so they
+/// share their A-tile reads (broadcast loads); with 16x16 blocks (4 across) each batch straddled
+/// two rows and every A read became a gather — 6.0 vs 9.0 GFLOP/s on layer1's 3x3, 5.6 vs 7.7 on
+/// the stem (docs/perf.md). GPUs get 8x8 blocks.
 pub fn conv_tiles(class: AdapterClass, cout: usize) -> Tiles {
     match (class, cout <= 64) {
         (AdapterClass::Cpu, false) => Tiles { bm: 128, bn: 128, bk: 8, tm: 16, tn: 16 },
-        (AdapterClass::Cpu, true) => Tiles { bm: 256, bn: 64, bk: 8, tm: 16, tn: 16 },
+        (AdapterClass::Cpu, true) => Tiles { bm: 256, bn: 64, bk: 8, tm: 32, tn: 8 },
         (AdapterClass::Gpu, false) => Tiles { bm: 128, bn: 128, bk: 8, tm: 8, tn: 8 },
         (AdapterClass::Gpu, true) => Tiles { bm: 128, bn: 64, bk: 8, tm: 8, tn: 8 },
     }
