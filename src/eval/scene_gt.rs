@@ -18,31 +18,8 @@ pub const ATTR_LEN: usize = 34;
 /// Length of one `gt_bboxes_3d` row.
 pub const BOX_LEN: usize = 9;
 
-/// Navigation command; the discriminant is the model's command index (ssr-head.md §2.3, trap 10).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
-pub enum Command {
-    Right = 0,
-    Left = 1,
-    Straight = 2,
-}
-
-impl Command {
-    pub fn parse(s: &str) -> Option<Command> {
-        match s {
-            "right" => Some(Command::Right),
-            "left" => Some(Command::Left),
-            "straight" => Some(Command::Straight),
-            _ => None,
-        }
-    }
-    pub fn name(self) -> &'static str {
-        match self {
-            Command::Right => "right",
-            Command::Left => "left",
-            Command::Straight => "straight",
-        }
-    }
-}
+/// The navigation command, as the scene parser defines it (one type for the whole crate).
+pub use crate::io::scene::Command;
 
 /// A 0/1 flag as exporters write it: a number (0, 1, 0.0, 1.0) or a JSON bool.
 #[derive(Clone, Copy, Debug, Deserialize)]
