@@ -6,6 +6,9 @@
 //! Cost: the tests run 6 full frames (~286 GFLOP each; 30–90 s per frame on lavapipe): 4 through
 //! the library, 2 through the `infer --tensors` command line.
 
+mod common;
+use common::rel_error;
+
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
@@ -89,19 +92,6 @@ fn take_strided(x: &[f32], shape: &[usize], axis: usize, stride: usize) -> Vec<f
         }
     }
     out
-}
-
-fn rel_error(a: &[f32], b: &[f32]) -> f64 {
-    assert_eq!(a.len(), b.len());
-    let (mut num, mut den) = (0f64, 0f64);
-    for (&x, &y) in a.iter().zip(b) {
-        if !x.is_finite() {
-            return f64::INFINITY;
-        }
-        num += (x as f64 - y as f64).powi(2);
-        den += (y as f64).powi(2);
-    }
-    (num / den.max(1e-300)).sqrt()
 }
 
 fn check_frame(g: &Goldens, session: &mut Session, case: &Case, name: &str, want_history: bool) -> ssr_gpu::engine::Outputs {
