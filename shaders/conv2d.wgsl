@@ -13,6 +13,10 @@
 //
 // Header constants: BM, BN, BK, TM, TN (tiles as in matmul.wgsl), KH, KW, STRIDE, PAD,
 // INPUT_NCHW, OUTPUT_NCHW, HAS_BIAS, HAS_RESIDUAL, ACT (KH, KW, STRIDE: u32; PAD: i32).
+// Header aliases: the storage element types X_T (input), W_T (weight), R_T (residual), Y_T
+// (output), each f32 or f16. Loads convert to f32: the tiles, the accumulation and the epilogue
+// are f32 whatever the storage (f16 storage halves the traffic without f16 rounding in the sums).
+// The bias is always f32.
 // Requires THREADS % BK == 0, so that each invocation loads one fixed k column of the A tile and
 // the output pixels of its A rows can be decomposed once, outside the K loop.
 
@@ -35,11 +39,11 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> x: array<f32>;
-@group(0) @binding(2) var<storage, read> wt: array<f32>;
+@group(0) @binding(1) var<storage, read> x: array<X_T>;
+@group(0) @binding(2) var<storage, read> wt: array<W_T>;
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
-@group(0) @binding(4) var<storage, read> residual: array<f32>;
-@group(0) @binding(5) var<storage, read_write> y: array<f32>;
+@group(0) @binding(4) var<storage, read> residual: array<R_T>;
+@group(0) @binding(5) var<storage, read_write> y: array<Y_T>;
 
 const WG_X: u32 = BN / TN;
 const WG_Y: u32 = BM / TM;
@@ -62,9 +66,9 @@ fn load_a(rb: u32, iy: i32, ix: i32, ci: u32) -> f32 {
     if (u32(iy) < p.h && u32(ix) < p.w) {
         let pixoff = u32(iy) * p.w + u32(ix);
         if (INPUT_NCHW) {
-            return x[rb + ci * p.h * p.w + pixoff];
+            return f32(x[rb + ci * p.h * p.w + pixoff]);
         }
-        return x[rb + pixoff * p.cin + ci];
+        return f32(x[rb + pixoff * p.cin + ci]);
     }
     return 0.0;
 }
@@ -108,7 +112,7 @@ fn main(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wg:
             let gkb = k0 + kk;
             var v = 0.0;
             if (gn < p.n && gkb < p.k_end) {
-                v = wt[gn * p.k + gkb];
+                v = f32(wt[gn * p.k + gkb]);
             }
             let idx = kk * BN + nn;
             b_tile[idx / 4u][idx % 4u] = v;
@@ -143,9 +147,9 @@ fn store1(r: u32, col: u32, acc: f32) {
             o = ((r / howo) * p.n + col) * howo + r % howo;
         }
         if (HAS_RESIDUAL) {
-            v += residual[o];
+            v += f32(residual[o]);
         }
-        y[o] = activate(v, ACT);
+        y[o] = Y_T(activate(v, ACT));
     }
 }
 

@@ -5,7 +5,9 @@
 //
 // Each invocation computes a TM x TN block; the workgroup a BM x BN tile, stepping K by BK through
 // workgroup memory. The header supplies BM, BN, BK, TM, TN, B_TRANSPOSED, HAS_BIAS, HAS_RESIDUAL,
-// ACT. Big per-invocation blocks suit CPU rasterisers (one invocation = one SIMD lane); GPUs get
+// ACT, and the storage element types A_T, B_T, R_T (residual), C_T as aliases (f32 or f16). Loads
+// convert to f32: tiles, accumulation and epilogue are f32 whatever the storage. Bias is f32.
+// Big per-invocation blocks suit CPU rasterisers (one invocation = one SIMD lane); GPUs get
 // smaller blocks and more invocations. Any M, N, K: tiles are zero-filled past the edges and the
 // epilogue stores only in-range elements.
 
@@ -23,11 +25,11 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> a: array<f32>;
-@group(0) @binding(2) var<storage, read> b: array<f32>;
+@group(0) @binding(1) var<storage, read> a: array<A_T>;
+@group(0) @binding(2) var<storage, read> b: array<B_T>;
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
-@group(0) @binding(4) var<storage, read> residual: array<f32>;
-@group(0) @binding(5) var<storage, read_write> c: array<f32>;
+@group(0) @binding(4) var<storage, read> residual: array<R_T>;
+@group(0) @binding(5) var<storage, read_write> c: array<C_T>;
 
 const WG_X: u32 = BN / TN;
 const WG_Y: u32 = BM / TM;
@@ -60,7 +62,7 @@ fn main(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wg:
             let gk = k0 + kk;
             var v = 0.0;
             if (gr < p.m && gk < p.k) {
-                v = a[a_base + gr * p.k + gk];
+                v = f32(a[a_base + gr * p.k + gk]);
             }
             let ia = kk * BM + r;
             a_tile[ia / 4u][ia % 4u] = v;
@@ -81,9 +83,9 @@ fn main(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wg:
             var v = 0.0;
             if (gn < p.n && gk < p.k) {
                 if (B_TRANSPOSED) {
-                    v = b[b_base + gn * p.k + gk];
+                    v = f32(b[b_base + gn * p.k + gk]);
                 } else {
-                    v = b[b_base + gk * p.n + gn];
+                    v = f32(b[b_base + gk * p.n + gn]);
                 }
             }
             let idx = kk * BN + nn;
@@ -116,9 +118,9 @@ fn store1(base: u32, r: u32, col: u32, x: f32) {
         v = activate(v, ACT);
         let o = base + r * p.n + col;
         if (HAS_RESIDUAL) {
-            v += residual[o];
+            v += f32(residual[o]);
         }
-        c[o] = v;
+        c[o] = C_T(v);
     }
 }
 

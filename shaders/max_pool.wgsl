@@ -3,7 +3,8 @@
 // taps are skipped, as in PyTorch). One invocation per output element, 1-D grid spread over x/y
 // (index = (wg.y * num_workgroups.x + wg.x) * WG + lid.x).
 //
-// Header constants: WIN, STRIDE, PAD.
+// Header constants: WIN, STRIDE, PAD. Header alias X_T: the element type of input and output (f32
+// or f16; the max is exact in either).
 
 struct Params {
     total: u32,
@@ -17,8 +18,8 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> x: array<f32>;
-@group(0) @binding(2) var<storage, read_write> y: array<f32>;
+@group(0) @binding(1) var<storage, read> x: array<X_T>;
+@group(0) @binding(2) var<storage, read_write> y: array<X_T>;
 
 const WG: u32 = 64u;
 
@@ -47,9 +48,9 @@ fn main(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wg:
         for (var kx = 0; kx < i32(WIN); kx++) {
             let ix = ix0 + kx;
             if (u32(ix) < p.w) {
-                m = max(m, x[base + (u32(iy) * p.w + u32(ix)) * p.c]);
+                m = max(m, f32(x[base + (u32(iy) * p.w + u32(ix)) * p.c]));
             }
         }
     }
-    y[idx] = m;
+    y[idx] = X_T(m);
 }

@@ -33,6 +33,8 @@ pub struct StageRow {
 pub struct BenchReport {
     pub adapter: String,
     pub backend: String,
+    /// The engine's numeric precision ("f32" or "f16").
+    pub precision: &'static str,
     pub timing: &'static str,
     pub engine_build_ms: f64,
     /// First frame, including the graph compilation of the session (pipelines, bind groups).
@@ -118,6 +120,7 @@ pub fn run(engine: &Engine, frames: &[Frame], opts: &BenchOptions, engine_build_
     Ok(BenchReport {
         adapter: ctx.adapter_info.name.clone(),
         backend: format!("{:?}", ctx.adapter_info.backend),
+        precision: engine.precision().name(),
         timing: if timestamps { "GPU timestamps per stage; wall clock per frame" } else { "wall clock only (no timestamp queries)" },
         engine_build_ms,
         first_frame_ms,
@@ -135,7 +138,7 @@ impl BenchReport {
     pub fn table(&self) -> String {
         use std::fmt::Write as _;
         let mut s = String::new();
-        let _ = writeln!(s, "adapter: {} ({})", self.adapter, self.backend);
+        let _ = writeln!(s, "adapter: {} ({}), precision {}", self.adapter, self.backend, self.precision);
         let _ = writeln!(s, "engine build {:.0} ms, first frame (incl. graph compile) {:.0} ms", self.engine_build_ms, self.first_frame_ms);
         let _ = writeln!(
             s,

@@ -27,6 +27,7 @@ use crate::model::backbone::{build_backbone, BackboneWeights};
 use crate::model::bev_encoder::{build_bev_encoder, EncoderFrameInputs, EncoderWeights};
 use crate::model::future_predictor::{build_future_predictor, command_onehot, FfpWeights, COMMAND_ONEHOT_INPUT};
 use crate::model::keys::model_keys;
+pub use crate::model::Precision;
 use crate::model::planning_head::{self as head, build_planning_head, command_index, cumulative_trajectories, HeadWeights, NAVI_GATE_INPUT};
 use crate::model::scene_state::SceneState;
 use crate::tensor::{DType, GpuTensor};
@@ -59,6 +60,9 @@ pub struct EngineOptions {
     pub future_bev: bool,
     /// Intermediate tensors to return in [`Outputs::dumps`] (names from [`DUMP_NAMES`]).
     pub dumps: Vec<String>,
+    /// f32 (default) or f16 weights and backbone activations ([`Precision`]); f16 needs an
+    /// adapter with SHADER_F16 (else [`Error::MissingFeature`] at build).
+    pub precision: Precision,
 }
 
 /// One frame of model input (io.md §2).
@@ -111,6 +115,7 @@ struct Inner {
     head: HeadWeights,
     ffp: Option<FfpWeights>,
     dumps: Vec<String>,
+    precision: Precision,
 }
 
 /// Device, pipelines and weights, shared by all sessions.
@@ -121,7 +126,9 @@ pub struct Engine {
 
 impl std::fmt::Debug for Engine {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Engine").field("adapter", &self.inner.ctx.describe()).field("future_bev", &self.inner.ffp.is_some()).finish()
+        f.debug_struct("Engine").field("adapter", &self.inner.ctx.describe()).field("future_bev", &self.inner.ffp.is_some())
+            .field("precision", &self.inner.precision)
+            .finish()
     }
 }
 
@@ -140,19 +147,25 @@ impl Engine {
             }
         }
         let ctx = GpuContext::new(&opts.device)?;
+        opts.precision.check_supported(&ctx.caps, &ctx.adapter_info.name)?;
         let registry = KernelRegistry::new(&ctx);
-        let backbone = BackboneWeights::load(&ctx, w)?;
-        let encoder = EncoderWeights::load(&ctx, w)?;
+        let backbone = BackboneWeights::load_as(&ctx, w, opts.precision)?;
+        let encoder = EncoderWeights::load_as(&ctx, w, opts.precision)?;
         let head = HeadWeights::load(&ctx, w)?;
         let ffp = if opts.future_bev { Some(FfpWeights::load(&ctx, w)?) } else { None };
         ctx.check_errors()?;
         let mut dumps = opts.dumps.clone();
         dumps.dedup();
-        Ok(Engine { inner: Arc::new(Inner { ctx, registry, backbone, encoder, head, ffp, dumps }) })
+        let precision = opts.precision;
+        Ok(Engine { inner: Arc::new(Inner { ctx, registry, backbone, encoder, head, ffp, dumps, precision }) })
     }
 
     pub fn context(&self) -> &GpuContext {
         &self.inner.ctx
+    }
+
+    pub fn precision(&self) -> Precision {
+        self.inner.precision
     }
 
     pub fn future_bev(&self) -> bool {

@@ -7,6 +7,7 @@ use std::process::ExitCode;
 use clap::{Args, Parser, Subcommand};
 
 use ssr_gpu::device::{self, BackendChoice, DeviceOptions, GpuContext};
+use ssr_gpu::engine::Precision;
 use ssr_gpu::model::keys::model_keys;
 use ssr_gpu::weights::{LoadOptions, Weights};
 
@@ -72,6 +73,10 @@ enum Command {
         /// With --scene: no progress bar or progress lines (the JSON lines are still printed).
         #[arg(long)]
         quiet: bool,
+        /// Numeric precision: f32, or f16 (f16 weights and backbone activations, f32 sums; needs
+        /// SHADER_F16).
+        #[arg(long, default_value = "f32")]
+        precision: Precision,
     },
     /// The main job on the bundled default input: `infer --scene assets/demo_scene --png`.
     Demo {
@@ -87,6 +92,10 @@ enum Command {
         out: PathBuf,
         #[arg(long)]
         quiet: bool,
+        /// Numeric precision: f32, or f16 (f16 weights and backbone activations, f32 sums; needs
+        /// SHADER_F16).
+        #[arg(long, default_value = "f32")]
+        precision: Precision,
     },
     /// Latency benchmark of the whole frame and per stage.
     /// Whole-frame latency (median, p90, FPS) and a per-stage GPU-time table with GFLOP/s and GB/s.
@@ -109,6 +118,10 @@ enum Command {
         /// Write the report as JSON to this file.
         #[arg(long)]
         json: Option<PathBuf>,
+        /// Numeric precision: f32, or f16 (f16 weights and backbone activations, f32 sums; needs
+        /// SHADER_F16).
+        #[arg(long, default_value = "f32")]
+        precision: Precision,
     },
     /// Open-loop planning metrics (L2, collision rate; ssr-head.md §6): score given plans with
     /// --predictions, or run the model with --weights first.
@@ -129,6 +142,9 @@ enum Command {
         /// Write an L2-vs-horizon plot.
         #[arg(long)]
         png: Option<PathBuf>,
+        /// With --weights: numeric precision of the model run (f32 or f16).
+        #[arg(long, default_value = "f32")]
+        precision: Precision,
     },
 }
 
@@ -149,21 +165,28 @@ fn main() -> ExitCode {
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Info { weights, json } => info(&cli.device, weights, json),
-        Command::Infer { weights, tensors, scene, out, future_bev, dump, png, quiet } => match scene.as_deref() {
-            Some(dir) if tensors.is_empty() => infer_scene(&cli.device, &weights, dir, &out, future_bev, dump, png, quiet),
+        Command::Infer { weights, tensors, scene, out, future_bev, dump, png, quiet, precision } => match scene.as_deref() {
+            Some(dir) if tensors.is_empty() => {
+                infer_scene(&cli.device, &weights, dir, &out, future_bev, dump, png, quiet, precision)
+            }
             Some(_) => anyhow::bail!("give either --tensors or --scene, not both"),
-            None => infer(&cli.device, &weights, &tensors, None, &out, future_bev, dump),
+            None => infer(&cli.device, &weights, &tensors, None, &out, future_bev, dump, precision),
         },
-        Command::Demo { weights, scene, out, quiet } => demo(&cli.device, weights, scene, &out, quiet),
-        Command::Bench { weights, tensors, frames, warmup, future_bev, json } => {
-            bench(&cli.device, weights, &tensors, frames, warmup, future_bev, json)
+        Command::Demo { weights, scene, out, quiet, precision } => {
+            demo(&cli.device, weights, scene, &out, quiet, precision)
         }
-        Command::Eval { weights, predictions, scene, out, png } => eval(&cli.device, weights, predictions, &scene, out, png),
+        Command::Bench { weights, tensors, frames, warmup, future_bev, json, precision } => {
+            bench(&cli.device, weights, &tensors, frames, warmup, future_bev, json, precision)
+        }
+        Command::Eval { weights, predictions, scene, out, png, precision } => {
+            eval(&cli.device, weights, predictions, &scene, out, png, precision)
+        }
     }
 }
 
 /// `infer --tensors F1 F2 … --out DIR`: one session over the frames in the given order, one
 /// `DIR/<stem>.out.safetensors` per frame (io.md §3, §5).
+#[allow(clippy::too_many_arguments)]
 fn infer(
     dev: &DeviceArgs,
     weights: &std::path::Path,
@@ -172,6 +195,7 @@ fn infer(
     out: &std::path::Path,
     future_bev: bool,
     dump: Vec<String>,
+    precision: Precision,
 ) -> anyhow::Result<()> {
     use ssr_gpu::engine::{Engine, EngineOptions};
     use ssr_gpu::io::frame_bundle::{output_path, read_frame_bundle, write_output_bundle};
@@ -183,10 +207,11 @@ fn infer(
     }
     std::fs::create_dir_all(out).map_err(|e| anyhow::anyhow!("cannot create output directory {}: {e}", out.display()))?;
     let dump: Vec<String> = dump.into_iter().map(|d| d.trim().to_string()).filter(|d| !d.is_empty()).collect();
-    let opts = EngineOptions { device: dev.options()?, future_bev, dumps: dump };
+    let opts = EngineOptions { device: dev.options()?, future_bev, dumps: dump, precision };
     let t0 = std::time::Instant::now();
     let engine = Engine::new(weights, opts)?;
-    eprintln!("engine ready on {} in {:.1} s", engine.context().describe(), t0.elapsed().as_secs_f64());
+    let ready = t0.elapsed().as_secs_f64();
+    eprintln!("engine ({precision}) ready on {} in {ready:.1} s", engine.context().describe());
     let mut session = engine.session()?;
     for f in tensors {
         let frame = read_frame_bundle(f)?;
@@ -211,13 +236,20 @@ fn infer(
 
 /// `demo`: the bundled scene (found next to the sources or the working directory) through
 /// `infer --scene … --png`, with synthetic weights when none are given.
-fn demo(dev: &DeviceArgs, weights: Option<PathBuf>, scene: Option<PathBuf>, out: &std::path::Path, quiet: bool) -> anyhow::Result<()> {
+fn demo(
+    dev: &DeviceArgs,
+    weights: Option<PathBuf>,
+    scene: Option<PathBuf>,
+    out: &std::path::Path,
+    quiet: bool,
+    precision: Precision,
+) -> anyhow::Result<()> {
     let scene = match scene {
         Some(s) => s,
         None => find_repo_file("assets/demo_scene").ok_or_else(|| anyhow::anyhow!("bundled scene assets/demo_scene not found; pass --scene DIR"))?,
     };
     let (weights, _tmp) = weights_or_synthetic(weights, quiet)?;
-    infer_scene(dev, &weights, &scene, out, false, Vec::new(), true, quiet)
+    infer_scene(dev, &weights, &scene, out, false, Vec::new(), true, quiet, precision)
 }
 
 /// Find a file shipped in the repository, from the working directory or the build's source tree.
@@ -255,6 +287,7 @@ fn weights_or_synthetic(weights: Option<PathBuf>, quiet: bool) -> anyhow::Result
 }
 
 /// `bench`: one engine, one session, frames cycled; prints the latency and per-stage table.
+#[allow(clippy::too_many_arguments)]
 fn bench(
     dev: &DeviceArgs,
     weights: Option<PathBuf>,
@@ -263,6 +296,7 @@ fn bench(
     warmup: usize,
     future_bev: bool,
     json: Option<PathBuf>,
+    precision: Precision,
 ) -> anyhow::Result<()> {
     use ssr_gpu::engine::{Engine, EngineOptions, Frame};
     let (weights, _tmp) = weights_or_synthetic(weights, false)?;
@@ -281,7 +315,8 @@ fn bench(
         tensors.iter().map(|p| Ok(ssr_gpu::io::frame_bundle::read_frame_bundle(p)?)).collect::<anyhow::Result<_>>()?
     };
     let t = std::time::Instant::now();
-    let engine = Engine::new(&weights, EngineOptions { device: dev.options()?, future_bev, dumps: Vec::new() })?;
+    let opts = EngineOptions { device: dev.options()?, future_bev, dumps: Vec::new(), precision };
+    let engine = Engine::new(&weights, opts)?;
     let build_ms = t.elapsed().as_secs_f64() * 1e3;
     let report = ssr_gpu::bench::run(&engine, &inputs, &ssr_gpu::bench::BenchOptions { warmup, frames }, build_ms)?;
     print!("{}", report.table());
@@ -312,17 +347,19 @@ fn infer_scene(
     dump: Vec<String>,
     png: bool,
     quiet: bool,
+    precision: Precision,
 ) -> anyhow::Result<()> {
     use std::io::IsTerminal;
     use ssr_gpu::engine::{Engine, EngineOptions};
     use ssr_gpu::io::{scene::Scene, scene_run::run_scene};
     let scene = Scene::load(dir)?;
     let dump: Vec<String> = dump.into_iter().map(|d| d.trim().to_string()).filter(|d| !d.is_empty()).collect();
-    let opts = EngineOptions { device: dev.options()?, future_bev, dumps: dump };
+    let opts = EngineOptions { device: dev.options()?, future_bev, dumps: dump, precision };
     let t0 = std::time::Instant::now();
     let engine = Engine::new(weights, opts)?;
     if !quiet {
-        eprintln!("engine ready on {} in {:.1} s", engine.context().describe(), t0.elapsed().as_secs_f64());
+        let ready = t0.elapsed().as_secs_f64();
+    eprintln!("engine ({precision}) ready on {} in {ready:.1} s", engine.context().describe());
     }
     let mut session = engine.session()?;
     let n = scene.frames.len();
@@ -422,6 +459,7 @@ fn eval(
     scenes: &[PathBuf],
     out: Option<PathBuf>,
     png: Option<PathBuf>,
+    precision: Precision,
 ) -> anyhow::Result<()> {
     use ssr_gpu::eval;
     let report = match (weights, predictions) {
@@ -431,7 +469,7 @@ fn eval(
         (None, None) => anyhow::bail!("eval needs --predictions PRED.json (score given plans) or --weights W.safetensors (run the model first)"),
         (None, Some(p)) => eval::evaluate_files(&p, scenes)?,
         (Some(w), None) => {
-            let preds = predict_scenes(dev, &w, scenes)?;
+            let preds = predict_scenes(dev, &w, scenes, precision)?;
             eval::evaluate_predictions(&preds, scenes)?
         }
     };
@@ -445,10 +483,15 @@ fn eval(
 
 /// `eval --weights`: one engine, a fresh session per scene directory (temporal state never crosses
 /// scene files), the selected plan of every frame.
-fn predict_scenes(dev: &DeviceArgs, weights: &std::path::Path, scenes: &[PathBuf]) -> anyhow::Result<ssr_gpu::eval::Predictions> {
+fn predict_scenes(
+    dev: &DeviceArgs,
+    weights: &std::path::Path,
+    scenes: &[PathBuf],
+    precision: Precision,
+) -> anyhow::Result<ssr_gpu::eval::Predictions> {
     use ssr_gpu::engine::{Engine, EngineOptions};
     use ssr_gpu::io::{preprocess::load_frame, scene::Scene};
-    let engine = Engine::new(weights, EngineOptions { device: dev.options()?, ..Default::default() })?;
+    let engine = Engine::new(weights, EngineOptions { device: dev.options()?, precision, ..Default::default() })?;
     let mut preds = ssr_gpu::eval::Predictions { path: weights.to_path_buf(), ..Default::default() };
     for dir in scenes {
         let scene = Scene::load(dir)?;

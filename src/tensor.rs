@@ -8,7 +8,7 @@ use crate::device::GpuContext;
 use crate::error::{Error, Result};
 
 /// Element type of a tensor in GPU memory.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub enum DType {
     F32,
     F16,
@@ -19,6 +19,14 @@ impl DType {
         match self {
             DType::F32 => 4,
             DType::F16 => 2,
+        }
+    }
+
+    /// The WGSL scalar type of one element.
+    pub fn wgsl(self) -> &'static str {
+        match self {
+            DType::F32 => "f32",
+            DType::F16 => "f16",
         }
     }
 }
@@ -118,7 +126,7 @@ impl GpuTensor {
                 self.shape
             )));
         }
-        ctx.queue.write_buffer(&self.buffer, 0, &encode(data, self.dtype));
+        ctx.queue.write_buffer(&self.buffer, 0, &encode_for_write(data, self.dtype));
         Ok(())
     }
 }
@@ -132,6 +140,14 @@ pub fn encode(data: &[f32], dtype: DType) -> Vec<u8> {
             bytemuck::cast_slice(&h).to_vec()
         }
     }
+}
+
+/// [`encode`] zero-padded to a multiple of 4 bytes, the copy alignment of `Queue::write_buffer`
+/// (an odd-length f16 tensor is 2 bytes short; its buffer is padded, so the write fits).
+pub fn encode_for_write(data: &[f32], dtype: DType) -> Vec<u8> {
+    let mut b = encode(data, dtype);
+    b.resize(b.len().next_multiple_of(wgpu::COPY_BUFFER_ALIGNMENT as usize), 0);
+    b
 }
 
 /// Little-endian bytes of `dtype` to f32 values.

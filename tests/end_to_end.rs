@@ -1,10 +1,11 @@
 //! The whole model through the public API against the seed-7 goldens (tests/README.md): frames 1,
 //! 2, 3 through ONE session (frame 2 uses frame 1's BEV, frame 3 resets the scene), a second
 //! session interleaved in the same engine (sessions must not share state), input validation with
-//! typed errors, and the `ssr-gpu infer` command line.
+//! typed errors, and the `ssr-gpu infer` command line; frames 1 and 2 through an f16 engine
+//! (`Precision::F16`) against the same goldens with the f16 bounds.
 //!
-//! Cost: the tests run 6 full frames (~286 GFLOP each; 30–90 s per frame on lavapipe): 4 through
-//! the library, 2 through the `infer --tensors` command line.
+//! Cost: the tests run 8 full frames (~286 GFLOP each; 30–90 s per frame on lavapipe): 4 through
+//! the library, 2 through the `infer --tensors` command line, 2 through the f16 engine.
 
 mod common;
 use common::rel_error;
@@ -12,7 +13,7 @@ use common::rel_error;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
-use ssr_gpu::engine::{Engine, EngineOptions, Frame, Session};
+use ssr_gpu::engine::{Engine, EngineOptions, Frame, Precision, Session};
 use ssr_gpu::synthetic::{generate_frame, write_frame_safetensors, write_weights_safetensors, Recipe};
 use ssr_gpu::weights::Weights;
 use ssr_gpu::Error;
@@ -94,7 +95,24 @@ fn take_strided(x: &[f32], shape: &[usize], axis: usize, stride: usize) -> Vec<f
     out
 }
 
+/// Largest relative error of any output tensor and largest |error| of a trajectory way-point (m).
+#[derive(Clone, Copy, Debug)]
+struct Bounds {
+    rel: f64,
+    trajectory_m: f32,
+}
+
+/// The f32 engine: a few 1e-6 relative from the float64 goldens, trajectories under 1 mm.
+const FP32_BOUNDS: Bounds = Bounds { rel: 1e-4, trajectory_m: 1e-3 };
+/// The f16 engine (issue 8): 1e-2 relative, trajectories within 5 cm.
+const F16_BOUNDS: Bounds = Bounds { rel: 1e-2, trajectory_m: 0.05 };
+
 fn check_frame(g: &Goldens, session: &mut Session, case: &Case, name: &str, want_history: bool) -> ssr_gpu::engine::Outputs {
+    check_frame_within(g, session, case, name, want_history, FP32_BOUNDS)
+}
+
+/// Run frame `name` and compare every output the goldens have; fails on any bound.
+fn check_frame_within(g: &Goldens, session: &mut Session, case: &Case, name: &str, want_history: bool, bounds: Bounds) -> ssr_gpu::engine::Outputs {
     let t0 = std::time::Instant::now();
     let out = session.run(&case.frame(name)).unwrap();
     let wall = t0.elapsed();
@@ -125,11 +143,11 @@ fn check_frame(g: &Goldens, session: &mut Session, case: &Case, name: &str, want
             let e = rel_error(&got, &want);
             let max_abs = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
             eprintln!("{name}.{t}: rel error {e:.3e} (max |diff| {max_abs:.3e}, {} values)", got.len());
-            if e.is_nan() || e >= 1e-4 {
-                failures.push(format!("{name}.{t}: rel error {e:e}"));
+            if e.is_nan() || e >= bounds.rel {
+                failures.push(format!("{name}.{t}: rel error {e:e} >= {:e}", bounds.rel));
             }
-            if (t == "trajectory" || t == "trajectories") && (max_abs.is_nan() || max_abs >= 1e-3) {
-                failures.push(format!("{name}.{t}: max error {max_abs} m >= 1 mm"));
+            if (t == "trajectory" || t == "trajectories") && (max_abs.is_nan() || max_abs >= bounds.trajectory_m) {
+                failures.push(format!("{name}.{t}: max error {max_abs} m >= {} m", bounds.trajectory_m));
             }
         }
     }
@@ -160,6 +178,35 @@ fn seed7_one_session_matches_goldens_and_sessions_are_independent() {
     // One submit per frame.
     assert_eq!(a.submits(), 3);
     assert_eq!(b.submits(), 1);
+}
+
+/// The f16 path: frame 1 (no history) and frame 2 (history: frame 1's f16-path BEV) through one
+/// session of an f16 engine, every golden tensor within 1e-2 relative and the trajectories within
+/// 5 cm of the float64 reference. Two full frames.
+#[test]
+fn seed7_f16_engine_within_f16_bounds() {
+    let case = case();
+    let g = Goldens::load();
+    let dumps = ["img_feats", "bev_layer0", "bev_layer1", "scene_tokens_decoded", "ego_fut_preds"].map(String::from).to_vec();
+    let opts = EngineOptions { future_bev: true, dumps, precision: Precision::F16, ..Default::default() };
+    let engine = Engine::new(&case.weights_path(), opts).unwrap();
+    assert_eq!(engine.precision(), Precision::F16);
+    let mut s = engine.session().unwrap();
+    check_frame_within(&g, &mut s, case, "frame1", false, F16_BOUNDS);
+    check_frame_within(&g, &mut s, case, "frame2", true, F16_BOUNDS);
+}
+
+/// Without SHADER_F16 an f16 engine is refused with a typed error that says what to do.
+#[test]
+fn f16_without_shader_f16_is_a_typed_error() {
+    let case = case();
+    let mut caps = case.engine.context().caps.clone();
+    caps.shader_f16 = false;
+    let e = Precision::F16.check_supported(&caps, "test adapter").unwrap_err();
+    assert!(matches!(&e, Error::MissingFeature(m) if m.contains("SHADER_F16") && m.contains("--precision f32")), "{e}");
+    Precision::F32.check_supported(&caps, "test adapter").unwrap();
+    assert_eq!("f16".parse::<Precision>().unwrap(), Precision::F16);
+    assert!(matches!("f8".parse::<Precision>(), Err(Error::InvalidArgument(_))));
 }
 
 #[test]

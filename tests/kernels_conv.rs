@@ -1,7 +1,9 @@
 //! The conv2d (implicit GEMM) and max-pool kernels against their CPU references: every conv shape
 //! class of ResNet-50 (7×7/2 p3 with C_in = 3 read from NCHW, 3×3/1, 3×3/2, 1×1/1, 1×1/2) on
 //! awkward sizes (odd H/W, channel counts that are not tile multiples, batch 1 and 3), with and
-//! without residual and ReLU, NCHW output, every tile configuration; NaN-poisoned outputs.
+//! without residual and ReLU, NCHW output, every tile configuration; NaN-poisoned outputs. The
+//! f16 storage variants (input, weight, residual, output each f32 or f16; max-pool in f16) against
+//! the references on the f16-rounded inputs, bound 1e-2.
 
 mod common;
 use common::*;
@@ -28,6 +30,25 @@ struct Case {
     bias: bool,
     residual: bool,
     tiles: Option<Tiles>,
+    types: Types,
+}
+
+/// Element types of the input, weight, residual and output.
+#[derive(Clone, Copy, Debug)]
+struct Types {
+    x: DType,
+    w: DType,
+    r: DType,
+    y: DType,
+}
+
+const ALL_F32: Types = Types { x: DType::F32, w: DType::F32, r: DType::F32, y: DType::F32 };
+const ALL_F16: Types = Types { x: DType::F16, w: DType::F16, r: DType::F16, y: DType::F16 };
+
+impl Types {
+    fn any_f16(&self) -> bool {
+        [self.x, self.w, self.r, self.y].contains(&DType::F16)
+    }
 }
 
 fn case(n: usize, h: usize, w: usize, cin: usize, cout: usize, k: usize, stride: usize, pad: usize) -> Case {
@@ -46,10 +67,13 @@ fn case(n: usize, h: usize, w: usize, cin: usize, cout: usize, k: usize, stride:
         bias: true,
         residual: false,
         tiles: None,
+        types: ALL_F32,
     }
 }
 
-fn check(seed: u64, c: Case) {
+/// Run case `c` and compare with the reference; bound 1e-4 (f32) or 1e-2 (any f16 storage).
+/// Returns the relative error.
+fn check(seed: u64, c: Case) -> f64 {
     let gpu = gpu();
     let mut rng = Rng::new(seed);
     let kk = c.k * c.k * c.cin;
@@ -63,12 +87,13 @@ fn check(seed: u64, c: Case) {
 
     let mut g = Graph::new(&gpu.ctx);
     let xs = FeatureMap::graph_shape(c.input, c.n, c.h, c.w, c.cin);
-    let tx = g.input("x", &xs, DType::F32);
-    let tw = g.input("w", &[c.cout, kk], DType::F32);
+    let ty = c.types;
+    let tx = g.input("x", &xs, ty.x);
+    let tw = g.input("w", &[c.cout, kk], ty.w);
     let tb = c.bias.then(|| g.input("b", &[c.cout], DType::F32));
-    let tr = c.residual.then(|| g.input("r", &FeatureMap::graph_shape(c.output, c.n, ho, wo, c.cout), DType::F32));
+    let tr = c.residual.then(|| g.input("r", &FeatureMap::graph_shape(c.output, c.n, ho, wo, c.cout), ty.r));
     let fm = FeatureMap::wrap(&g, tx, c.input, c.n, c.h, c.w, c.cin).unwrap();
-    let mut opts = Conv2dOptions::square(c.k, c.stride, c.pad).act(c.act).output(c.output);
+    let mut opts = Conv2dOptions::square(c.k, c.stride, c.pad).act(c.act).output(c.output).out_dtype(ty.y);
     opts.tiles = c.tiles;
     let y = conv2d::conv2d(&mut g, "y", fm, tw, tb, tr, opts).unwrap();
     assert_eq!((y.h, y.w, y.c), (ho, wo, c.cout));
@@ -95,12 +120,18 @@ fn check(seed: u64, c: Case) {
         output: c.output,
         act: c.act,
     };
+    let (x, w, r) = (as_stored(&x, ty.x), as_stored(&w, ty.w), as_stored(&r, ty.r));
     let want = conv2d_reference(&x, &w, c.bias.then_some(&b[..]), c.residual.then_some(&r[..]), geo);
     let what = format!(
-        "conv n{} {}x{} {}->{} k{} s{} p{} {:?}->{:?} {:?} bias={} res={} tiles={:?}",
-        c.n, c.h, c.w, c.cin, c.cout, c.k, c.stride, c.pad, c.input, c.output, c.act, c.bias, c.residual, c.tiles
+        "conv n{} {}x{} {}->{} k{} s{} p{} {:?}->{:?} {:?} bias={} res={} tiles={:?} {:?}",
+        c.n, c.h, c.w, c.cin, c.cout, c.k, c.stride, c.pad, c.input, c.output, c.act, c.bias, c.residual, c.tiles, ty
     );
-    assert_close(&what, &out.tensors["y"], &want, 1e-4);
+    assert_close(&what, &out.tensors["y"], &want, if ty.any_f16() { 1e-2 } else { 1e-4 });
+    let e = rel_error(&out.tensors["y"], &want);
+    if ty.any_f16() {
+        eprintln!("{what}: rel error {e:.2e}");
+    }
+    e
 }
 
 #[test]
@@ -194,12 +225,17 @@ fn rejects_bad_shapes() {
 }
 
 fn check_pool(seed: u64, n: usize, h: usize, w: usize, c: usize) {
+    check_pool_as(seed, n, h, w, c, DType::F32);
+}
+
+/// Max-pool with elements of `dtype`: exact against the reference on the stored (rounded) input.
+fn check_pool_as(seed: u64, n: usize, h: usize, w: usize, c: usize, dtype: DType) {
     let gpu = gpu();
     let mut rng = Rng::new(seed);
     // Negative values too: padding must act as -inf, not 0.
-    let x = rng.vec(n * h * w * c, -1.0, 1.0);
+    let x = as_stored(&rng.vec(n * h * w * c, -1.0, 1.0), dtype);
     let mut g = Graph::new(&gpu.ctx);
-    let tx = g.input("x", &[n * h * w, c], DType::F32);
+    let tx = g.input("x", &[n * h * w, c], dtype);
     let fm = FeatureMap::wrap(&g, tx, Layout::Nhwc, n, h, w, c).unwrap();
     let y = max_pool2d(&mut g, "y", fm, 3, 2, 1).unwrap();
     assert_eq!((y.h, y.w), ((h - 1) / 2 + 1, (w - 1) / 2 + 1));
@@ -207,7 +243,7 @@ fn check_pool(seed: u64, n: usize, h: usize, w: usize, c: usize) {
     let (_, out) = run(g, &[("x", &x)]);
     let want = max_pool_reference(&x, (n, h, w, c), 3, 2, 1);
     assert_eq!(out.tensors["y"].len(), want.len());
-    assert_close(&format!("max_pool n{n} {h}x{w}x{c}"), &out.tensors["y"], &want, 1e-7);
+    assert_close(&format!("max_pool n{n} {h}x{w}x{c} {dtype:?}"), &out.tensors["y"], &want, 1e-7);
     assert_eq!(out.tensors["y"], want, "max-pool must be exact");
 }
 
@@ -251,4 +287,78 @@ fn long_k_is_split() {
     let geo = RefConv { n, h, w, cin, cout, kh: 3, kw: 3, stride: 1, pad: 1, input: Layout::Nhwc, output: Layout::Nchw, act: Activation::Relu };
     let want = conv2d_reference(&x, &wv, Some(&b), Some(&r), geo);
     assert_close("conv with forced K split", &out.tensors["y"], &want, 1e-4);
+}
+
+#[test]
+fn f16_storage_every_conv_class() {
+    let mut worst: f64 = 0.0;
+    // Stem: f32 NCHW images, f16 weights, f16 output (as the F16 engine runs it).
+    let stem = Types { x: DType::F32, ..ALL_F16 };
+    for (i, &(n, h, w, cout)) in [(1, 37, 29, 64), (3, 21, 18, 10)].iter().enumerate() {
+        let mut c = case(n, h, w, 3, cout, 7, 2, 3);
+        c.input = Layout::Nchw;
+        c.act = Activation::Relu;
+        c.types = stem;
+        worst = worst.max(check(600 + i as u64, c));
+    }
+    // 3x3 and 1x1, stride 1 and 2, every operand f16, with and without residual.
+    let mut seed = 610;
+    for &(n, h, w, cin, cout, k, s) in &[(1, 13, 11, 20, 70, 3, 1), (3, 8, 11, 19, 36, 3, 2), (1, 11, 9, 37, 150, 1, 1), (1, 13, 11, 70, 129, 1, 2)] {
+        for res in [false, true] {
+            let mut c = case(n, h, w, cin, cout, k, s, k / 2);
+            c.act = Activation::Relu;
+            c.residual = res;
+            c.types = ALL_F16;
+            worst = worst.max(check(seed, c));
+            seed += 1;
+        }
+    }
+    // Each operand f16 on its own.
+    let singles = [
+        Types { x: DType::F16, ..ALL_F32 },
+        Types { w: DType::F16, ..ALL_F32 },
+        Types { r: DType::F16, ..ALL_F32 },
+        Types { y: DType::F16, ..ALL_F32 },
+    ];
+    for (i, ty) in singles.into_iter().enumerate() {
+        let mut c = case(2, 9, 7, 33, 65, 3, 1, 1);
+        c.residual = true;
+        c.types = ty;
+        worst = worst.max(check(630 + i as u64, c));
+    }
+    // FPN output conv: f16 map and weights, f32 NCHW img_feats.
+    let mut c = case(3, 5, 7, 40, 33, 3, 1, 1);
+    c.output = Layout::Nchw;
+    c.types = Types { y: DType::F32, ..ALL_F16 };
+    worst = worst.max(check(640, c));
+    // Every tile configuration.
+    let tiles = [
+        Tiles { bm: 128, bn: 128, bk: 8, tm: 16, tn: 16 },
+        Tiles { bm: 256, bn: 64, bk: 8, tm: 32, tn: 8 },
+        Tiles { bm: 128, bn: 128, bk: 8, tm: 8, tn: 8 },
+        Tiles { bm: 32, bn: 32, bk: 8, tm: 4, tn: 4 },
+    ];
+    for (i, t) in tiles.into_iter().enumerate() {
+        let mut c = case(2, 11, 9, 13, 70, 3, 2, 1);
+        c.tiles = Some(t);
+        c.residual = true;
+        c.act = Activation::Relu;
+        c.types = ALL_F16;
+        worst = worst.max(check(650 + i as u64, c));
+    }
+    // K split: the f16 residual enters the first chunk, partial sums stay f32, the last chunk
+    // writes f16.
+    let mut c = case(2, 5, 6, 4100, 40, 1, 1, 0);
+    c.residual = true;
+    c.act = Activation::Relu;
+    c.types = ALL_F16;
+    worst = worst.max(check(660, c));
+    eprintln!("conv2d f16 storage: worst rel error {worst:.2e}");
+}
+
+#[test]
+fn max_pool_f16_is_exact() {
+    check_pool_as(670, 1, 9, 7, 5, DType::F16);
+    check_pool_as(671, 3, 10, 13, 64, DType::F16);
+    check_pool_as(672, 2, 1, 1, 3, DType::F16);
 }

@@ -1,5 +1,6 @@
 //! The matmul kernel against its CPU reference: awkward sizes (not tile multiples, including 1),
-//! both B layouts, every epilogue, batches, and both tile configurations.
+//! both B layouts, every epilogue, batches, and both tile configurations; f16 storage of each
+//! operand (A, B, residual, C) against the reference on the f16-rounded inputs.
 
 mod common;
 use common::*;
@@ -10,6 +11,26 @@ use ssr_gpu::tensor::DType;
 
 #[allow(clippy::too_many_arguments)]
 fn check(seed: u64, batch: usize, m: usize, n: usize, k: usize, layout: BLayout, act: Activation, bias: bool, residual: bool, b_batched: bool, tiles: Option<Tiles>) {
+    check_typed(seed, batch, m, n, k, layout, act, bias, residual, b_batched, tiles, ALL_F32);
+}
+
+/// Element types of A, B, the residual and C.
+#[derive(Clone, Copy, Debug)]
+struct Types {
+    a: DType,
+    b: DType,
+    r: DType,
+    c: DType,
+}
+
+const ALL_F32: Types = Types { a: DType::F32, b: DType::F32, r: DType::F32, c: DType::F32 };
+const ALL_F16: Types = Types { a: DType::F16, b: DType::F16, r: DType::F16, c: DType::F16 };
+/// What the encoder runs: f16 weights, f32 activations.
+const F16_WEIGHTS: Types = Types { a: DType::F32, b: DType::F16, r: DType::F32, c: DType::F32 };
+
+/// Bound of the relative error: f32 1e-4, any f16 storage 1e-2. Returns the measured error.
+#[allow(clippy::too_many_arguments)]
+fn check_typed(seed: u64, batch: usize, m: usize, n: usize, k: usize, layout: BLayout, act: Activation, bias: bool, residual: bool, b_batched: bool, tiles: Option<Tiles>, ty: Types) -> f64 {
     let gpu = gpu();
     let mut rng = Rng::new(seed);
     let a = rng.vec(batch * m * k, -1.0, 1.0);
@@ -24,12 +45,13 @@ fn check(seed: u64, batch: usize, m: usize, n: usize, k: usize, layout: BLayout,
     if b_batched {
         b_shape.insert(0, batch);
     }
-    let ta = g.input("a", &a_shape, DType::F32);
-    let tb = g.input("b", &b_shape, DType::F32);
+    let ta = g.input("a", &a_shape, ty.a);
+    let tb = g.input("b", &b_shape, ty.b);
     let tbias = bias.then(|| g.input("bias", &[n], DType::F32));
     let c_shape: Vec<usize> = if batch > 1 { vec![batch, m, n] } else { vec![m, n] };
-    let tres = residual.then(|| g.input("res", &c_shape, DType::F32));
-    let c = matmul::matmul(&mut g, "c", ta, tb, tbias, tres, MatmulOptions { b_layout: layout, act, tiles }).unwrap();
+    let tres = residual.then(|| g.input("res", &c_shape, ty.r));
+    let opts = MatmulOptions { b_layout: layout, act, tiles };
+    let c = matmul::matmul_to(&mut g, "c", ta, tb, tbias, tres, opts, ty.c).unwrap();
     g.mark_output(c).unwrap();
     let mut inputs: Vec<(&str, &[f32])> = vec![("a", &a), ("b", &b)];
     if bias {
@@ -39,9 +61,16 @@ fn check(seed: u64, batch: usize, m: usize, n: usize, k: usize, layout: BLayout,
         inputs.push(("res", &res_v));
     }
     let (_, out) = run(g, &inputs);
+    let (a, b, res_v) = (as_stored(&a, ty.a), as_stored(&b, ty.b), as_stored(&res_v, ty.r));
     let want = matmul_reference(&a, &b, bias.then_some(&bias_v[..]), residual.then_some(&res_v[..]), batch, m, n, k, layout, act);
-    let what = format!("matmul b{batch} {m}x{n}x{k} {layout:?} {act:?} bias={bias} res={residual} tiles={tiles:?}");
-    assert_close(&what, &out.tensors["c"], &want, 1e-4);
+    let what = format!("matmul b{batch} {m}x{n}x{k} {layout:?} {act:?} bias={bias} res={residual} tiles={tiles:?} {ty:?}");
+    let f16 = [ty.a, ty.b, ty.r, ty.c].contains(&DType::F16);
+    assert_close(&what, &out.tensors["c"], &want, if f16 { 1e-2 } else { 1e-4 });
+    let e = rel_error(&out.tensors["c"], &want);
+    if f16 {
+        eprintln!("{what}: rel error {e:.2e}");
+    }
+    e
 }
 
 const CPU_TILES: Tiles = Tiles { bm: 128, bn: 128, bk: 8, tm: 16, tn: 16 };
@@ -102,4 +131,32 @@ fn rejects_mismatched_shapes() {
 fn long_k() {
     check(400, 1, 16, 512, 10000, BLayout::KN, Activation::None, false, false, false, None);
     check(401, 1, 130, 70, 4608, BLayout::NK, Activation::Relu, true, true, false, None);
+}
+
+/// f16 storage: every operand f16, f16 weights only (the encoder's linears), each other operand
+/// alone; awkward sizes, epilogues, both layouts, a batch, long K, every tile configuration. The
+/// reference sums the f16-rounded inputs exactly, so what is left is the f16 rounding of C.
+#[test]
+fn f16_storage() {
+    let mut worst: f64 = 0.0;
+    let mut seed = 500;
+    let a16 = Types { a: DType::F16, ..ALL_F32 };
+    let r16 = Types { r: DType::F16, ..ALL_F32 };
+    let c16 = Types { c: DType::F16, ..ALL_F32 };
+    for ty in [ALL_F16, F16_WEIGHTS, a16, r16, c16] {
+        for &(m, n, k, layout) in &[(1, 7, 3, BLayout::KN), (17, 33, 13, BLayout::NK), (130, 129, 31, BLayout::NK), (200, 70, 257, BLayout::KN)] {
+            worst = worst.max(check_typed(seed, 1, m, n, k, layout, Activation::Gelu, true, true, false, None, ty));
+            seed += 1;
+        }
+    }
+    for act in [Activation::None, Activation::Relu, Activation::Sigmoid] {
+        worst = worst.max(check_typed(seed, 1, 37, 45, 29, BLayout::NK, act, true, false, false, None, ALL_F16));
+        seed += 1;
+    }
+    worst = worst.max(check_typed(seed, 3, 19, 23, 11, BLayout::NK, Activation::Relu, true, true, true, None, ALL_F16));
+    worst = worst.max(check_typed(seed + 1, 1, 130, 70, 4608, BLayout::NK, Activation::Relu, true, true, false, None, F16_WEIGHTS));
+    for (i, t) in [CPU_TILES, GPU_TILES, SMALL_TILES].into_iter().enumerate() {
+        worst = worst.max(check_typed(seed + 2 + i as u64, 1, 150, 260, 67, BLayout::NK, Activation::Gelu, true, true, false, Some(t), ALL_F16));
+    }
+    eprintln!("matmul f16 storage: worst rel error {worst:.2e}");
 }

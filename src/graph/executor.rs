@@ -10,7 +10,7 @@ use super::{Graph, OpKind, Storage, TensorId, TensorInfo};
 use crate::device::GpuContext;
 use crate::error::{Error, Result};
 use crate::kernels::registry::KernelRegistry;
-use crate::tensor::{self, create_storage_buffer, decode, encode, padded_bytes};
+use crate::tensor::{self, create_storage_buffer, decode, encode, encode_for_write, padded_bytes};
 
 /// Memory and work figures of a compiled plan.
 #[derive(Clone, Debug)]
@@ -322,7 +322,7 @@ impl Plan {
                     tensor::numel(&t.shape)
                 )));
             }
-            ctx.queue.write_buffer(&self.buffers[id.0], 0, &encode(data, t.dtype));
+            ctx.queue.write_buffer(&self.buffers[id.0], 0, &encode_for_write(data, t.dtype));
         }
 
         let mut enc = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("frame") });

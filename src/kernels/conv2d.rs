@@ -95,6 +95,8 @@ pub struct Conv2dOptions {
     pub tiles: Option<Tiles>,
     /// Most K summed by one dispatch (default [`MAX_K_PER_DISPATCH`]); a longer K is split.
     pub max_k_per_dispatch: usize,
+    /// Element type of the output (input, weight and residual types come from their tensors).
+    pub out_dtype: DType,
 }
 
 impl Conv2dOptions {
@@ -109,7 +111,13 @@ impl Conv2dOptions {
             output: Layout::Nhwc,
             tiles: None,
             max_k_per_dispatch: MAX_K_PER_DISPATCH,
+            out_dtype: DType::F32,
         }
+    }
+
+    pub fn out_dtype(mut self, dtype: DType) -> Self {
+        self.out_dtype = dtype;
+        self
     }
 
     pub fn act(mut self, act: Activation) -> Self {
@@ -178,6 +186,8 @@ fn validate_tiles(t: &Tiles) -> Result<()> {
 /// `y = act(conv(x, w) + bias + residual)`: the residual joins before the activation.
 /// `w` is `[C_out, KH·KW·C_in]` (the [`relayout_oihw_to_ohwi`] layout), `bias` `[C_out]`, the
 /// residual a tensor of the output's graph shape. Zero padding. Returns the output map.
+/// Input, weight and residual may each be f32 or f16 (`opts.out_dtype` sets the output's); the
+/// bias is f32 and the sums are f32.
 #[allow(clippy::too_many_arguments)]
 pub fn conv2d(
     g: &mut Graph,
@@ -199,15 +209,13 @@ pub fn conv2d(
         )));
     }
     let cout = ws[0];
-    if g.dtype(x.id) != DType::F32 || g.dtype(w) != DType::F32 {
-        return Err(Error::Graph(format!("{label}: conv2d takes f32 tensors")));
-    }
     if g.shape(x.id) != FeatureMap::graph_shape(x.layout, x.n, x.h, x.w, x.c).as_slice() {
         return Err(Error::Graph(format!("{label}: input shape {:?} does not match {x:?}", g.shape(x.id))));
     }
     if let Some(b) = bias {
-        if g.shape(b) != [cout] {
-            return Err(Error::Graph(format!("{label}: bias shape {:?}, expected [{cout}]", g.shape(b))));
+        if g.shape(b) != [cout] || g.dtype(b) != DType::F32 {
+            let (shape, dtype) = (g.shape(b), g.dtype(b));
+            return Err(Error::Graph(format!("{label}: bias shape {shape:?} ({dtype:?}), expected [{cout}] f32")));
         }
     }
     let out_shape = FeatureMap::graph_shape(opts.output, x.n, ho, wo, cout);
@@ -230,11 +238,13 @@ pub fn conv2d(
     let chunks = k.div_ceil(opts.max_k_per_dispatch.max(bk));
     let chunk = k.div_ceil(chunks).div_ceil(bk) * bk;
     let ranges: Vec<(usize, usize)> = (0..k).step_by(chunk).map(|b| (b, (b + chunk).min(k))).collect();
-    let y = g.tensor(label, &out_shape, DType::F32);
+    let y = g.tensor(label, &out_shape, opts.out_dtype);
     let mut prev = residual;
     for (i, &(kb, ke)) in ranges.iter().enumerate() {
         let last = i + 1 == ranges.len();
+        // Partial sums of a K split stay f32 whatever the output type.
         let out = if last { y } else { g.tensor(&format!("{label} (K {kb}..{ke})"), &out_shape, DType::F32) };
+        let res_dtype = prev.map_or(DType::F32, |r| g.dtype(r));
         let (row_decl, acc_decl, a_load, acc_step, acc_store) = generated_code(&tiles);
         let mut defines = tiles.defines();
         defines.extend([
@@ -247,6 +257,10 @@ pub fn conv2d(
             Define::Bool("HAS_BIAS", last && bias.is_some()),
             Define::Bool("HAS_RESIDUAL", prev.is_some()),
             Define::U32("ACT", if last { opts.act.code() } else { Activation::None.code() }),
+            Define::Type("X_T", g.dtype(x.id)),
+            Define::Type("W_T", g.dtype(w)),
+            Define::Type("R_T", res_dtype),
+            Define::Type("Y_T", g.dtype(out)),
         ]);
         let key = KernelKey::new("conv2d", "main", defines)
             .with_generated("row_decl", row_decl)
@@ -276,7 +290,9 @@ pub fn conv2d(
         ];
         let workgroups = [(cout as u32).div_ceil(tiles.bn), (m as u32).div_ceil(tiles.bm), 1];
         let flops = conv_flops(m, cout, ke - kb);
-        let bytes = 4 * (x.numel() + cout * (ke - kb) + m * cout * if prev.is_some() { 2 } else { 1 }) as u64;
+        let size = |t: TensorId| g.dtype(t).size();
+        let res_bytes = prev.map_or(0, |r| m * cout * size(r));
+        let bytes = (x.numel() * size(x.id) + cout * (ke - kb) * size(w) + m * cout * size(out) + res_bytes) as u64;
         let op_label = if ranges.len() == 1 { label.to_string() } else { format!("{label} (K {kb}..{ke})") };
         g.dispatch(&op_label, Dispatch { key, params, bindings, workgroups, flops, bytes })?;
         prev = Some(out);

@@ -180,7 +180,7 @@ fn dims(g: &Graph, a: TensorId, b: TensorId, layout: BLayout) -> Result<(usize, 
 }
 
 /// C = act(A·op(B) + bias) + residual. A is [M, K] or [batch, M, K]; B per `b_layout`, optionally
-/// batched; bias [N]; residual has C's shape. Returns C ([M, N] or [batch, M, N]).
+/// batched; bias [N]; residual has C's shape. Returns C ([M, N] or [batch, M, N]), f32.
 pub fn matmul(
     g: &mut Graph,
     label: &str,
@@ -190,22 +190,30 @@ pub fn matmul(
     residual: Option<TensorId>,
     opts: MatmulOptions,
 ) -> Result<TensorId> {
+    matmul_to(g, label, a, b, bias, residual, opts, DType::F32)
+}
+
+/// [`matmul`] with a C of element type `out`. A, B and the residual may each be f32 or f16 (their
+/// tensors say which); the bias is f32 and the sums are f32.
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_to(
+    g: &mut Graph,
+    label: &str,
+    a: TensorId,
+    b: TensorId,
+    bias: Option<TensorId>,
+    residual: Option<TensorId>,
+    opts: MatmulOptions,
+    out: DType,
+) -> Result<TensorId> {
     let (batch, m, n, k, b_batched) = dims(g, a, b, opts.b_layout)?;
-    if g.dtype(a) != DType::F32 || g.dtype(b) != DType::F32 {
-        return Err(Error::Graph(format!("{label}: matmul takes f32 operands")));
-    }
-    if let Some(bias) = bias {
-        if g.shape(bias) != [n] {
-            return Err(Error::Graph(format!("{label}: bias shape {:?}, expected [{n}]", g.shape(bias))));
-        }
-    }
     let out_shape: Vec<usize> = if g.shape(a).len() == 3 { vec![batch, m, n] } else { vec![m, n] };
     if let Some(r) = residual {
         if g.shape(r) != out_shape.as_slice() {
             return Err(Error::Graph(format!("{label}: residual shape {:?}, expected {out_shape:?}", g.shape(r))));
         }
     }
-    let c = g.tensor(label, &out_shape, DType::F32);
+    let c = g.tensor(label, &out_shape, out);
     matmul_into(g, label, a, b, bias, residual, c, opts, (batch, m, n, k, b_batched))?;
     Ok(c)
 }
@@ -247,11 +255,6 @@ pub fn linear_residual(
             return Err(Error::Graph(format!("{label}: residual shape {:?}, expected {out_shape:?}", g.shape(r))));
         }
     }
-    if let Some(bias) = bias {
-        if g.shape(bias) != [n] {
-            return Err(Error::Graph(format!("{label}: bias shape {:?}, expected [{n}]", g.shape(bias))));
-        }
-    }
     let y = g.tensor(label, &out_shape, DType::F32);
     let opts = MatmulOptions { b_layout: BLayout::NK, act, tiles: None };
     matmul_into(g, label, x, w, bias, residual, y, opts, (1, m, n, k, false))?;
@@ -270,6 +273,12 @@ fn matmul_into(
     opts: MatmulOptions,
     (batch, m, n, k, b_batched): (usize, usize, usize, usize, bool),
 ) -> Result<()> {
+    if let Some(bias) = bias {
+        if g.shape(bias) != [n] || g.dtype(bias) != DType::F32 {
+            let (shape, dtype) = (g.shape(bias), g.dtype(bias));
+            return Err(Error::Graph(format!("{label}: bias shape {shape:?} ({dtype:?}), expected [{n}] f32")));
+        }
+    }
     let tiles = opts.tiles.unwrap_or_else(|| Tiles::for_class(g.class));
     tiles.validate()?;
     let mut defines = tiles.defines();
@@ -278,6 +287,10 @@ fn matmul_into(
         Define::Bool("HAS_BIAS", bias.is_some()),
         Define::Bool("HAS_RESIDUAL", residual.is_some()),
         Define::U32("ACT", opts.act.code()),
+        Define::Type("A_T", g.dtype(a)),
+        Define::Type("B_T", g.dtype(b)),
+        Define::Type("R_T", residual.map_or(DType::F32, |r| g.dtype(r))),
+        Define::Type("C_T", g.dtype(c)),
     ]);
     let key = KernelKey::new("matmul", "main", defines);
     let (decl, step, store) = register_tile_code(tiles.tm, tiles.tn);
@@ -300,7 +313,9 @@ fn matmul_into(
     ];
     let workgroups = [(n as u32).div_ceil(tiles.bn), (m as u32).div_ceil(tiles.bm), batch as u32];
     let flops = 2 * (batch * m * n * k) as u64;
-    let bytes = 4 * (batch * (m * k + m * n) + if b_batched { batch } else { 1 } * n * k) as u64;
+    let size = |t: TensorId| g.dtype(t).size();
+    let b_copies = if b_batched { batch } else { 1 };
+    let bytes = (batch * (m * k * size(a) + m * n * size(c)) + b_copies * n * k * size(b)) as u64;
     g.dispatch(label, Dispatch { key, params, bindings, workgroups, flops, bytes })
 }
 

@@ -4,12 +4,11 @@ use crate::error::{Error, Result};
 use crate::graph::{Access, Binding, Dispatch, Graph, Params};
 use crate::kernels::conv2d::{out_size, FeatureMap, Layout};
 use crate::kernels::registry::{Define, KernelKey};
-use crate::tensor::DType;
 
 const WG: u32 = 64;
 
 /// `win`×`win` max-pool with `stride` and `pad` (padding acts as −∞, as in PyTorch) of an NHWC
-/// map. ResNet's stem uses 3×3 / 2 / pad 1.
+/// map. ResNet's stem uses 3×3 / 2 / pad 1. The output has the input's element type (f32 or f16).
 pub fn max_pool2d(g: &mut Graph, label: &str, x: FeatureMap, win: usize, stride: usize, pad: usize) -> Result<FeatureMap> {
     if x.layout != Layout::Nhwc {
         return Err(Error::Graph(format!("{label}: max_pool2d takes an NHWC map")));
@@ -17,17 +16,23 @@ pub fn max_pool2d(g: &mut Graph, label: &str, x: FeatureMap, win: usize, stride:
     if pad >= win {
         return Err(Error::Graph(format!("{label}: pad {pad} must be smaller than the window {win}")));
     }
-    if g.shape(x.id) != FeatureMap::graph_shape(Layout::Nhwc, x.n, x.h, x.w, x.c).as_slice() || g.dtype(x.id) != DType::F32 {
+    if g.shape(x.id) != FeatureMap::graph_shape(Layout::Nhwc, x.n, x.h, x.w, x.c).as_slice() {
         return Err(Error::Graph(format!("{label}: input shape {:?} does not match {x:?}", g.shape(x.id))));
     }
     let ho = out_size(x.h, win, stride, pad).map_err(|e| Error::Graph(format!("{label}: {e}")))?;
     let wo = out_size(x.w, win, stride, pad).map_err(|e| Error::Graph(format!("{label}: {e}")))?;
     let total = x.n * ho * wo * x.c;
-    let y = g.tensor(label, &FeatureMap::graph_shape(Layout::Nhwc, x.n, ho, wo, x.c), DType::F32);
+    let dtype = g.dtype(x.id);
+    let y = g.tensor(label, &FeatureMap::graph_shape(Layout::Nhwc, x.n, ho, wo, x.c), dtype);
     let key = KernelKey::new(
         "max_pool",
         "main",
-        vec![Define::U32("WIN", win as u32), Define::U32("STRIDE", stride as u32), Define::I32("PAD", pad as i32)],
+        vec![
+            Define::U32("WIN", win as u32),
+            Define::U32("STRIDE", stride as u32),
+            Define::I32("PAD", pad as i32),
+            Define::Type("X_T", dtype),
+        ],
     );
     let params = Params::new().usize(total).usize(x.c).usize(x.h).usize(x.w).usize(ho).usize(wo).build();
     let bindings = vec![
@@ -36,7 +41,7 @@ pub fn max_pool2d(g: &mut Graph, label: &str, x: FeatureMap, win: usize, stride:
     ];
     let workgroups = g.grid_1d((total as u32).div_ceil(WG));
     let flops = (total * win * win) as u64;
-    let bytes = 4 * (x.numel() + total) as u64;
+    let bytes = (dtype.size() * (x.numel() + total)) as u64;
     g.dispatch(label, Dispatch { key, params, bindings, workgroups, flops, bytes })?;
     Ok(FeatureMap { id: y, n: x.n, h: ho, w: wo, c: x.c, layout: Layout::Nhwc })
 }

@@ -7,6 +7,7 @@ use std::sync::{Arc, Mutex};
 
 use crate::device::GpuContext;
 use crate::error::{Error, Result};
+use crate::tensor::DType;
 
 /// The shader files, one concern each. Adding a kernel family means adding its file here.
 fn shader_source(name: &str) -> Option<&'static str> {
@@ -34,6 +35,9 @@ pub enum Define {
     Bool(&'static str, bool),
     /// An f32 constant, stored by its bits so that keys hash exactly.
     F32(&'static str, u32),
+    /// A storage element type: `alias NAME = f32;` (or f16), so one shader file serves both
+    /// precisions. An f16 alias makes the variant need `enable f16;`.
+    Type(&'static str, DType),
 }
 
 impl Define {
@@ -43,7 +47,7 @@ impl Define {
 
     fn name(&self) -> &'static str {
         match self {
-            Define::U32(n, _) | Define::I32(n, _) | Define::Bool(n, _) | Define::F32(n, _) => n,
+            Define::U32(n, _) | Define::I32(n, _) | Define::Bool(n, _) | Define::F32(n, _) | Define::Type(n, _) => n,
         }
     }
 
@@ -56,6 +60,7 @@ impl Define {
                 let v = f32::from_bits(*bits);
                 format!("const {n}: f32 = bitcast<f32>({bits}u); // {v:e}")
             }
+            Define::Type(n, t) => format!("alias {n} = {};", t.wgsl()),
         }
     }
 
@@ -65,6 +70,7 @@ impl Define {
             Define::I32(n, v) => format!("{n}={v}"),
             Define::Bool(n, v) => format!("{n}={}", *v as u8),
             Define::F32(n, b) => format!("{n}={}", f32::from_bits(*b)),
+            Define::Type(n, t) => format!("{n}={}", t.wgsl()),
         }
     }
 }
@@ -84,9 +90,11 @@ pub struct KernelKey {
 }
 
 impl KernelKey {
+    /// A variant with an f16 element type ([`Define::Type`]) gets `f16` set.
     pub fn new(shader: &'static str, entry: &'static str, mut defines: Vec<Define>) -> Self {
         defines.sort();
-        Self { shader, entry, defines, f16: false, generated: Vec::new() }
+        let f16 = defines.iter().any(|d| matches!(d, Define::Type(_, DType::F16)));
+        Self { shader, entry, defines, f16, generated: Vec::new() }
     }
 
     pub fn with_generated(mut self, name: &'static str, code: String) -> Self {

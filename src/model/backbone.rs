@@ -13,6 +13,10 @@
 //! s = γ/√(σ² + eps), W' = s·W, b' = β − s·μ. Every backbone conv therefore has a bias, and the
 //! residual add + ReLU of each bottleneck run in the epilogue of its conv3.
 //!
+//! With [`Precision::F16`] the folded weights and the feature maps from the stem's output to the
+//! FPN lateral are stored in f16 (the kernels accumulate in f32); the stem still reads the f32
+//! images and `img_feats` is written in f32.
+//!
 //! [`backbone_reference`] is an independent CPU reference (NCHW, original weight layout, BN
 //! applied unfolded in f64) for small inputs.
 
@@ -24,6 +28,7 @@ use crate::graph::{Graph, TensorId};
 use crate::kernels::conv2d::{conv2d, relayout_oihw_to_ohwi, Conv2dOptions, FeatureMap, Layout};
 use crate::kernels::matmul::Activation;
 use crate::kernels::pool::max_pool2d;
+use crate::model::Precision;
 use crate::tensor::{DType, GpuTensor};
 use crate::weights::Weights;
 
@@ -65,6 +70,8 @@ pub struct BackboneWeights {
     pub layers: Vec<Vec<Bottleneck>>,
     pub lateral: ConvWeights,
     pub fpn: ConvWeights,
+    /// Weight storage and feature-map element type.
+    pub precision: Precision,
 }
 
 fn tensor<'a>(w: &'a Weights, name: &str, shape: &[usize]) -> Result<Cow<'a, [f32]>> {
@@ -111,30 +118,45 @@ pub fn fold_conv_bn(w: &Weights, conv_key: &str, bn_prefix: &str, cout: usize, c
     Ok((relayout_oihw_to_ohwi(&scaled, cout, cin, k, k), bias))
 }
 
+/// Where the weights go and in which element type.
+#[derive(Clone, Copy)]
+struct Dest<'a> {
+    ctx: &'a GpuContext,
+    dtype: DType,
+}
+
 #[allow(clippy::too_many_arguments)]
-fn upload(ctx: &GpuContext, name: &str, wt: Vec<f32>, b: Vec<f32>, cout: usize, cin: usize, k: usize, stride: usize, pad: usize) -> Result<ConvWeights> {
-    let w = GpuTensor::from_f32(ctx, &format!("{name} (folded)"), &[cout, k * k * cin], &wt, DType::F32)?;
+fn upload(dest: Dest, name: &str, wt: Vec<f32>, b: Vec<f32>, cout: usize, cin: usize, k: usize, stride: usize, pad: usize) -> Result<ConvWeights> {
+    let ctx = dest.ctx;
+    let w = GpuTensor::from_f32(ctx, &format!("{name} (folded)"), &[cout, k * k * cin], &wt, dest.dtype)?;
     let b = GpuTensor::from_f32(ctx, &format!("{name} (folded bias)"), &[cout], &b, DType::F32)?;
     Ok(ConvWeights { name: name.to_string(), w, b, cin, cout, k, stride, pad })
 }
 
 #[allow(clippy::too_many_arguments)]
-fn conv_bn(ctx: &GpuContext, w: &Weights, conv_key: &str, bn_prefix: &str, cout: usize, cin: usize, k: usize, stride: usize, pad: usize) -> Result<ConvWeights> {
+fn conv_bn(dest: Dest, w: &Weights, conv_key: &str, bn_prefix: &str, cout: usize, cin: usize, k: usize, stride: usize, pad: usize) -> Result<ConvWeights> {
     let (wt, b) = fold_conv_bn(w, conv_key, bn_prefix, cout, cin, k)?;
     let name = conv_key.trim_end_matches(".weight");
-    upload(ctx, name, wt, b, cout, cin, k, stride, pad)
+    upload(dest, name, wt, b, cout, cin, k, stride, pad)
 }
 
-fn conv_bias(ctx: &GpuContext, w: &Weights, prefix: &str, cout: usize, cin: usize, k: usize, pad: usize) -> Result<ConvWeights> {
+fn conv_bias(dest: Dest, w: &Weights, prefix: &str, cout: usize, cin: usize, k: usize, pad: usize) -> Result<ConvWeights> {
     let wt = tensor(w, &format!("{prefix}.weight"), &[cout, cin, k, k])?;
     let b = tensor(w, &format!("{prefix}.bias"), &[cout])?.into_owned();
-    upload(ctx, prefix, relayout_oihw_to_ohwi(&wt, cout, cin, k, k), b, cout, cin, k, 1, pad)
+    upload(dest, prefix, relayout_oihw_to_ohwi(&wt, cout, cin, k, k), b, cout, cin, k, 1, pad)
 }
 
 impl BackboneWeights {
     /// Fold and upload `img_backbone.*` and `img_neck.*` (original key names, bev-encoder.md §11.1–2).
     pub fn load(ctx: &GpuContext, w: &Weights) -> Result<Self> {
-        let stem = conv_bn(ctx, w, "img_backbone.conv1.weight", "img_backbone.bn1", 64, 3, 7, 2, 3)?;
+        Self::load_as(ctx, w, Precision::F32)
+    }
+
+    /// [`BackboneWeights::load`] with the folded weights stored in `precision`'s weight type (the
+    /// BN fold itself is f64 either way; biases stay f32).
+    pub fn load_as(ctx: &GpuContext, w: &Weights, precision: Precision) -> Result<Self> {
+        let dest = Dest { ctx, dtype: precision.weight_dtype() };
+        let stem = conv_bn(dest, w, "img_backbone.conv1.weight", "img_backbone.bn1", 64, 3, 7, 2, 3)?;
         let mut layers = Vec::with_capacity(4);
         let mut cin = 64;
         for s in 0..4 {
@@ -144,11 +166,11 @@ impl BackboneWeights {
             for b in 0..STAGE_BLOCKS[s] {
                 let p = format!("img_backbone.layer{}.{b}", s + 1);
                 let st = if b == 0 { stride } else { 1 };
-                let conv1 = conv_bn(ctx, w, &format!("{p}.conv1.weight"), &format!("{p}.bn1"), planes, cin, 1, 1, 0)?;
-                let conv2 = conv_bn(ctx, w, &format!("{p}.conv2.weight"), &format!("{p}.bn2"), planes, planes, 3, st, 1)?;
-                let conv3 = conv_bn(ctx, w, &format!("{p}.conv3.weight"), &format!("{p}.bn3"), planes * 4, planes, 1, 1, 0)?;
+                let conv1 = conv_bn(dest, w, &format!("{p}.conv1.weight"), &format!("{p}.bn1"), planes, cin, 1, 1, 0)?;
+                let conv2 = conv_bn(dest, w, &format!("{p}.conv2.weight"), &format!("{p}.bn2"), planes, planes, 3, st, 1)?;
+                let conv3 = conv_bn(dest, w, &format!("{p}.conv3.weight"), &format!("{p}.bn3"), planes * 4, planes, 1, 1, 0)?;
                 let downsample = if b == 0 {
-                    Some(conv_bn(ctx, w, &format!("{p}.downsample.0.weight"), &format!("{p}.downsample.1"), planes * 4, cin, 1, st, 0)?)
+                    Some(conv_bn(dest, w, &format!("{p}.downsample.0.weight"), &format!("{p}.downsample.1"), planes * 4, cin, 1, st, 0)?)
                 } else {
                     None
                 };
@@ -157,12 +179,13 @@ impl BackboneWeights {
             }
             layers.push(blocks);
         }
-        let lateral = conv_bias(ctx, w, "img_neck.lateral_convs.0.conv", FPN_CHANNELS, 2048, 1, 0)?;
-        let fpn = conv_bias(ctx, w, "img_neck.fpn_convs.0.conv", FPN_CHANNELS, FPN_CHANNELS, 3, 1)?;
-        Ok(Self { stem, layers, lateral, fpn })
+        let lateral = conv_bias(dest, w, "img_neck.lateral_convs.0.conv", FPN_CHANNELS, 2048, 1, 0)?;
+        let fpn = conv_bias(dest, w, "img_neck.fpn_convs.0.conv", FPN_CHANNELS, FPN_CHANNELS, 3, 1)?;
+        Ok(Self { stem, layers, lateral, fpn, precision })
     }
 }
 
+#[allow(clippy::too_many_arguments)]
 fn add_conv(
     g: &mut Graph,
     label: &str,
@@ -171,48 +194,52 @@ fn add_conv(
     residual: Option<TensorId>,
     act: Activation,
     output: Layout,
+    out_dtype: DType,
 ) -> Result<FeatureMap> {
     if x.c != c.cin {
         return Err(Error::Graph(format!("{label}: input has {} channels, {} expects {}", x.c, c.name, c.cin)));
     }
     let w = g.external(&format!("{} (folded)", c.name), &c.w);
     let b = g.external(&format!("{} (folded bias)", c.name), &c.b);
-    let opts = Conv2dOptions::square(c.k, c.stride, c.pad).act(act).output(output);
+    let opts = Conv2dOptions::square(c.k, c.stride, c.pad).act(act).output(output).out_dtype(out_dtype);
     conv2d(g, label, x, w, Some(b), residual, opts)
 }
 
 /// Add the backbone + FPN to `g`. `img_nchw` is `[N, 3, H, W]` f32 (any N, H, W with
-/// H, W ≥ 1). Returns `img_feats`, NCHW `[N, 256, H5, W5]` (the tensor is named "img_feats").
+/// H, W ≥ 1). Returns `img_feats`, NCHW `[N, 256, H5, W5]` f32 (the tensor is named "img_feats").
 /// Stages: "backbone.stem", "backbone.layer1".."backbone.layer4", "fpn".
 pub fn build_backbone(g: &mut Graph, w: &BackboneWeights, img_nchw: TensorId) -> Result<TensorId> {
     let c5 = build_resnet(g, w, img_nchw, 4)?;
     g.set_stage("fpn");
-    let lat = add_conv(g, "fpn.lateral", c5, &w.lateral, None, Activation::None, Layout::Nhwc)?;
-    let out = add_conv(g, "img_feats", lat, &w.fpn, None, Activation::None, Layout::Nchw)?;
+    let fd = w.precision.feature_dtype();
+    let lat = add_conv(g, "fpn.lateral", c5, &w.lateral, None, Activation::None, Layout::Nhwc, fd)?;
+    // img_feats stays f32: it is small (6×256×12×20) and feeds the f32 encoder (SCA values).
+    let out = add_conv(g, "img_feats", lat, &w.fpn, None, Activation::None, Layout::Nchw, DType::F32)?;
     Ok(out.id)
 }
 
 /// The ResNet part only, up to and including stage `stages` (0: stem + max-pool, 4: C5).
-/// Returns the NHWC map (for per-stage tests and debugging).
+/// Returns the NHWC map (for per-stage tests and debugging), in `w.precision`'s feature type.
 pub fn build_resnet(g: &mut Graph, w: &BackboneWeights, img_nchw: TensorId, stages: usize) -> Result<FeatureMap> {
     let x = FeatureMap::from_nchw(g, img_nchw)?;
     if x.c != 3 {
         return Err(Error::Graph(format!("backbone: the images must have 3 channels, got shape {:?}", g.shape(img_nchw))));
     }
     g.set_stage("backbone.stem");
-    let stem = add_conv(g, "backbone.stem.conv1", x, &w.stem, None, Activation::Relu, Layout::Nhwc)?;
+    let fd = w.precision.feature_dtype();
+    let stem = add_conv(g, "backbone.stem.conv1", x, &w.stem, None, Activation::Relu, Layout::Nhwc, fd)?;
     let mut x = max_pool2d(g, "backbone.stem.maxpool", stem, 3, 2, 1)?;
     for (s, blocks) in w.layers.iter().enumerate().take(stages) {
         g.set_stage(&format!("backbone.layer{}", s + 1));
         for (b, blk) in blocks.iter().enumerate() {
             let p = format!("backbone.layer{}.{b}", s + 1);
             let shortcut = match &blk.downsample {
-                Some(d) => add_conv(g, &format!("{p}.downsample"), x, d, None, Activation::None, Layout::Nhwc)?.id,
+                Some(d) => add_conv(g, &format!("{p}.downsample"), x, d, None, Activation::None, Layout::Nhwc, fd)?.id,
                 None => x.id,
             };
-            let y1 = add_conv(g, &format!("{p}.conv1"), x, &blk.conv1, None, Activation::Relu, Layout::Nhwc)?;
-            let y2 = add_conv(g, &format!("{p}.conv2"), y1, &blk.conv2, None, Activation::Relu, Layout::Nhwc)?;
-            x = add_conv(g, &format!("{p}.conv3"), y2, &blk.conv3, Some(shortcut), Activation::Relu, Layout::Nhwc)?;
+            let y1 = add_conv(g, &format!("{p}.conv1"), x, &blk.conv1, None, Activation::Relu, Layout::Nhwc, fd)?;
+            let y2 = add_conv(g, &format!("{p}.conv2"), y1, &blk.conv2, None, Activation::Relu, Layout::Nhwc, fd)?;
+            x = add_conv(g, &format!("{p}.conv3"), y2, &blk.conv3, Some(shortcut), Activation::Relu, Layout::Nhwc, fd)?;
         }
     }
     Ok(x)

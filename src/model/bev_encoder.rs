@@ -32,6 +32,7 @@ use crate::kernels::elementwise::add;
 use crate::kernels::matmul::{linear, linear_residual, Activation};
 use crate::kernels::norm::layer_norm;
 use crate::kernels::permute::permute;
+use crate::model::Precision;
 use crate::model::geometry::{self, CameraGeometry, BEV_H, BEV_W, NUM_ANCHORS, NUM_CAMS, NUM_QUERIES};
 use crate::tensor::{DType, GpuTensor};
 use crate::weights::Weights;
@@ -124,12 +125,20 @@ fn get<'a>(w: &'a Weights, name: &str, shape: &[usize]) -> Result<Cow<'a, [f32]>
 }
 
 fn up(ctx: &GpuContext, name: &str, shape: &[usize], data: &[f32]) -> Result<GpuTensor> {
-    GpuTensor::from_f32(ctx, name, shape, data, DType::F32)
+    up_as(ctx, name, shape, data, DType::F32)
+}
+
+fn up_as(ctx: &GpuContext, name: &str, shape: &[usize], data: &[f32], dtype: DType) -> Result<GpuTensor> {
+    GpuTensor::from_f32(ctx, name, shape, data, dtype)
 }
 
 fn load_key(ctx: &GpuContext, w: &Weights, name: &str, shape: &[usize]) -> Result<GpuTensor> {
+    load_key_as(ctx, w, name, shape, DType::F32)
+}
+
+fn load_key_as(ctx: &GpuContext, w: &Weights, name: &str, shape: &[usize], dtype: DType) -> Result<GpuTensor> {
     let d = get(w, name, shape)?;
-    up(ctx, name, shape, &d)
+    up_as(ctx, name, shape, &d, dtype)
 }
 
 /// The columns [c0, c0 + n) of a row-major [rows, cols] matrix.
@@ -142,6 +151,15 @@ impl EncoderWeights {
     /// `transformer.{level_embeds, cams_embeds, can_bus_mlp.*}` and the 78
     /// `transformer.encoder.layers.{l}.*` keys (bev-encoder.md §11.3–§11.5).
     pub fn load(ctx: &GpuContext, w: &Weights) -> Result<Self> {
+        Self::load_as(ctx, w, Precision::F32)
+    }
+
+    /// [`EncoderWeights::load`] with the linear weight matrices stored in `precision`'s weight
+    /// type. Biases, norms, embeddings and positional tables stay f32 (they join the f32
+    /// activations directly).
+    pub fn load_as(ctx: &GpuContext, w: &Weights, precision: Precision) -> Result<Self> {
+        let wd = precision.weight_dtype();
+        let load_matrix = |name: &str, shape: &[usize]| load_key_as(ctx, w, name, shape, wd);
         let bev_embedding = load_key(ctx, w, "pts_bbox_head.bev_embedding.weight", &[NUM_QUERIES, EMBED])?;
         let row = get(w, "pts_bbox_head.positional_encoding.row_embed.weight", &[BEV_H, EMBED / 2])?;
         let col = get(w, "pts_bbox_head.positional_encoding.col_embed.weight", &[BEV_W, EMBED / 2])?;
@@ -152,9 +170,9 @@ impl EncoderWeights {
         let cl: Vec<f32> = (0..NUM_CAMS).flat_map(|c| (0..EMBED).map(move |k| (c, k))).map(|(c, k)| cams[c * EMBED + k] + level[k]).collect();
         let cam_level = up(ctx, "cams_embeds + level_embeds[0]", &[NUM_CAMS, 1, 1, EMBED], &cl)?;
         let m = format!("{T}.can_bus_mlp");
-        let can_w0 = load_key(ctx, w, &format!("{m}.0.weight"), &[128, 18])?;
+        let can_w0 = load_matrix(&format!("{m}.0.weight"), &[128, 18])?;
         let can_b0 = load_key(ctx, w, &format!("{m}.0.bias"), &[128])?;
-        let can_w2 = load_key(ctx, w, &format!("{m}.2.weight"), &[EMBED, 128])?;
+        let can_w2 = load_matrix(&format!("{m}.2.weight"), &[EMBED, 128])?;
         let can_b2 = load_key(ctx, w, &format!("{m}.2.bias"), &[EMBED])?;
         let can_ln_g = load_key(ctx, w, &format!("{m}.norm.weight"), &[EMBED])?;
         let can_ln_b = load_key(ctx, w, &format!("{m}.norm.bias"), &[EMBED])?;
@@ -171,8 +189,8 @@ impl EncoderWeights {
             let wq = columns(&stacked, OFFLOG, 2 * EMBED, EMBED, EMBED);
             let mut b = get(w, &k("attentions.0.sampling_offsets.bias"), &[128])?.to_vec();
             b.extend_from_slice(&get(w, &k("attentions.0.attention_weights.bias"), &[64])?);
-            let tsa_offlog_w_value = up(ctx, &k("tsa offlog (value half)"), &[OFFLOG, EMBED], &wv)?;
-            let tsa_offlog_w_query = up(ctx, &k("tsa offlog (query half)"), &[OFFLOG, EMBED], &wq)?;
+            let tsa_offlog_w_value = up_as(ctx, &k("tsa offlog (value half)"), &[OFFLOG, EMBED], &wv, wd)?;
+            let tsa_offlog_w_query = up_as(ctx, &k("tsa offlog (query half)"), &[OFFLOG, EMBED], &wq, wd)?;
             let tsa_offlog_b = up(ctx, &k("tsa offlog bias"), &[OFFLOG], &b)?;
             // SCA: stack → [192, 256].
             let d = "attentions.1.deformable_attention";
@@ -190,19 +208,19 @@ impl EncoderWeights {
                 tsa_offlog_w_value,
                 tsa_offlog_w_query,
                 tsa_offlog_b,
-                tsa_value_w: load_key(ctx, w, &k("attentions.0.value_proj.weight"), &[EMBED, EMBED])?,
+                tsa_value_w: load_matrix(&k("attentions.0.value_proj.weight"), &[EMBED, EMBED])?,
                 tsa_value_b: load_key(ctx, w, &k("attentions.0.value_proj.bias"), &[EMBED])?,
-                tsa_out_w: load_key(ctx, w, &k("attentions.0.output_proj.weight"), &[EMBED, EMBED])?,
+                tsa_out_w: load_matrix(&k("attentions.0.output_proj.weight"), &[EMBED, EMBED])?,
                 tsa_out_b: load_key(ctx, w, &k("attentions.0.output_proj.bias"), &[EMBED])?,
-                sca_offlog_w: up(ctx, &k("sca offlog"), &[OFFLOG, EMBED], &s)?,
+                sca_offlog_w: up_as(ctx, &k("sca offlog"), &[OFFLOG, EMBED], &s, wd)?,
                 sca_offlog_b: up(ctx, &k("sca offlog bias"), &[OFFLOG], &sb)?,
-                sca_value_w: load_key(ctx, w, &k(&format!("{d}.value_proj.weight")), &[EMBED, EMBED])?,
+                sca_value_w: load_matrix(&k(&format!("{d}.value_proj.weight")), &[EMBED, EMBED])?,
                 sca_value_b: load_key(ctx, w, &k(&format!("{d}.value_proj.bias")), &[EMBED])?,
-                sca_out_w: load_key(ctx, w, &k("attentions.1.output_proj.weight"), &[EMBED, EMBED])?,
+                sca_out_w: load_matrix(&k("attentions.1.output_proj.weight"), &[EMBED, EMBED])?,
                 sca_out_b: load_key(ctx, w, &k("attentions.1.output_proj.bias"), &[EMBED])?,
-                ffn0_w: load_key(ctx, w, &k("ffns.0.layers.0.0.weight"), &[FFN_DIM, EMBED])?,
+                ffn0_w: load_matrix(&k("ffns.0.layers.0.0.weight"), &[FFN_DIM, EMBED])?,
                 ffn0_b: load_key(ctx, w, &k("ffns.0.layers.0.0.bias"), &[FFN_DIM])?,
-                ffn1_w: load_key(ctx, w, &k("ffns.0.layers.1.weight"), &[EMBED, FFN_DIM])?,
+                ffn1_w: load_matrix(&k("ffns.0.layers.1.weight"), &[EMBED, FFN_DIM])?,
                 ffn1_b: load_key(ctx, w, &k("ffns.0.layers.1.bias"), &[EMBED])?,
                 norms: [norm(0)?, norm(1)?, norm(2)?],
             });

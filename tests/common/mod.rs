@@ -90,3 +90,12 @@ pub fn assert_close(what: &str, got: &[f32], want: &[f32], bound: f64) {
     let e = rel_error(got, want);
     assert!(e < bound, "{what}: relative error {e:e} >= {bound:e}");
 }
+
+/// `v` as a tensor of `dtype` holds it: rounded to f16 (round to nearest even) for F16, as is for
+/// F32. CPU references of f16 kernels take their inputs through this.
+pub fn as_stored(v: &[f32], dtype: ssr_gpu::tensor::DType) -> Vec<f32> {
+    match dtype {
+        ssr_gpu::tensor::DType::F32 => v.to_vec(),
+        ssr_gpu::tensor::DType::F16 => v.iter().map(|&x| half::f16::from_f32(x).to_f32()).collect(),
+    }
+}
