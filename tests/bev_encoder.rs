@@ -6,7 +6,7 @@
 //!   on the stored query subsample, hit_count in full).
 //! * `frame1_no_history_matches_golden`: the whole encoder on the golden frame-1 img_feats (stored
 //!   in full): can_bus_mlp, q0, layer-0 TSA/SCA outputs, bev_layer0, bev_layer1, bev on the stored
-//!   rows (every 37th query).
+//!   rows (every 37th query; the stride is read from the golden's index).
 //! * `frames_1_2_3_with_backbone` (`#[ignore]`, heavy): frame 2's golden img_feats are
 //!   channel-subsampled, so frame 2 (history, prev_bev = the GPU's own frame-1 B_t) and frame 3
 //!   (scene reset) run the GPU backbone + FPN (src/model/backbone.rs) in the same graph. Run with
@@ -27,7 +27,6 @@ use ssr_gpu::synthetic::{self, FrameData, Recipe};
 use ssr_gpu::tensor::DType;
 use ssr_gpu::weights::{LoadOptions, Weights};
 
-const STRIDE: usize = 37;
 
 struct Case {
     recipe: Recipe,
@@ -75,9 +74,20 @@ fn golden_f64(name: &str) -> Vec<f64> {
     golden_raw(name).chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect()
 }
 
-/// Rows 0, 37, 74, ... of a [10000, c] tensor.
+/// The query stride of the golden's row subsamples (its index metadata; the same for every
+/// [10000, c] tensor and for the query axis of the sampling tensors).
+fn query_stride() -> usize {
+    golden_stride("frame1.bev")
+}
+
+fn golden_stride(key: &str) -> usize {
+    let index: serde_json::Value = serde_json::from_str(&case().golden.metadata()["index"]).expect("golden index");
+    index[key]["stride"].as_u64().unwrap_or_else(|| panic!("{key}: no stride in the golden index")) as usize
+}
+
+/// Rows 0, s, 2s, ... (s = `query_stride()`) of a [10000, c] tensor.
 fn subsample_rows(full: &[f32], c: usize) -> Vec<f32> {
-    (0..NUM_QUERIES).step_by(STRIDE).flat_map(|q| full[q * c..(q + 1) * c].iter().copied()).collect()
+    (0..NUM_QUERIES).step_by(query_stride()).flat_map(|q| full[q * c..(q + 1) * c].iter().copied()).collect()
 }
 
 fn compare(what: &str, got: &[f32], want: &[f32]) -> f64 {
@@ -109,7 +119,11 @@ fn geometry_and_state_match_golden() {
 
     // point_sampling of frame 1 (f32) against the golden.
     let geo = geometry::point_sampling(&c.frames[0].lidar2img, 384, 640);
-    let rows: Vec<usize> = (0..NUM_QUERIES).step_by(STRIDE).collect();
+    let stride = query_stride();
+    for key in ["frame1.reference_points_cam", "frame1.bev_mask"] {
+        assert_eq!(golden_stride(key), stride, "{key}: query stride");
+    }
+    let rows: Vec<usize> = (0..NUM_QUERIES).step_by(stride).collect();
     let want_rpc = golden_f32("frame1.reference_points_cam");
     let want_mask = golden_raw("frame1.bev_mask");
     let mut got_rpc = Vec::new();
