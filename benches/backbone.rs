@@ -71,10 +71,14 @@ fn bench_shapes(c: &mut Criterion, ctx: &GpuContext, registry: &KernelRegistry) 
         let out = if name.contains("nchw") { Layout::Nchw } else { Layout::Nhwc };
         let act = if name.starts_with("fpn") { Activation::None } else { Activation::Relu };
         conv2d(&mut g, "y", fm, wt, Some(b), r, Conv2dOptions::square(k, stride, pad).act(act).output(out)).unwrap();
-        let flops: u64 = g.ops().iter().map(|o| match &o.kind {
-            ssr_gpu::graph::OpKind::Dispatch(d) => d.flops,
-            _ => 0,
-        }).sum();
+        let flops: u64 = g
+            .ops()
+            .iter()
+            .map(|o| match &o.kind {
+                ssr_gpu::graph::OpKind::Dispatch(d) => d.flops,
+                _ => 0,
+            })
+            .sum();
         let plan = g.compile(ctx, registry).unwrap();
         let xv = fill(n * h * w * cin, 1);
         let wv = fill(cout * k * k * cin, 2);
@@ -108,10 +112,8 @@ fn bench_shapes(c: &mut Criterion, ctx: &GpuContext, registry: &KernelRegistry) 
 /// A weights file with only the backbone and neck keys (values irrelevant for timing).
 fn backbone_weights_file(dir: &std::path::Path) -> std::path::PathBuf {
     let path = dir.join("backbone.safetensors");
-    let keys: Vec<_> = model_keys()
-        .into_iter()
-        .filter(|k| matches!(k.group, KeyGroup::Backbone | KeyGroup::Neck))
-        .collect();
+    let keys: Vec<_> =
+        model_keys().into_iter().filter(|k| matches!(k.group, KeyGroup::Backbone | KeyGroup::Neck)).collect();
     let data: Vec<Vec<u8>> = keys
         .iter()
         .enumerate()

@@ -59,7 +59,12 @@ fn bench(c: &mut Criterion) {
         inputs.push(("prev_bev", &prev));
         plan.run(&ctx, &inputs).unwrap();
         let flops = encoder_flops(history, pairs);
-        eprintln!("history={history}: {:.2} GFLOP, {:.0} MB compulsory traffic per frame ({pairs} hit pairs), plan {:?}", flops as f64 / 1e9, bytes as f64 / 1e6, plan.stats());
+        eprintln!(
+            "history={history}: {:.2} GFLOP, {:.0} MB compulsory traffic per frame ({pairs} hit pairs), plan {:?}",
+            flops as f64 / 1e9,
+            bytes as f64 / 1e6,
+            plan.stats()
+        );
         group.throughput(Throughput::Elements(flops));
         let name = if history { "frame_with_history" } else { "frame_no_history" };
         group.bench_function(name, |b| b.iter(|| plan.run(&ctx, &inputs).unwrap()));

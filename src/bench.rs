@@ -118,7 +118,11 @@ pub fn run(engine: &Engine, frames: &[Frame], opts: &BenchOptions, engine_build_
     Ok(BenchReport {
         adapter: ctx.adapter_info.name.clone(),
         backend: format!("{:?}", ctx.adapter_info.backend),
-        timing: if timestamps { "GPU timestamps per stage; wall clock per frame" } else { "wall clock only (no timestamp queries)" },
+        timing: if timestamps {
+            "GPU timestamps per stage; wall clock per frame"
+        } else {
+            "wall clock only (no timestamp queries)"
+        },
         engine_build_ms,
         first_frame_ms,
         frames: wall.len(),
@@ -136,7 +140,11 @@ impl BenchReport {
         use std::fmt::Write as _;
         let mut s = String::new();
         let _ = writeln!(s, "adapter: {} ({})", self.adapter, self.backend);
-        let _ = writeln!(s, "engine build {:.0} ms, first frame (incl. graph compile) {:.0} ms", self.engine_build_ms, self.first_frame_ms);
+        let _ = writeln!(
+            s,
+            "engine build {:.0} ms, first frame (incl. graph compile) {:.0} ms",
+            self.engine_build_ms, self.first_frame_ms
+        );
         let _ = writeln!(
             s,
             "{} frames: median {:.2} ms, p90 {:.2} ms, {:.2} FPS, {:.1} GFLOP/frame ({:.2} GFLOP/s)",
@@ -148,7 +156,11 @@ impl BenchReport {
             self.frame_gflop / (self.median_ms * 1e-3)
         );
         let _ = writeln!(s, "timing: {}", self.timing);
-        let _ = writeln!(s, "{:<28} {:>5} {:>10} {:>9} {:>9} {:>9} {:>8}", "stage", "disp", "GPU ms", "GFLOP", "GFLOP/s", "MB", "GB/s");
+        let _ = writeln!(
+            s,
+            "{:<28} {:>5} {:>10} {:>9} {:>9} {:>9} {:>8}",
+            "stage", "disp", "GPU ms", "GFLOP", "GFLOP/s", "MB", "GB/s"
+        );
         for r in &self.stages {
             let _ = writeln!(
                 s,

@@ -162,10 +162,7 @@ fn env_nonempty(name: &str) -> Option<String> {
 }
 
 fn make_instance(backends: wgpu::Backends) -> wgpu::Instance {
-    wgpu::Instance::new(wgpu::InstanceDescriptor {
-        backends,
-        ..wgpu::InstanceDescriptor::new_without_display_handle()
-    })
+    wgpu::Instance::new(wgpu::InstanceDescriptor { backends, ..wgpu::InstanceDescriptor::new_without_display_handle() })
 }
 
 /// All adapters visible on the given backends (both primary and GL when `backends` is `None`).
@@ -229,9 +226,9 @@ impl GpuContext {
                 .join(", ")
         };
         Err(Error::NoAdapter(match name_filter {
-            Some(f) => format!(
-                "no adapter name contains '{f}' (set by --adapter or {ADAPTER_ENV}); adapters seen: {list}"
-            ),
+            Some(f) => {
+                format!("no adapter name contains '{f}' (set by --adapter or {ADAPTER_ENV}); adapters seen: {list}")
+            }
             None => format!(
                 "no GPU adapter found (adapters seen: {list}). On Linux without a GPU install Mesa's \
                  software Vulkan: apt-get install -y mesa-vulkan-drivers libvulkan1"
@@ -334,9 +331,8 @@ impl GpuContext {
             shader_f16: features.contains(wgpu::Features::SHADER_F16),
             subgroups: features.contains(wgpu::Features::SUBGROUP),
             timestamps: features.contains(wgpu::Features::TIMESTAMP_QUERY),
-            timestamps_inside_passes: features.contains(
-                wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES,
-            ),
+            timestamps_inside_passes: features
+                .contains(wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES),
             pipeline_cache: features.contains(wgpu::Features::PIPELINE_CACHE),
             max_storage_buffer_binding_size: dl.max_storage_buffer_binding_size,
             max_buffer_size: dl.max_buffer_size,

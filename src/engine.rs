@@ -27,7 +27,9 @@ use crate::model::backbone::{build_backbone, BackboneWeights};
 use crate::model::bev_encoder::{build_bev_encoder, EncoderFrameInputs, EncoderWeights};
 use crate::model::future_predictor::{build_future_predictor, command_onehot, FfpWeights, COMMAND_ONEHOT_INPUT};
 use crate::model::keys::model_keys;
-use crate::model::planning_head::{self as head, build_planning_head, command_index, cumulative_trajectories, HeadWeights, NAVI_GATE_INPUT};
+use crate::model::planning_head::{
+    self as head, build_planning_head, command_index, cumulative_trajectories, HeadWeights, NAVI_GATE_INPUT,
+};
 use crate::model::scene_state::SceneState;
 use crate::tensor::{DType, GpuTensor};
 use crate::weights::{LoadOptions, Weights};
@@ -121,7 +123,10 @@ pub struct Engine {
 
 impl std::fmt::Debug for Engine {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Engine").field("adapter", &self.inner.ctx.describe()).field("future_bev", &self.inner.ffp.is_some()).finish()
+        f.debug_struct("Engine")
+            .field("adapter", &self.inner.ctx.describe())
+            .field("future_bev", &self.inner.ffp.is_some())
+            .finish()
     }
 }
 
@@ -136,7 +141,10 @@ impl Engine {
     pub fn from_weights(w: &Weights, opts: EngineOptions) -> Result<Engine> {
         for d in &opts.dumps {
             if !DUMP_NAMES.contains(&d.as_str()) {
-                return Err(Error::InvalidArgument(format!("unknown dump '{d}'; available: {}", DUMP_NAMES.join(", "))));
+                return Err(Error::InvalidArgument(format!(
+                    "unknown dump '{d}'; available: {}",
+                    DUMP_NAMES.join(", ")
+                )));
             }
         }
         let ctx = GpuContext::new(&opts.device)?;
@@ -162,7 +170,13 @@ impl Engine {
     /// A new session with its own temporal state (starts without history).
     pub fn session(&self) -> Result<Session> {
         let prev_bev = GpuTensor::empty(&self.inner.ctx, "session prev_bev", &[head::N_BEV, head::C], DType::F32)?;
-        Ok(Session { engine: self.inner.clone(), prev_bev, state: SceneState::new(), plans: [None, None], profiling: false })
+        Ok(Session {
+            engine: self.inner.clone(),
+            prev_bev,
+            state: SceneState::new(),
+            plans: [None, None],
+            profiling: false,
+        })
     }
 }
 
@@ -354,14 +368,20 @@ fn take(t: &mut HashMap<String, Vec<f32>>, name: &str) -> Result<Vec<f32>> {
 pub fn validate(frame: &Frame) -> Result<usize> {
     let n: usize = IMG_SHAPE.iter().product();
     if frame.img.len() != n {
-        return Err(Error::InvalidInput(format!("img has {} values, expected {n} for shape {IMG_SHAPE:?}", frame.img.len())));
+        return Err(Error::InvalidInput(format!(
+            "img has {} values, expected {n} for shape {IMG_SHAPE:?}",
+            frame.img.len()
+        )));
     }
     if let Some(i) = frame.img.iter().position(|v| !v.is_finite()) {
         return Err(Error::InvalidInput(format!("img[{i}] is {} (must be finite)", frame.img[i])));
     }
     for (c, m) in frame.lidar2img.iter().enumerate() {
         if let Some(i) = m.iter().position(|v| !v.is_finite()) {
-            return Err(Error::InvalidInput(format!("lidar2img of camera {c}, element {i} is {} (must be finite)", m[i])));
+            return Err(Error::InvalidInput(format!(
+                "lidar2img of camera {c}, element {i} is {} (must be finite)",
+                m[i]
+            )));
         }
     }
     if let Some(i) = frame.can_bus.iter().position(|v| !v.is_finite()) {

@@ -31,7 +31,11 @@ pub enum Error {
     #[error(transparent)]
     Weights(#[from] crate::weights::WeightsError),
     #[error("{context}: {source}")]
-    Io { context: String, #[source] source: std::io::Error },
+    Io {
+        context: String,
+        #[source]
+        source: std::io::Error,
+    },
     #[error("not implemented yet: {0}")]
     NotImplemented(String),
 }

@@ -150,7 +150,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Info { weights, json } => info(&cli.device, weights, json),
         Command::Infer { weights, tensors, scene, out, future_bev, dump, png, quiet } => match scene.as_deref() {
-            Some(dir) if tensors.is_empty() => infer_scene(&cli.device, &weights, dir, &out, future_bev, dump, png, quiet),
+            Some(dir) if tensors.is_empty() => {
+                infer_scene(&cli.device, &weights, dir, &out, future_bev, dump, png, quiet)
+            }
             Some(_) => anyhow::bail!("give either --tensors or --scene, not both"),
             None => infer(&cli.device, &weights, &tensors, None, &out, future_bev, dump),
         },
@@ -158,7 +160,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Bench { weights, tensors, frames, warmup, future_bev, json } => {
             bench(&cli.device, weights, &tensors, frames, warmup, future_bev, json)
         }
-        Command::Eval { weights, predictions, scene, out, png } => eval(&cli.device, weights, predictions, &scene, out, png),
+        Command::Eval { weights, predictions, scene, out, png } => {
+            eval(&cli.device, weights, predictions, &scene, out, png)
+        }
     }
 }
 
@@ -181,7 +185,8 @@ fn infer(
     if tensors.is_empty() {
         anyhow::bail!("`infer` needs --tensors F1.safetensors [F2 …] (or --scene DIR)");
     }
-    std::fs::create_dir_all(out).map_err(|e| anyhow::anyhow!("cannot create output directory {}: {e}", out.display()))?;
+    std::fs::create_dir_all(out)
+        .map_err(|e| anyhow::anyhow!("cannot create output directory {}: {e}", out.display()))?;
     let dump: Vec<String> = dump.into_iter().map(|d| d.trim().to_string()).filter(|d| !d.is_empty()).collect();
     let opts = EngineOptions { device: dev.options()?, future_bev, dumps: dump };
     let t0 = std::time::Instant::now();
@@ -211,10 +216,17 @@ fn infer(
 
 /// `demo`: the bundled scene (found next to the sources or the working directory) through
 /// `infer --scene … --png`, with synthetic weights when none are given.
-fn demo(dev: &DeviceArgs, weights: Option<PathBuf>, scene: Option<PathBuf>, out: &std::path::Path, quiet: bool) -> anyhow::Result<()> {
+fn demo(
+    dev: &DeviceArgs,
+    weights: Option<PathBuf>,
+    scene: Option<PathBuf>,
+    out: &std::path::Path,
+    quiet: bool,
+) -> anyhow::Result<()> {
     let scene = match scene {
         Some(s) => s,
-        None => find_repo_file("assets/demo_scene").ok_or_else(|| anyhow::anyhow!("bundled scene assets/demo_scene not found; pass --scene DIR"))?,
+        None => find_repo_file("assets/demo_scene")
+            .ok_or_else(|| anyhow::anyhow!("bundled scene assets/demo_scene not found; pass --scene DIR"))?,
     };
     let (weights, _tmp) = weights_or_synthetic(weights, quiet)?;
     infer_scene(dev, &weights, &scene, out, false, Vec::new(), true, quiet)
@@ -250,7 +262,8 @@ fn weights_or_synthetic(weights: Option<PathBuf>, quiet: bool) -> anyhow::Result
              and pass --weights weights/ssr.safetensors (or set SSR_GPU_WEIGHTS)."
         );
     }
-    ssr_gpu::synthetic::write_weights_safetensors(&recipe, &w).map_err(|e| anyhow::anyhow!("writing {}: {e}", w.display()))?;
+    ssr_gpu::synthetic::write_weights_safetensors(&recipe, &w)
+        .map_err(|e| anyhow::anyhow!("writing {}: {e}", w.display()))?;
     Ok((w, Some(guard)))
 }
 
@@ -274,7 +287,13 @@ fn bench(
             .filter(|f| f.name == "frame1" || f.name == "frame2")
             .map(|f| {
                 let d = ssr_gpu::synthetic::generate_frame(f, recipe.seed).map_err(|e| anyhow::anyhow!(e))?;
-                Ok(Frame { img: d.img, lidar2img: d.lidar2img, can_bus: d.can_bus, command: d.command, scene_token: Some(d.scene_token) })
+                Ok(Frame {
+                    img: d.img,
+                    lidar2img: d.lidar2img,
+                    can_bus: d.can_bus,
+                    command: d.command,
+                    scene_token: Some(d.scene_token),
+                })
             })
             .collect::<anyhow::Result<_>>()?
     } else {
@@ -313,9 +332,9 @@ fn infer_scene(
     png: bool,
     quiet: bool,
 ) -> anyhow::Result<()> {
-    use std::io::IsTerminal;
     use ssr_gpu::engine::{Engine, EngineOptions};
     use ssr_gpu::io::{scene::Scene, scene_run::run_scene};
+    use std::io::IsTerminal;
     let scene = Scene::load(dir)?;
     let dump: Vec<String> = dump.into_iter().map(|d| d.trim().to_string()).filter(|d| !d.is_empty()).collect();
     let opts = EngineOptions { device: dev.options()?, future_bev, dumps: dump };
@@ -345,7 +364,13 @@ fn infer_scene(
             None => {
                 println!("{line}");
                 if !quiet {
-                    eprintln!("frame {}/{n} {} ({}): {:.0} ms", r.index + 1, r.token, r.command, r.load_ms + r.run_ms + r.write_ms);
+                    eprintln!(
+                        "frame {}/{n} {} ({}): {:.0} ms",
+                        r.index + 1,
+                        r.token,
+                        r.command,
+                        r.load_ms + r.run_ms + r.write_ms
+                    );
                 }
             }
         }
@@ -354,7 +379,12 @@ fn infer_scene(
         b.finish_and_clear();
     }
     if !quiet {
-        eprintln!("{} frames -> {} (results.jsonl, predictions.json{})", reports.len(), out.display(), if png { ", PNGs" } else { "" });
+        eprintln!(
+            "{} frames -> {} (results.jsonl, predictions.json{})",
+            reports.len(),
+            out.display(),
+            if png { ", PNGs" } else { "" }
+        );
     }
     Ok(())
 }
@@ -445,7 +475,11 @@ fn eval(
 
 /// `eval --weights`: one engine, a fresh session per scene directory (temporal state never crosses
 /// scene files), the selected plan of every frame.
-fn predict_scenes(dev: &DeviceArgs, weights: &std::path::Path, scenes: &[PathBuf]) -> anyhow::Result<ssr_gpu::eval::Predictions> {
+fn predict_scenes(
+    dev: &DeviceArgs,
+    weights: &std::path::Path,
+    scenes: &[PathBuf],
+) -> anyhow::Result<ssr_gpu::eval::Predictions> {
     use ssr_gpu::engine::{Engine, EngineOptions};
     use ssr_gpu::io::{preprocess::load_frame, scene::Scene};
     let engine = Engine::new(weights, EngineOptions { device: dev.options()?, ..Default::default() })?;
@@ -457,9 +491,21 @@ fn predict_scenes(dev: &DeviceArgs, weights: &std::path::Path, scenes: &[PathBuf
             let token = scene.frames[i].token.clone();
             let lf = load_frame(&scene, i, false)?;
             let o = session.run(&lf.frame).map_err(|e| anyhow::anyhow!("{}: frame {token:?}: {e}", dir.display()))?;
-            anyhow::ensure!(o.trajectory.len() == 12, "frame {token:?}: the engine returned {} trajectory values, expected 12", o.trajectory.len());
-            let traj: [[f64; 2]; 6] = std::array::from_fn(|t| [o.trajectory[2 * t] as f64, o.trajectory[2 * t + 1] as f64]);
-            eprintln!("{} frame {}/{} {token}: plan end ({:.2}, {:.2}) m", dir.display(), i + 1, scene.frames.len(), traj[5][0], traj[5][1]);
+            anyhow::ensure!(
+                o.trajectory.len() == 12,
+                "frame {token:?}: the engine returned {} trajectory values, expected 12",
+                o.trajectory.len()
+            );
+            let traj: [[f64; 2]; 6] =
+                std::array::from_fn(|t| [o.trajectory[2 * t] as f64, o.trajectory[2 * t + 1] as f64]);
+            eprintln!(
+                "{} frame {}/{} {token}: plan end ({:.2}, {:.2}) m",
+                dir.display(),
+                i + 1,
+                scene.frames.len(),
+                traj[5][0],
+                traj[5][1]
+            );
             preds.order.push(token.clone());
             preds.by_token.insert(token, traj);
         }

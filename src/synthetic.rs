@@ -84,24 +84,13 @@ impl Check {
         let got = checksum(values);
         let tol = 1e-9 * self.sum.abs().max(self.abs_sum).max(f64::MIN_POSITIVE);
         if (got.sum - self.sum).abs() > tol {
-            return Err(format!(
-                "sum {} != expected {} (tol {tol:e})",
-                got.sum, self.sum
-            ));
+            return Err(format!("sum {} != expected {} (tol {tol:e})", got.sum, self.sum));
         }
         if (got.abs_sum - self.abs_sum).abs() > tol {
-            return Err(format!(
-                "abs_sum {} != expected {}",
-                got.abs_sum, self.abs_sum
-            ));
+            return Err(format!("abs_sum {} != expected {}", got.abs_sum, self.abs_sum));
         }
-        if got.first.len() != self.first.len()
-            || got.first.iter().zip(&self.first).any(|(a, b)| a != b)
-        {
-            return Err(format!(
-                "first values {:?} != expected {:?}",
-                got.first, self.first
-            ));
+        if got.first.len() != self.first.len() || got.first.iter().zip(&self.first).any(|(a, b)| a != b) {
+            return Err(format!("first values {:?} != expected {:?}", got.first, self.first));
         }
         Ok(())
     }
@@ -203,12 +192,7 @@ impl Recipe {
             }
             if let Some(b) = &w.base {
                 if b.len() != w.numel() {
-                    return Err(format!(
-                        "recipe: {}: base has {} values, numel {}",
-                        w.name,
-                        b.len(),
-                        w.numel()
-                    ));
+                    return Err(format!("recipe: {}: base has {} values, numel {}", w.name, b.len(), w.numel()));
                 }
             }
         }
@@ -280,11 +264,7 @@ pub fn generate_weights(recipe: &Recipe) -> Vec<GeneratedTensor> {
         .map(|e| GeneratedTensor {
             name: e.name.clone(),
             shape: e.shape.clone(),
-            dtype: if e.dtype == "I64" {
-                WeightDType::I64
-            } else {
-                WeightDType::F32
-            },
+            dtype: if e.dtype == "I64" { WeightDType::I64 } else { WeightDType::F32 },
             data: generate_weight(e, recipe.seed),
         })
         .collect()
@@ -297,9 +277,7 @@ pub fn generate_frame_image(frame: &FrameRecipe, seed: u64) -> Vec<f32> {
     assert!(gh >= 2 && gw >= 2, "image grid must be at least 2 x 2");
     let base = key_base(seed, &frame.img.key);
     let (lo, hi) = (frame.img.lo, frame.img.hi);
-    let g: Vec<f64> = (0..nc * nch * gh * gw)
-        .map(|k| lo + (hi - lo) * uniform(base, k as u64))
-        .collect();
+    let g: Vec<f64> = (0..nc * nch * gh * gw).map(|k| lo + (hi - lo) * uniform(base, k as u64)).collect();
     let ys: Vec<(usize, f64)> = (0..CONTENT_H)
         .map(|y| {
             let sy = (y * (gh - 1)) as f64 / 359.0;
@@ -324,8 +302,7 @@ pub fn generate_frame_image(frame: &FrameRecipe, seed: u64) -> Vec<f32> {
                 let g01 = gp[y0 * gw + x0 + 1];
                 let g10 = gp[(y0 + 1) * gw + x0];
                 let g11 = gp[(y0 + 1) * gw + x0 + 1];
-                let v =
-                    (1.0 - fy) * ((1.0 - fx) * g00 + fx * g01) + fy * ((1.0 - fx) * g10 + fx * g11);
+                let v = (1.0 - fy) * ((1.0 - fx) * g00 + fx * g01) + fy * ((1.0 - fx) * g10 + fx * g11);
                 op[y * IMG_W + x] = v as f32;
             }
         }
@@ -363,16 +340,8 @@ pub fn generate_frame(frame: &FrameRecipe, seed: u64) -> Result<FrameData, Strin
             }
         }
     }
-    let can_bus: [f64; 18] = frame
-        .can_bus
-        .as_slice()
-        .try_into()
-        .map_err(|_| err("can_bus must have 18 values"))?;
-    let command: [f32; 3] = frame
-        .command
-        .as_slice()
-        .try_into()
-        .map_err(|_| err("command must have 3 values"))?;
+    let can_bus: [f64; 18] = frame.can_bus.as_slice().try_into().map_err(|_| err("can_bus must have 18 values"))?;
+    let command: [f32; 3] = frame.command.as_slice().try_into().map_err(|_| err("command must have 3 values"))?;
     if frame.img.grid[0] != 6 || frame.img.grid[1] != 3 {
         return Err(err("image grid must be [6, 3, GH, GW]"));
     }
@@ -404,31 +373,20 @@ pub fn write_weights_safetensors(recipe: &Recipe, path: &Path) -> Result<(), Str
         .map(|t| match t.dtype {
             WeightDType::F32 => (t.name, Dtype::F32, t.shape, le_bytes_f32(&t.data)),
             WeightDType::I64 => {
-                let b = t
-                    .data
-                    .iter()
-                    .flat_map(|&x| (x as i64).to_le_bytes())
-                    .collect();
+                let b = t.data.iter().flat_map(|&x| (x as i64).to_le_bytes()).collect();
                 (t.name, Dtype::I64, t.shape, b)
             }
         })
         .collect();
     let mut views = Vec::with_capacity(bytes.len());
     for (name, dt, shape, b) in &bytes {
-        views.push((
-            name.clone(),
-            TensorView::new(*dt, shape.clone(), b).map_err(|e| format!("{name}: {e}"))?,
-        ));
+        views.push((name.clone(), TensorView::new(*dt, shape.clone(), b).map_err(|e| format!("{name}: {e}"))?));
     }
     // One metadata key only (safetensors keeps metadata in a hash map: several keys would make
     // the byte layout vary); same value as tools/make_case.py writes.
     let mut meta = HashMap::new();
-    meta.insert(
-        "synthetic".to_string(),
-        format!("{}; seed {}", recipe.generator, recipe.seed),
-    );
-    safetensors::tensor::serialize_to_file(views, Some(meta), path)
-        .map_err(|e| format!("{}: {e}", path.display()))
+    meta.insert("synthetic".to_string(), format!("{}; seed {}", recipe.generator, recipe.seed));
+    safetensors::tensor::serialize_to_file(views, Some(meta), path).map_err(|e| format!("{}: {e}", path.display()))
 }
 
 /// Write a frame bundle (io.md §2): img F32, lidar2img F64, can_bus F64, command F32,
@@ -443,27 +401,14 @@ pub fn write_frame_safetensors(frame: &FrameData, path: &Path) -> Result<(), Str
     let cmd = le_bytes_f32(&frame.command);
     let e = |x: safetensors::SafeTensorError| x.to_string();
     let views = vec![
-        (
-            "img".to_string(),
-            TensorView::new(Dtype::F32, vec![6, 3, IMG_H, IMG_W], &img).map_err(e)?,
-        ),
-        (
-            "lidar2img".to_string(),
-            TensorView::new(Dtype::F64, vec![6, 4, 4], &l2i).map_err(e)?,
-        ),
-        (
-            "can_bus".to_string(),
-            TensorView::new(Dtype::F64, vec![18], &cb).map_err(e)?,
-        ),
-        (
-            "command".to_string(),
-            TensorView::new(Dtype::F32, vec![3], &cmd).map_err(e)?,
-        ),
+        ("img".to_string(), TensorView::new(Dtype::F32, vec![6, 3, IMG_H, IMG_W], &img).map_err(e)?),
+        ("lidar2img".to_string(), TensorView::new(Dtype::F64, vec![6, 4, 4], &l2i).map_err(e)?),
+        ("can_bus".to_string(), TensorView::new(Dtype::F64, vec![18], &cb).map_err(e)?),
+        ("command".to_string(), TensorView::new(Dtype::F32, vec![3], &cmd).map_err(e)?),
     ];
     let mut meta = HashMap::new();
     meta.insert("scene_token".to_string(), frame.scene_token.clone());
-    safetensors::tensor::serialize_to_file(views, Some(meta), path)
-        .map_err(|e| format!("{}: {e}", path.display()))
+    safetensors::tensor::serialize_to_file(views, Some(meta), path).map_err(|e| format!("{}: {e}", path.display()))
 }
 
 #[cfg(test)]
@@ -496,10 +441,7 @@ mod tests {
         assert_eq!(bits(b, 0), 7082521380471133783);
         assert_eq!(bits(b, 1), 9798912900973944299);
         assert_eq!(bits(b, 2), 5701865768674415990);
-        assert_eq!(
-            uniform(b, 0),
-            (7082521380471133783u64 >> 40) as f64 / 16_777_216.0
-        );
+        assert_eq!(uniform(b, 0), (7082521380471133783u64 >> 40) as f64 / 16_777_216.0);
     }
 
     #[test]
@@ -519,21 +461,9 @@ mod tests {
             let want = ([10.0, 20.0, 30.0][i] + (-1.0 + 2.0 * uniform(b, i as u64))) as f32;
             assert_eq!(v[i], want);
         }
-        let c = WeightEntry {
-            lo: 0.25,
-            hi: 0.25,
-            base: None,
-            ..e.clone()
-        };
+        let c = WeightEntry { lo: 0.25, hi: 0.25, base: None, ..e.clone() };
         assert!(generate_weight(&c, 3).iter().all(|&x| x == 0.25));
-        let i = WeightEntry {
-            dtype: "I64".into(),
-            lo: 5.0,
-            hi: 5.0,
-            base: None,
-            shape: vec![],
-            ..e
-        };
+        let i = WeightEntry { dtype: "I64".into(), lo: 5.0, hi: 5.0, base: None, shape: vec![], ..e };
         assert_eq!(generate_weight(&i, 3), vec![5.0]);
     }
 
@@ -550,9 +480,6 @@ mod tests {
         let mut w = v;
         w[0] = 1.5;
         w[4] = 7.5;
-        assert!(
-            c.verify(&w).is_err(),
-            "first values must be exact even when the sum matches"
-        );
+        assert!(c.verify(&w).is_err(), "first values must be exact even when the sum matches");
     }
 }

@@ -34,9 +34,8 @@ pub fn padded_bytes(n_bytes: usize) -> u64 {
     (n_bytes.max(16) as u64).div_ceil(16) * 16
 }
 
-pub(crate) const STORAGE_USAGE: wgpu::BufferUsages = wgpu::BufferUsages::STORAGE
-    .union(wgpu::BufferUsages::COPY_DST)
-    .union(wgpu::BufferUsages::COPY_SRC);
+pub(crate) const STORAGE_USAGE: wgpu::BufferUsages =
+    wgpu::BufferUsages::STORAGE.union(wgpu::BufferUsages::COPY_DST).union(wgpu::BufferUsages::COPY_SRC);
 
 /// A tensor resident on the GPU. Cloning shares the buffer.
 #[derive(Clone, Debug)]
@@ -138,10 +137,9 @@ pub fn encode(data: &[f32], dtype: DType) -> Vec<u8> {
 pub fn decode(bytes: &[u8], dtype: DType, n: usize) -> Vec<f32> {
     match dtype {
         DType::F32 => bytemuck::pod_collect_to_vec::<u8, f32>(&bytes[..n * 4]),
-        DType::F16 => bytemuck::pod_collect_to_vec::<u8, half::f16>(&bytes[..n * 2])
-            .into_iter()
-            .map(f32::from)
-            .collect(),
+        DType::F16 => {
+            bytemuck::pod_collect_to_vec::<u8, half::f16>(&bytes[..n * 2]).into_iter().map(f32::from).collect()
+        }
     }
 }
 

@@ -26,8 +26,7 @@ use crate::model::keys::{KeyGroup, KeySpec};
 pub use safetensors::Dtype;
 
 /// What the user should do about a bad weights file.
-pub const CONVERT_HINT: &str =
-    "convert the released .pth checkpoint with tools/convert_checkpoint.py";
+pub const CONVERT_HINT: &str = "convert the released .pth checkpoint with tools/convert_checkpoint.py";
 
 /// Largest header the safetensors format allows (same limit as the `safetensors` crate).
 pub const MAX_HEADER_SIZE: u64 = 100_000_000;
@@ -44,10 +43,7 @@ pub const MAX_MESSAGE_LINES: usize = 20;
 pub enum WeightsError {
     /// The file could not be opened, measured or mapped.
     #[error("cannot read weights file {}: {source}; check the path", path.display())]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
+    Io { path: PathBuf, source: std::io::Error },
 
     /// The file ends before the end its header declares (cut mid-header or mid-data).
     #[error("weights file {} is truncated: {detail}; re-copy the file or {CONVERT_HINT}", path.display())]
@@ -60,12 +56,7 @@ pub enum WeightsError {
          {CONVERT_HINT}",
         path.display()
     )]
-    HeaderLength {
-        path: PathBuf,
-        declared: u64,
-        available: u64,
-        file_len: u64,
-    },
+    HeaderLength { path: PathBuf, declared: u64, available: u64, file_len: u64 },
 
     /// The header-length field exceeds the safetensors limit (100 MB).
     #[error(
@@ -93,19 +84,11 @@ pub enum WeightsError {
          {CONVERT_HINT}",
         path.display()
     )]
-    DataLayout {
-        path: PathBuf,
-        key: String,
-        detail: String,
-    },
+    DataLayout { path: PathBuf, key: String, detail: String },
 
     /// A tensor with a dtype the engine does not accept.
     #[error("weights file {}: {}; {CONVERT_HINT}", path.display(), self.problem_line())]
-    BadDtype {
-        path: PathBuf,
-        key: String,
-        dtype: String,
-    },
+    BadDtype { path: PathBuf, key: String, dtype: String },
 
     /// Required keys absent from the file (`keys` in key-table order).
     #[error("weights file {}: {}{}", path.display(), self.problem_block(), missing_hint(keys))]
@@ -121,24 +104,14 @@ pub enum WeightsError {
 
     /// A tensor whose shape differs from the key table.
     #[error("weights file {}: {}; {CONVERT_HINT}", path.display(), self.problem_line())]
-    ShapeMismatch {
-        path: PathBuf,
-        key: String,
-        expected: Vec<usize>,
-        found: Vec<usize>,
-    },
+    ShapeMismatch { path: PathBuf, key: String, expected: Vec<usize>, found: Vec<usize> },
 
     /// NaN or ±Inf in a tensor that will be read.
     #[error(
         "weights file {}: {}; the checkpoint is damaged; {CONVERT_HINT}",
         path.display(), self.problem_line()
     )]
-    NonFinite {
-        path: PathBuf,
-        key: String,
-        index: usize,
-        value: String,
-    },
+    NonFinite { path: PathBuf, key: String, index: usize, value: String },
 
     /// [`Weights::get`] of a name that is not in the file.
     #[error("weights file {}: no tensor named `{key}`", path.display())]
@@ -153,10 +126,7 @@ pub enum WeightsError {
         "weights file {}: {} problems found ({}):\n{}\n{CONVERT_HINT}",
         path.display(), self.lines().len(), breakdown(problems), self.problem_block()
     )]
-    Multiple {
-        path: PathBuf,
-        problems: Vec<WeightsError>,
-    },
+    Multiple { path: PathBuf, problems: Vec<WeightsError> },
 }
 
 fn missing_hint(keys: &[String]) -> &'static str {
@@ -176,17 +146,10 @@ fn missing_hint(keys: &[String]) -> &'static str {
 }
 
 fn join_capped(items: &[String], sep: &str) -> String {
-    let shown: Vec<String> = items
-        .iter()
-        .take(MAX_MESSAGE_LINES)
-        .map(|k| format!("`{k}`"))
-        .collect();
+    let shown: Vec<String> = items.iter().take(MAX_MESSAGE_LINES).map(|k| format!("`{k}`")).collect();
     let mut s = shown.join(sep);
     if items.len() > MAX_MESSAGE_LINES {
-        s.push_str(&format!(
-            "{sep}and {} more",
-            items.len() - MAX_MESSAGE_LINES
-        ));
+        s.push_str(&format!("{sep}and {} more", items.len() - MAX_MESSAGE_LINES));
     }
     s
 }
@@ -228,19 +191,14 @@ impl WeightsError {
     /// One line per elementary problem, without the file name.
     fn lines(&self) -> Vec<String> {
         match self {
-            WeightsError::MissingKeys { keys, .. } => {
-                keys.iter().map(|k| format!("missing key `{k}`")).collect()
+            WeightsError::MissingKeys { keys, .. } => keys.iter().map(|k| format!("missing key `{k}`")).collect(),
+            WeightsError::UnexpectedKeys { keys, .. } => {
+                keys.iter().map(|k| format!("unexpected key `{k}` (not part of the SSR model)")).collect()
             }
-            WeightsError::UnexpectedKeys { keys, .. } => keys
-                .iter()
-                .map(|k| format!("unexpected key `{k}` (not part of the SSR model)"))
-                .collect(),
-            WeightsError::Multiple { problems, .. } => {
-                problems.iter().flat_map(|p| p.lines()).collect()
+            WeightsError::Multiple { problems, .. } => problems.iter().flat_map(|p| p.lines()).collect(),
+            WeightsError::BadDtype { .. } | WeightsError::ShapeMismatch { .. } | WeightsError::NonFinite { .. } => {
+                vec![self.problem_line()]
             }
-            WeightsError::BadDtype { .. }
-            | WeightsError::ShapeMismatch { .. }
-            | WeightsError::NonFinite { .. } => vec![self.problem_line()],
             other => vec![other.to_string()],
         }
     }
@@ -251,19 +209,10 @@ impl WeightsError {
                 "tensor `{key}` has dtype {dtype}; accepted are F32, F16, BF16 \
                  (I64 only for *.num_batches_tracked)"
             ),
-            WeightsError::ShapeMismatch {
-                key,
-                expected,
-                found,
-                ..
-            } => format!(
-                "tensor `{key}`: shape mismatch: expected {}, found {}",
-                fmt_shape(expected),
-                fmt_shape(found)
-            ),
-            WeightsError::NonFinite {
-                key, index, value, ..
-            } => {
+            WeightsError::ShapeMismatch { key, expected, found, .. } => {
+                format!("tensor `{key}`: shape mismatch: expected {}, found {}", fmt_shape(expected), fmt_shape(found))
+            }
+            WeightsError::NonFinite { key, index, value, .. } => {
                 format!("tensor `{key}` holds a non-finite value ({value}) at flat index {index}")
             }
             other => other.lines().join("; "),
@@ -276,12 +225,8 @@ impl WeightsError {
         let lines = self.lines();
         let mut s = String::new();
         match self {
-            WeightsError::MissingKeys { keys, .. } => {
-                s.push_str(&format!("{} required key(s) missing:\n", keys.len()))
-            }
-            WeightsError::UnexpectedKeys { keys, .. } => {
-                s.push_str(&format!("{} unexpected key(s):\n", keys.len()))
-            }
+            WeightsError::MissingKeys { keys, .. } => s.push_str(&format!("{} required key(s) missing:\n", keys.len())),
+            WeightsError::UnexpectedKeys { keys, .. } => s.push_str(&format!("{} unexpected key(s):\n", keys.len())),
             _ => {}
         }
         for l in lines.iter().take(MAX_MESSAGE_LINES) {
@@ -290,10 +235,7 @@ impl WeightsError {
             s.push('\n');
         }
         if lines.len() > MAX_MESSAGE_LINES {
-            s.push_str(&format!(
-                "  ... and {} more\n",
-                lines.len() - MAX_MESSAGE_LINES
-            ));
+            s.push_str(&format!("  ... and {} more\n", lines.len() - MAX_MESSAGE_LINES));
         }
         if matches!(self, WeightsError::Multiple { .. }) {
             s.pop(); // the variant's format adds the newline
@@ -341,11 +283,7 @@ impl<'a> WeightView<'a> {
                         return Cow::Borrowed(s);
                     }
                 }
-                Cow::Owned(
-                    data.chunks_exact(4)
-                        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                        .collect(),
-                )
+                Cow::Owned(data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
             }
             Dtype::F16 => {
                 use half::slice::HalfFloatSliceExt;
@@ -363,9 +301,7 @@ impl<'a> WeightView<'a> {
                 )
             }
             Dtype::BF16 => Cow::Owned(
-                data.chunks_exact(2)
-                    .map(|c| f32::from_bits((u16::from_le_bytes([c[0], c[1]]) as u32) << 16))
-                    .collect(),
+                data.chunks_exact(2).map(|c| f32::from_bits((u16::from_le_bytes([c[0], c[1]]) as u32) << 16)).collect(),
             ),
             Dtype::I64 => Cow::Owned(
                 data.chunks_exact(8)
@@ -416,20 +352,12 @@ impl fmt::Display for WeightsSummary {
             "  tensors: {} ({} elements, {} data bytes, file {} bytes)",
             self.tensors, self.elements, self.data_bytes, self.file_bytes
         )?;
-        let dt: Vec<String> = self
-            .per_dtype
-            .iter()
-            .map(|(k, v)| format!("{k}: {v}"))
-            .collect();
+        let dt: Vec<String> = self.per_dtype.iter().map(|(k, v)| format!("{k}: {v}")).collect();
         writeln!(f, "  dtypes: {}", dt.join(", "))?;
         writeln!(
             f,
             "  future feature predictor: {} ({} keys)",
-            if self.future_predictor {
-                "present"
-            } else {
-                "absent"
-            },
+            if self.future_predictor { "present" } else { "absent" },
             self.future_predictor_keys
         )?;
         writeln!(
@@ -468,21 +396,14 @@ pub struct Weights {
 
 impl fmt::Debug for Weights {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.debug_struct("Weights")
-            .field("path", &self.path)
-            .field("tensors", &self.entries.len())
-            .finish()
+        f.debug_struct("Weights").field("path", &self.path).field("tensors", &self.entries.len()).finish()
     }
 }
 
 impl Weights {
     /// Open and validate `path` against `key_table` (normally
     /// [`crate::model::keys::model_keys`]). See the module docs for the rules.
-    pub fn open(
-        path: &Path,
-        key_table: &[KeySpec],
-        opts: &LoadOptions,
-    ) -> Result<Weights, WeightsError> {
+    pub fn open(path: &Path, key_table: &[KeySpec], opts: &LoadOptions) -> Result<Weights, WeightsError> {
         let mut w = Self::open_container(path)?;
         w.check_against(key_table, opts)?;
         Ok(w)
@@ -524,10 +445,10 @@ impl Weights {
 
     /// One tensor.
     pub fn get(&self, name: &str) -> Result<WeightView<'_>, WeightsError> {
-        let &i = self.index.get(name).ok_or_else(|| WeightsError::NotFound {
-            path: self.path.clone(),
-            key: name.to_string(),
-        })?;
+        let &i = self
+            .index
+            .get(name)
+            .ok_or_else(|| WeightsError::NotFound { path: self.path.clone(), key: name.to_string() })?;
         Ok(self.view(&self.entries[i]))
     }
 
@@ -587,9 +508,7 @@ impl Weights {
         if file_len < 8 {
             return Err(WeightsError::Truncated {
                 path: p(),
-                detail: format!(
-                    "the file is {file_len} bytes long, shorter than the 8-byte header-length field"
-                ),
+                detail: format!("the file is {file_len} bytes long, shorter than the 8-byte header-length field"),
             });
         }
         // SAFETY: the map is read-only; as with any memory map, the file must not be modified
@@ -622,18 +541,10 @@ impl Weights {
                     ),
                 });
             }
-            return Err(WeightsError::HeaderLength {
-                path: p(),
-                declared: n,
-                available,
-                file_len,
-            });
+            return Err(WeightsError::HeaderLength { path: p(), declared: n, available, file_len });
         }
         if n > MAX_HEADER_SIZE {
-            return Err(WeightsError::HeaderTooLarge {
-                path: p(),
-                declared: n,
-            });
+            return Err(WeightsError::HeaderTooLarge { path: p(), declared: n });
         }
         let n = n as usize; // <= 100 MB
         let header_end = 8 + n;
@@ -644,8 +555,7 @@ impl Weights {
             path: p(),
             detail: format!("the header is not valid UTF-8 ({e})"),
         })?;
-        let raw = parse_header(text)
-            .map_err(|detail| WeightsError::CorruptHeader { path: p(), detail })?;
+        let raw = parse_header(text).map_err(|detail| WeightsError::CorruptHeader { path: p(), detail })?;
         let mut seen = HashSet::new();
         let mut dups: Vec<String> = Vec::new();
         for (k, _) in &raw {
@@ -654,10 +564,7 @@ impl Weights {
             }
         }
         if !dups.is_empty() {
-            return Err(WeightsError::DuplicateKey {
-                path: p(),
-                keys: dups,
-            });
+            return Err(WeightsError::DuplicateKey { path: p(), keys: dups });
         }
 
         // --- entries ---
@@ -682,11 +589,7 @@ impl Weights {
         let unknown: Vec<WeightsError> = infos
             .iter()
             .filter(|i| i.dtype.is_none())
-            .map(|i| WeightsError::BadDtype {
-                path: p(),
-                key: i.name.clone(),
-                dtype: i.dtype_str.clone(),
-            })
+            .map(|i| WeightsError::BadDtype { path: p(), key: i.name.clone(), dtype: i.dtype_str.clone() })
             .collect();
         if !unknown.is_empty() {
             return Err(combine(path, unknown));
@@ -697,16 +600,9 @@ impl Weights {
         let mut expected_start = 0u64;
         let mut prev: Option<&str> = None;
         for info in &infos {
-            let layout = |detail: String| WeightsError::DataLayout {
-                path: p(),
-                key: info.name.clone(),
-                detail,
-            };
+            let layout = |detail: String| WeightsError::DataLayout { path: p(), key: info.name.clone(), detail };
             if info.end < info.start {
-                return Err(layout(format!(
-                    "data_offsets [{}, {}] end before they start",
-                    info.start, info.end
-                )));
+                return Err(layout(format!("data_offsets [{}, {}] end before they start", info.start, info.end)));
             }
             if info.start < expected_start {
                 return Err(layout(format!(
@@ -723,8 +619,7 @@ impl Weights {
                     info.start,
                     info.end,
                     info.start - expected_start,
-                    prev.map(|s| format!("tensor `{s}`"))
-                        .unwrap_or_else(|| "the header".into())
+                    prev.map(|s| format!("tensor `{s}`")).unwrap_or_else(|| "the header".into())
                 )));
             }
             let dtype = info.dtype.unwrap_or(Dtype::U8);
@@ -744,8 +639,7 @@ impl Weights {
                     have,
                     fmt_shape(&info.shape),
                     dtype,
-                    need.map(|b| b.to_string())
-                        .unwrap_or_else(|| "an impossible size".into())
+                    need.map(|b| b.to_string()).unwrap_or_else(|| "an impossible size".into())
                 )));
             }
             expected_start = info.end;
@@ -754,11 +648,7 @@ impl Weights {
         let data_len = expected_start;
         let data_available = available - n as u64;
         if data_len > data_available {
-            let key = infos
-                .iter()
-                .find(|i| i.end > data_available)
-                .map(|i| i.name.clone())
-                .unwrap_or_default();
+            let key = infos.iter().find(|i| i.end > data_available).map(|i| i.name.clone()).unwrap_or_default();
             return Err(WeightsError::Truncated {
                 path: p(),
                 detail: format!(
@@ -770,10 +660,7 @@ impl Weights {
             });
         }
         if data_len < data_available {
-            let key = infos
-                .last()
-                .map(|i| i.name.clone())
-                .unwrap_or_else(|| "(none)".into());
+            let key = infos.last().map(|i| i.name.clone()).unwrap_or_else(|| "(none)".into());
             return Err(WeightsError::DataLayout {
                 path: p(),
                 key,
@@ -808,28 +695,13 @@ impl Weights {
                 group: None,
             });
         }
-        Ok(Weights {
-            path: path.to_path_buf(),
-            mmap,
-            entries,
-            index,
-            metadata,
-            ffp_total: 0,
-        })
+        Ok(Weights { path: path.to_path_buf(), mmap, entries, index, metadata, ffp_total: 0 })
     }
 
-    fn check_against(
-        &mut self,
-        key_table: &[KeySpec],
-        opts: &LoadOptions,
-    ) -> Result<(), WeightsError> {
+    fn check_against(&mut self, key_table: &[KeySpec], opts: &LoadOptions) -> Result<(), WeightsError> {
         let path = self.path.clone();
-        let table: HashMap<&str, &KeySpec> =
-            key_table.iter().map(|k| (k.name.as_str(), k)).collect();
-        self.ffp_total = key_table
-            .iter()
-            .filter(|k| k.group == KeyGroup::FuturePredictor)
-            .count();
+        let table: HashMap<&str, &KeySpec> = key_table.iter().map(|k| (k.name.as_str(), k)).collect();
+        self.ffp_total = key_table.iter().filter(|k| k.group == KeyGroup::FuturePredictor).count();
         let mut problems: Vec<WeightsError> = Vec::new();
         let mut unexpected = Vec::new();
         let mut to_scan: Vec<usize> = Vec::new();
@@ -840,8 +712,7 @@ impl Weights {
                 continue;
             };
             e.group = Some(spec.group);
-            let nbt = spec.group == KeyGroup::NumBatchesTracked
-                || e.name.ends_with(".num_batches_tracked");
+            let nbt = spec.group == KeyGroup::NumBatchesTracked || e.name.ends_with(".num_batches_tracked");
             let float = matches!(e.dtype, Dtype::F32 | Dtype::F16 | Dtype::BF16);
             let dtype_ok = float || (e.dtype == Dtype::I64 && nbt);
             if !dtype_ok {
@@ -868,28 +739,15 @@ impl Weights {
             .map(|k| k.name.clone())
             .collect();
         if !missing.is_empty() {
-            problems.push(WeightsError::MissingKeys {
-                path: path.clone(),
-                keys: missing,
-            });
+            problems.push(WeightsError::MissingKeys { path: path.clone(), keys: missing });
         }
         if !unexpected.is_empty() {
-            problems.push(WeightsError::UnexpectedKeys {
-                path: path.clone(),
-                keys: unexpected,
-            });
+            problems.push(WeightsError::UnexpectedKeys { path: path.clone(), keys: unexpected });
         }
         for i in to_scan {
             let e = &self.entries[i];
-            if let Some((index, value)) =
-                first_non_finite(e.dtype, self.mmap.get(e.start..e.end).unwrap_or(&[]))
-            {
-                problems.push(WeightsError::NonFinite {
-                    path: path.clone(),
-                    key: e.name.clone(),
-                    index,
-                    value,
-                });
+            if let Some((index, value)) = first_non_finite(e.dtype, self.mmap.get(e.start..e.end).unwrap_or(&[])) {
+                problems.push(WeightsError::NonFinite { path: path.clone(), key: e.name.clone(), index, value });
             }
         }
         if problems.is_empty() {
@@ -940,10 +798,7 @@ fn combine(path: &Path, mut problems: Vec<WeightsError>) -> WeightsError {
     if problems.len() == 1 {
         problems.pop().expect("one element")
     } else {
-        WeightsError::Multiple {
-            path: path.to_path_buf(),
-            problems,
-        }
+        WeightsError::Multiple { path: path.to_path_buf(), problems }
     }
 }
 
@@ -961,8 +816,7 @@ fn first_non_finite(dtype: Dtype, data: &[u8]) -> Option<(usize, String)> {
     match dtype {
         Dtype::F32 => data.chunks_exact(4).enumerate().find_map(|(i, c)| {
             let b = u32::from_le_bytes([c[0], c[1], c[2], c[3]]);
-            ((b & 0x7f80_0000) == 0x7f80_0000)
-                .then(|| (i, describe(b & 0x007f_ffff != 0, b >> 31 == 1)))
+            ((b & 0x7f80_0000) == 0x7f80_0000).then(|| (i, describe(b & 0x007f_ffff != 0, b >> 31 == 1)))
         }),
         Dtype::F16 => data.chunks_exact(2).enumerate().find_map(|(i, c)| {
             let b = u16::from_le_bytes([c[0], c[1]]);
@@ -1015,10 +869,8 @@ impl<'de> Deserialize<'de> for RawHeader {
 
 fn parse_header(text: &str) -> Result<Vec<(String, Value)>, String> {
     let mut de = serde_json::Deserializer::from_str(text);
-    let raw = RawHeader::deserialize(&mut de)
-        .map_err(|e| format!("the header is not a valid JSON object: {e}"))?;
-    de.end()
-        .map_err(|e| format!("unexpected bytes after the header's JSON object: {e}"))?;
+    let raw = RawHeader::deserialize(&mut de).map_err(|e| format!("the header is not a valid JSON object: {e}"))?;
+    de.end().map_err(|e| format!("unexpected bytes after the header's JSON object: {e}"))?;
     Ok(raw.0)
 }
 
@@ -1059,9 +911,7 @@ fn parse_metadata(v: &Value) -> Result<BTreeMap<String, String>, String> {
 }
 
 fn parse_info(name: &str, v: &Value) -> Result<RawInfo, String> {
-    let obj = v
-        .as_object()
-        .ok_or("must be an object {dtype, shape, data_offsets}")?;
+    let obj = v.as_object().ok_or("must be an object {dtype, shape, data_offsets}")?;
     let dtype_str = match obj.get("dtype") {
         Some(Value::String(s)) => s.clone(),
         Some(other) => return Err(format!("`dtype` must be a string, found {other}")),
@@ -1074,9 +924,7 @@ fn parse_info(name: &str, v: &Value) -> Result<RawInfo, String> {
             .map(|d| {
                 d.as_u64()
                     .and_then(|d| usize::try_from(d).ok())
-                    .ok_or_else(|| {
-                        format!("`shape` entries must be non-negative integers, found {d}")
-                    })
+                    .ok_or_else(|| format!("`shape` entries must be non-negative integers, found {d}"))
             })
             .collect::<Result<Vec<usize>, String>>()?,
         Some(other) => return Err(format!("`shape` must be an array, found {other}")),
@@ -1092,21 +940,10 @@ fn parse_info(name: &str, v: &Value) -> Result<RawInfo, String> {
                 ))
             }
         },
-        Some(other) => {
-            return Err(format!(
-                "`data_offsets` must be [begin, end], found {other}"
-            ))
-        }
+        Some(other) => return Err(format!("`data_offsets` must be [begin, end], found {other}")),
         None => return Err("no `data_offsets`".into()),
     };
-    Ok(RawInfo {
-        name: name.to_string(),
-        dtype_str,
-        dtype,
-        shape,
-        start,
-        end,
-    })
+    Ok(RawInfo { name: name.to_string(), dtype_str, dtype, shape, start, end })
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -1121,30 +958,19 @@ pub fn write_safetensors(
     tensors: &[(&str, &[usize], Dtype, &[u8])],
     metadata: Option<HashMap<String, String>>,
 ) -> Result<(), WeightsError> {
-    let werr = |detail: String| WeightsError::Write {
-        path: path.to_path_buf(),
-        detail,
-    };
+    let werr = |detail: String| WeightsError::Write { path: path.to_path_buf(), detail };
     let mut seen = HashSet::new();
     let mut views = Vec::with_capacity(tensors.len());
     for &(name, shape, dtype, data) in tensors {
         if !seen.insert(name) {
             return Err(werr(format!("tensor `{name}` is given twice")));
         }
-        let view =
-            safetensors::tensor::TensorView::new(dtype, shape.to_vec(), data).map_err(|e| {
-                werr(format!(
-                    "tensor `{name}` ({dtype} {}): {e}",
-                    fmt_shape(shape)
-                ))
-            })?;
+        let view = safetensors::tensor::TensorView::new(dtype, shape.to_vec(), data)
+            .map_err(|e| werr(format!("tensor `{name}` ({dtype} {}): {e}", fmt_shape(shape))))?;
         views.push((name, view));
     }
-    let file_name = path
-        .file_name()
-        .ok_or_else(|| werr("the path has no file name".into()))?
-        .to_string_lossy()
-        .into_owned();
+    let file_name =
+        path.file_name().ok_or_else(|| werr("the path has no file name".into()))?.to_string_lossy().into_owned();
     let dir = match path.parent() {
         Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
         _ => PathBuf::from("."),
@@ -1154,10 +980,7 @@ pub fn write_safetensors(
     let tmp = dir.join(format!(".{file_name}.{}.{n}.tmp", std::process::id()));
     let result = safetensors::serialize_to_file(views, metadata, &tmp)
         .map_err(|e| werr(format!("{e}")))
-        .and_then(|()| {
-            std::fs::rename(&tmp, path)
-                .map_err(|e| werr(format!("rename from {}: {e}", tmp.display())))
-        });
+        .and_then(|()| std::fs::rename(&tmp, path).map_err(|e| werr(format!("rename from {}: {e}", tmp.display()))));
     if result.is_err() {
         let _ = std::fs::remove_file(&tmp);
     }
@@ -1171,18 +994,12 @@ pub fn encode_f32(values: &[f32]) -> Vec<u8> {
 
 /// f32 values as little-endian F16 bytes (round to nearest even).
 pub fn encode_f16(values: &[f32]) -> Vec<u8> {
-    values
-        .iter()
-        .flat_map(|&v| half::f16::from_f32(v).to_le_bytes())
-        .collect()
+    values.iter().flat_map(|&v| half::f16::from_f32(v).to_le_bytes()).collect()
 }
 
 /// f32 values as little-endian BF16 bytes (round to nearest even).
 pub fn encode_bf16(values: &[f32]) -> Vec<u8> {
-    values
-        .iter()
-        .flat_map(|&v| half::bf16::from_f32(v).to_le_bytes())
-        .collect()
+    values.iter().flat_map(|&v| half::bf16::from_f32(v).to_le_bytes()).collect()
 }
 
 /// i64 values as little-endian I64 bytes.
@@ -1216,27 +1033,12 @@ mod tests {
 
     #[test]
     fn non_finite_scan() {
-        assert_eq!(
-            first_non_finite(Dtype::F32, &encode_f32(&[1.0, 2.0, f32::NAN])),
-            Some((2, "NaN".into()))
-        );
-        assert_eq!(
-            first_non_finite(Dtype::F32, &encode_f32(&[f32::NEG_INFINITY])),
-            Some((0, "-inf".into()))
-        );
-        assert_eq!(
-            first_non_finite(Dtype::F32, &encode_f32(&[f32::MAX, -0.0, 1e-42])),
-            None
-        );
-        assert_eq!(
-            first_non_finite(Dtype::F16, &encode_f16(&[0.0, f32::INFINITY])),
-            Some((1, "inf".into()))
-        );
+        assert_eq!(first_non_finite(Dtype::F32, &encode_f32(&[1.0, 2.0, f32::NAN])), Some((2, "NaN".into())));
+        assert_eq!(first_non_finite(Dtype::F32, &encode_f32(&[f32::NEG_INFINITY])), Some((0, "-inf".into())));
+        assert_eq!(first_non_finite(Dtype::F32, &encode_f32(&[f32::MAX, -0.0, 1e-42])), None);
+        assert_eq!(first_non_finite(Dtype::F16, &encode_f16(&[0.0, f32::INFINITY])), Some((1, "inf".into())));
         assert_eq!(first_non_finite(Dtype::F16, &encode_f16(&[65504.0])), None);
-        assert_eq!(
-            first_non_finite(Dtype::BF16, &encode_bf16(&[3.0, 4.0, f32::NAN])),
-            Some((2, "NaN".into()))
-        );
+        assert_eq!(first_non_finite(Dtype::BF16, &encode_bf16(&[3.0, 4.0, f32::NAN])), Some((2, "NaN".into())));
         assert_eq!(first_non_finite(Dtype::BF16, &encode_bf16(&[3.0e38])), None);
     }
 
@@ -1244,41 +1046,23 @@ mod tests {
     fn conversions() {
         let vals = [0.5f32, -2.25, 3.0];
         let bytes = encode_bf16(&vals);
-        let v = WeightView {
-            name: "x",
-            shape: &[3],
-            dtype: Dtype::BF16,
-            data: &bytes,
-        };
+        let v = WeightView { name: "x", shape: &[3], dtype: Dtype::BF16, data: &bytes };
         assert_eq!(&*v.to_f32(), &vals);
         let bytes = encode_f16(&vals);
         // Unaligned F16 path.
         let mut shifted = vec![0u8];
         shifted.extend_from_slice(&bytes);
-        let v = WeightView {
-            name: "x",
-            shape: &[3],
-            dtype: Dtype::F16,
-            data: &shifted[1..],
-        };
+        let v = WeightView { name: "x", shape: &[3], dtype: Dtype::F16, data: &shifted[1..] };
         assert_eq!(&*v.to_f32(), &vals);
         let bytes = encode_i64(&[7, -3]);
-        let v = WeightView {
-            name: "x",
-            shape: &[2],
-            dtype: Dtype::I64,
-            data: &bytes,
-        };
+        let v = WeightView { name: "x", shape: &[2], dtype: Dtype::I64, data: &bytes };
         assert_eq!(&*v.to_f32(), &[7.0, -3.0]);
     }
 
     #[test]
     fn message_caps_lines() {
         let keys: Vec<String> = (0..30).map(|i| format!("k{i}")).collect();
-        let e = WeightsError::MissingKeys {
-            path: "w.safetensors".into(),
-            keys,
-        };
+        let e = WeightsError::MissingKeys { path: "w.safetensors".into(), keys };
         let s = e.to_string();
         assert!(s.contains("30 required key(s) missing"), "{s}");
         assert!(s.contains("missing key `k19`"), "{s}");

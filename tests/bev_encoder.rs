@@ -27,7 +27,6 @@ use ssr_gpu::synthetic::{self, FrameData, Recipe};
 use ssr_gpu::tensor::DType;
 use ssr_gpu::weights::{LoadOptions, Weights};
 
-
 struct Case {
     recipe: Recipe,
     frames: Vec<FrameData>,
@@ -114,7 +113,10 @@ fn geometry_and_state_match_golden() {
         let shift = geometry::compute_shift(&step.can_bus);
         let gs = golden_f32(&format!("{name}.shift"));
         eprintln!("{name}: history {} shift {shift:?} golden {gs:?}", step.history);
-        assert!((shift[0] - gs[0]).abs() <= 1e-7 && (shift[1] - gs[1]).abs() <= 1e-7, "{name}: shift {shift:?} vs {gs:?}");
+        assert!(
+            (shift[0] - gs[0]).abs() <= 1e-7 && (shift[1] - gs[1]).abs() <= 1e-7,
+            "{name}: shift {shift:?} vs {gs:?}"
+        );
     }
 
     // point_sampling of frame 1 (f32) against the golden.
@@ -141,13 +143,16 @@ fn geometry_and_state_match_golden() {
     // Behind-camera anchors reach ~1e7 and the golden's f32 run may round them differently; the
     // bulk comparison is on the relative error.
     let e = rel_error(&got_rpc, &want_rpc);
-    let max_in = got_rpc.iter().zip(&want_rpc).filter(|(_, w)| w.abs() < 2.0).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+    let max_in =
+        got_rpc.iter().zip(&want_rpc).filter(|(_, w)| w.abs() < 2.0).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
     eprintln!("reference_points_cam: rel error {e:e}, max |err| over |ref| < 2: {max_in:e}");
     assert!(e < 1e-6, "reference_points_cam rel error {e:e}");
     let want_hc = golden_f32("frame1.hit_count");
     let got_hc: Vec<f32> = geo.hit_count.iter().map(|&v| v as f32).collect();
     let hdiff = got_hc.iter().zip(&want_hc).filter(|(a, b)| a != b).count();
-    let per_cam: Vec<usize> = (0..6).map(|cam| geo.hit[cam * NUM_QUERIES..(cam + 1) * NUM_QUERIES].iter().filter(|&&h| h > 0.5).count()).collect();
+    let per_cam: Vec<usize> = (0..6)
+        .map(|cam| geo.hit[cam * NUM_QUERIES..(cam + 1) * NUM_QUERIES].iter().filter(|&&h| h > 0.5).count())
+        .collect();
     let none = geo.hit_count.iter().filter(|&&v| v == 0).count();
     eprintln!("hit per camera {per_cam:?}, no hit {none}; hit_count differs at {hdiff} queries");
     assert_eq!(hdiff, 0, "hit_count differs");

@@ -33,7 +33,13 @@ impl Case {
     }
     fn frame(&self, name: &str) -> Frame {
         let f = generate_frame(self.recipe.frame(name).unwrap(), self.recipe.seed).unwrap();
-        Frame { img: f.img, lidar2img: f.lidar2img, can_bus: f.can_bus, command: f.command, scene_token: Some(f.scene_token) }
+        Frame {
+            img: f.img,
+            lidar2img: f.lidar2img,
+            can_bus: f.can_bus,
+            command: f.command,
+            scene_token: Some(f.scene_token),
+        }
     }
 }
 
@@ -45,7 +51,9 @@ fn case() -> &'static Case {
         let dir = tempfile::tempdir().unwrap();
         let wp = dir.path().join("weights.safetensors");
         write_weights_safetensors(&recipe, &wp).unwrap();
-        let dumps = ["img_feats", "bev_layer0", "bev_layer1", "scene_tokens_decoded", "ego_fut_preds"].map(String::from).to_vec();
+        let dumps = ["img_feats", "bev_layer0", "bev_layer1", "scene_tokens_decoded", "ego_fut_preds"]
+            .map(String::from)
+            .to_vec();
         let engine = Engine::new(&wp, EngineOptions { future_bev: true, dumps, ..Default::default() }).unwrap();
         eprintln!("engine: {engine:?}");
         Case { dir, recipe, engine }
@@ -69,7 +77,8 @@ impl Goldens {
         let key = format!("{frame}.{name}");
         let want = self.w.get_f32(&key).ok()?.into_owned();
         let e = &self.index[&key];
-        let shape: Vec<usize> = e["full_shape"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as usize).collect();
+        let shape: Vec<usize> =
+            e["full_shape"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as usize).collect();
         assert_eq!(full.len(), shape.iter().product::<usize>(), "{key}: full shape {shape:?}");
         let got = match (e.get("axis").and_then(|a| a.as_u64()), e.get("stride").and_then(|s| s.as_u64())) {
             (Some(axis), Some(stride)) => take_strided(full, &shape, axis as usize, stride as usize),
@@ -94,7 +103,13 @@ fn take_strided(x: &[f32], shape: &[usize], axis: usize, stride: usize) -> Vec<f
     out
 }
 
-fn check_frame(g: &Goldens, session: &mut Session, case: &Case, name: &str, want_history: bool) -> ssr_gpu::engine::Outputs {
+fn check_frame(
+    g: &Goldens,
+    session: &mut Session,
+    case: &Case,
+    name: &str,
+    want_history: bool,
+) -> ssr_gpu::engine::Outputs {
     let t0 = std::time::Instant::now();
     let out = session.run(&case.frame(name)).unwrap();
     let wall = t0.elapsed();
@@ -247,7 +262,16 @@ fn cli_infer_two_frames() {
     assert!(st.success());
     for name in ["frame1", "frame2"] {
         let w = Weights::open_unchecked(&out_dir.join(format!("{name}.out.safetensors"))).unwrap();
-        for t in ["trajectory", "trajectories", "bev", "scene_tokens", "token_attention", "future_bev", "bev_layer0", "scene_tokens_decoded"] {
+        for t in [
+            "trajectory",
+            "trajectories",
+            "bev",
+            "scene_tokens",
+            "token_attention",
+            "future_bev",
+            "bev_layer0",
+            "scene_tokens_decoded",
+        ] {
             let full = w.get_f32(t).unwrap().into_owned();
             let (got, want) = g.pair(name, t, &full).unwrap();
             let e = rel_error(&got, &want);

@@ -8,9 +8,7 @@ use std::process::Command as Proc;
 
 use serde_json::{json, Value};
 use ssr_gpu::eval::metrics::{box_coll, centre_coll, ego_footprint, EGO_CC, EGO_RR};
-use ssr_gpu::eval::occupancy::{
-    agent_polygon, draw_line, fill_poly, occupancy, to_pixel, Mask, GRID,
-};
+use ssr_gpu::eval::occupancy::{agent_polygon, draw_line, fill_poly, occupancy, to_pixel, Mask, GRID};
 use ssr_gpu::eval::scene_gt::{Agent, Command, EvalFrame, FrameGt, STEPS};
 use ssr_gpu::eval::{build_report, score_frame};
 
@@ -36,14 +34,7 @@ fn agent(x: f64, y: f64, l: f64, w: f64, yaw: f64, category: i64) -> Agent {
 /// An axis-aligned static car covering x ∈ [x0, x1], y ∈ [y0, y1] (box yaw −π/2 → θ₀ = 0, so l
 /// runs along x).
 fn car_rect(x0: f64, x1: f64, y0: f64, y1: f64) -> Agent {
-    agent(
-        (x0 + x1) / 2.0,
-        (y0 + y1) / 2.0,
-        x1 - x0,
-        y1 - y0,
-        -FRAC_PI_2,
-        17,
-    )
+    agent((x0 + x1) / 2.0, (y0 + y1) / 2.0, x1 - x0, y1 - y0, -FRAC_PI_2, 17)
 }
 
 fn offsets_of(pos: &Traj) -> Traj {
@@ -65,12 +56,7 @@ fn frame(token: &str, gt_pos: &Traj, agents: Vec<Agent>, valid: bool) -> EvalFra
     EvalFrame {
         token: token.into(),
         command: Command::Straight,
-        gt: FrameGt {
-            ego_fut_trajs: offsets_of(gt_pos),
-            ego_fut_masks: [true; STEPS],
-            fut_valid: valid,
-            agents,
-        },
+        gt: FrameGt { ego_fut_trajs: offsets_of(gt_pos), ego_fut_masks: [true; STEPS], fut_valid: valid, agents },
     }
 }
 
@@ -113,16 +99,8 @@ fn constant_offset_gives_known_l2_in_both_protocols() {
     let s = score_frame(&frame("a", &gt, vec![], true), &pred, Path::new("x"));
     let (avg, max) = ([0.15, 0.25, 0.35], [0.2, 0.4, 0.6]);
     for h in 0..3 {
-        assert!(
-            (s.metrics.avg[h].l2 - avg[h]).abs() < 1e-9,
-            "AVG {h}: {}",
-            s.metrics.avg[h].l2
-        );
-        assert!(
-            (s.metrics.max[h].l2 - max[h]).abs() < 1e-9,
-            "MAX {h}: {}",
-            s.metrics.max[h].l2
-        );
+        assert!((s.metrics.avg[h].l2 - avg[h]).abs() < 1e-9, "AVG {h}: {}", s.metrics.avg[h].l2);
+        assert!((s.metrics.max[h].l2 - max[h]).abs() < 1e-9, "MAX {h}: {}", s.metrics.max[h].l2);
     }
 }
 
@@ -154,11 +132,7 @@ fn agent_on_the_planned_path_from_step_k_collides_from_k_on() {
         for t in 0..STEPS {
             a.fut_masks[t] = t >= k;
         }
-        let s = score_frame(
-            &frame("a", &gt, vec![a], true),
-            &right_pred(),
-            Path::new("x"),
-        );
+        let s = score_frame(&frame("a", &gt, vec![a], true), &right_pred(), Path::new("x"));
         let want: [bool; STEPS] = std::array::from_fn(|t| t >= k);
         assert_eq!(s.metrics.obj_box_coll, want, "k = {k}");
         assert_eq!(s.metrics.gt_coll, [false; STEPS]);
@@ -177,25 +151,14 @@ fn steps_where_the_gt_collides_count_zero_but_stay_in_the_denominator() {
     // another car on the GT path (x ∈ [−1, 1]) from step 3 on
     let mut on_gt = car_rect(-1.0, 1.0, -10.0, 20.0);
     on_gt.fut_masks = [false, false, false, true, true, true];
-    let s = score_frame(
-        &frame("a", &gt, vec![on_pred, on_gt], true),
-        &right_pred(),
-        Path::new("x"),
-    );
+    let s = score_frame(&frame("a", &gt, vec![on_pred, on_gt], true), &right_pred(), Path::new("x"));
     assert_eq!(s.metrics.gt_coll, [false, false, false, true, true, true]);
-    assert_eq!(
-        s.metrics.obj_box_coll,
-        [true, true, true, false, false, false]
-    );
+    assert_eq!(s.metrics.obj_box_coll, [true, true, true, false, false, false]);
     // AVG: 2/2, 3/4 (not 3/3), 3/6; MAX: steps 1, 3, 5
     let avg = [1.0, 0.75, 0.5];
     let max = [1.0, 0.0, 0.0];
     for h in 0..3 {
-        assert!(
-            close(s.metrics.avg[h].box_col, avg[h]),
-            "AVG {h}: {}",
-            s.metrics.avg[h].box_col
-        );
+        assert!(close(s.metrics.avg[h].box_col, avg[h]), "AVG {h}: {}", s.metrics.avg[h].box_col);
         assert!(close(s.metrics.max[h].box_col, max[h]), "MAX {h}");
     }
 }
@@ -205,15 +168,8 @@ fn masked_agent_steps_are_not_occupied_but_advance_the_motion() {
     let gt = straight_gt();
     let mut a = car_rect(5.0, 7.0, -10.0, 20.0);
     a.fut_masks = [true, true, false, false, true, true];
-    let s = score_frame(
-        &frame("a", &gt, vec![a], true),
-        &right_pred(),
-        Path::new("x"),
-    );
-    assert_eq!(
-        s.metrics.obj_box_coll,
-        [true, true, false, false, true, true]
-    );
+    let s = score_frame(&frame("a", &gt, vec![a], true), &right_pred(), Path::new("x"));
+    assert_eq!(s.metrics.obj_box_coll, [true, true, false, false, true, true]);
     assert_eq!(s.occupied_cells[2], 0);
     assert_eq!(s.occupied_cells[3], 0);
 
@@ -233,16 +189,9 @@ fn masked_agent_steps_are_not_occupied_but_advance_the_motion() {
 
 #[test]
 fn pedestrians_are_occupancy_and_other_categories_are_ignored() {
-    for (cat, occupied) in [
-        (1, false),
-        (2, true),
-        (8, true),
-        (9, false),
-        (13, false),
-        (14, true),
-        (23, true),
-        (24, false),
-    ] {
+    for (cat, occupied) in
+        [(1, false), (2, true), (8, true), (9, false), (13, false), (14, true), (23, true), (24, false)]
+    {
         let occ = occupancy(&[agent(0.0, 10.0, 2.0, 2.0, 0.0, cat)]);
         assert_eq!(occ.steps[0].count() > 0, occupied, "category {cat}");
     }
@@ -254,11 +203,7 @@ fn invalid_samples_are_scored_but_not_averaged() {
     let good: Traj = std::array::from_fn(|t| [gt[t][0] + 0.3, gt[t][1] + 0.4]);
     let bad: Traj = std::array::from_fn(|t| [gt[t][0] + 6.0, gt[t][1] + 8.0]);
     let s1 = score_frame(&frame("valid", &gt, vec![], true), &good, Path::new("x"));
-    let s2 = score_frame(
-        &frame("invalid", &gt, vec![car_rect(5.0, 7.0, -10.0, 20.0)], false),
-        &bad,
-        Path::new("x"),
-    );
+    let s2 = score_frame(&frame("invalid", &gt, vec![car_rect(5.0, 7.0, -10.0, 20.0)], false), &bad, Path::new("x"));
     let r = build_report(vec![s1, s2], None, vec![]);
     assert_eq!(r.samples.len(), 2);
     assert_eq!(r.n_valid(), 1);
@@ -281,10 +226,7 @@ fn ego_footprint_is_the_32_cells_of_the_original() {
     assert_eq!(EGO_CC, 98..=101);
     // the same set from the rectangle: cells whose centre lies strictly inside rows
     // (−2.042 + 0.5 + 49.75)/0.5 … (2.042 + 0.5 + 49.75)/0.5, cols (∓0.925 + 49.75)/0.5
-    let (r0, r1) = (
-        (-4.084 / 2.0 + 0.5 + 49.75) / 0.5,
-        (4.084 / 2.0 + 0.5 + 49.75) / 0.5,
-    );
+    let (r0, r1) = ((-4.084 / 2.0 + 0.5 + 49.75) / 0.5, (4.084 / 2.0 + 0.5 + 49.75) / 0.5);
     let (c0, c1) = ((-1.85 / 2.0 + 49.75) / 0.5, (1.85 / 2.0 + 49.75) / 0.5);
     let mut from_rect = vec![];
     for r in 0..GRID as i64 {
@@ -304,10 +246,7 @@ fn ego_footprint_is_the_32_cells_of_the_original() {
             if box_coll(&[[0.0; 2]; STEPS], &occ)[0] {
                 hits += 1;
                 // at the origin, r = 200 − rr and c = cc
-                assert!(
-                    EGO_RR.contains(&(200 - r as i64)) && EGO_CC.contains(&(c as i64)),
-                    "({r}, {c})"
-                );
+                assert!(EGO_RR.contains(&(200 - r as i64)) && EGO_CC.contains(&(c as i64)), "({r}, {c})");
             }
         }
     }
@@ -360,12 +299,7 @@ fn centre_point_test_uses_the_24_875_offset_and_truncation() {
     // masked by a colliding GT: counted 0
     let wall = car_rect(-1.0, 1.0, -10.0, 20.0);
     let s = score_frame(
-        &frame(
-            "a",
-            &gt,
-            vec![agent(-19.25, 28.25, 0.6, 0.6, -FRAC_PI_2, 2), wall],
-            true,
-        ),
+        &frame("a", &gt, vec![agent(-19.25, 28.25, 0.6, 0.6, -FRAC_PI_2, 2), wall], true),
         &pred,
         Path::new("x"),
     );
@@ -394,10 +328,7 @@ fn cells_of(m: &Mask) -> Vec<(usize, usize)> {
 }
 
 fn rows_to_cells(rows: &[(usize, &[usize])]) -> Vec<(usize, usize)> {
-    let mut v: Vec<(usize, usize)> = rows
-        .iter()
-        .flat_map(|(r, cs)| cs.iter().map(move |&c| (*r, c)))
-        .collect();
+    let mut v: Vec<(usize, usize)> = rows.iter().flat_map(|(r, cs)| cs.iter().map(move |&c| (*r, c))).collect();
     v.sort();
     v
 }
@@ -416,13 +347,7 @@ fn fill_diamond() {
     // vertex row (4) is outline only
     let mut m = Mask::new(6, 7);
     fill_poly(&mut m, &[(3, 0), (5, 2), (3, 4), (1, 2)]);
-    let want = rows_to_cells(&[
-        (0, &[3]),
-        (1, &[2, 3, 4]),
-        (2, &[1, 2, 3, 4, 5]),
-        (3, &[2, 3, 4]),
-        (4, &[3]),
-    ]);
+    let want = rows_to_cells(&[(0, &[3]), (1, &[2, 3, 4]), (2, &[1, 2, 3, 4, 5]), (3, &[2, 3, 4]), (4, &[3])]);
     assert_eq!(cells_of(&m), want);
 }
 
@@ -434,13 +359,8 @@ fn fill_rotated_rectangle() {
     // → 2..4, row 4 none.
     let mut m = Mask::new(6, 7);
     fill_poly(&mut m, &[(1, 0), (5, 2), (4, 4), (0, 2)]);
-    let want = rows_to_cells(&[
-        (0, &[1, 2]),
-        (1, &[0, 1, 2, 3, 4]),
-        (2, &[0, 1, 2, 3, 4, 5]),
-        (3, &[2, 3, 4]),
-        (4, &[4]),
-    ]);
+    let want =
+        rows_to_cells(&[(0, &[1, 2]), (1, &[0, 1, 2, 3, 4]), (2, &[0, 1, 2, 3, 4, 5]), (3, &[2, 3, 4]), (4, &[4])]);
     assert_eq!(cells_of(&m), want);
 }
 
@@ -449,10 +369,7 @@ fn fill_thin_and_degenerate_polygons() {
     // sliver triangle: the interior covers only column 0 of row 0; the rest is outline
     let mut m = Mask::new(3, 8);
     fill_poly(&mut m, &[(0, 0), (6, 1), (0, 1)]);
-    assert_eq!(
-        cells_of(&m),
-        rows_to_cells(&[(0, &[0, 1, 2, 3]), (1, &[0, 1, 2, 3, 4, 5, 6])])
-    );
+    assert_eq!(cells_of(&m), rows_to_cells(&[(0, &[0, 1, 2, 3]), (1, &[0, 1, 2, 3, 4, 5, 6])]));
     // all vertices on one row: a line
     let mut m = Mask::new(4, 6);
     fill_poly(&mut m, &[(1, 2), (4, 2), (4, 2), (1, 2)]);
@@ -464,10 +381,7 @@ fn fill_thin_and_degenerate_polygons() {
     // partly outside on the left: clipped
     let mut m = Mask::new(4, 4);
     fill_poly(&mut m, &[(-3, 1), (4, 1), (4, 2), (-3, 2)]);
-    assert_eq!(
-        cells_of(&m),
-        rows_to_cells(&[(1, &[0, 1, 2, 3]), (2, &[0, 1, 2, 3])])
-    );
+    assert_eq!(cells_of(&m), rows_to_cells(&[(1, &[0, 1, 2, 3]), (2, &[0, 1, 2, 3])]));
     // entirely outside: nothing
     let mut m = Mask::new(4, 4);
     fill_poly(&mut m, &[(10, 10), (20, 10), (20, 20)]);
@@ -488,23 +402,13 @@ fn fill_matches_opencv_4_7_fixture() {
     assert_eq!(cases.len(), 300);
     let mut bad = vec![];
     for (i, c) in cases.iter().enumerate() {
-        let (h, w) = (
-            c["h"].as_u64().unwrap() as usize,
-            c["w"].as_u64().unwrap() as usize,
-        );
-        let pts: Vec<(i64, i64)> = c["pts"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|p| (p[0].as_i64().unwrap(), p[1].as_i64().unwrap()))
-            .collect();
+        let (h, w) = (c["h"].as_u64().unwrap() as usize, c["w"].as_u64().unwrap() as usize);
+        let pts: Vec<(i64, i64)> =
+            c["pts"].as_array().unwrap().iter().map(|p| (p[0].as_i64().unwrap(), p[1].as_i64().unwrap())).collect();
         let mut want = Mask::new(h, w);
         for s in c["spans"].as_array().unwrap() {
-            let (r, c0, c1) = (
-                s[0].as_u64().unwrap() as usize,
-                s[1].as_u64().unwrap() as usize,
-                s[2].as_u64().unwrap() as usize,
-            );
+            let (r, c0, c1) =
+                (s[0].as_u64().unwrap() as usize, s[1].as_u64().unwrap() as usize, s[2].as_u64().unwrap() as usize);
             for col in c0..=c1 {
                 want.cells[r * w + col] = 1;
             }
@@ -513,19 +417,10 @@ fn fill_matches_opencv_4_7_fixture() {
         let mut got = Mask::new(h, w);
         fill_poly(&mut got, &pts);
         if got != want {
-            bad.push(format!(
-                "case {i} {pts:?}: {} cells, OpenCV {}",
-                got.count(),
-                want.count()
-            ));
+            bad.push(format!("case {i} {pts:?}: {} cells, OpenCV {}", got.count(), want.count()));
         }
     }
-    assert!(
-        bad.is_empty(),
-        "{} of 300 differ from OpenCV 4.7:\n{}",
-        bad.len(),
-        bad.join("\n")
-    );
+    assert!(bad.is_empty(), "{} of 300 differ from OpenCV 4.7:\n{}", bad.len(), bad.join("\n"));
 }
 
 // ------------------------------------------------------------------------------------------------
@@ -540,10 +435,7 @@ fn agent_json(a: &Agent) -> (Value, Value) {
         attr[28 + t] = a.fut_yaw_deltas[t];
     }
     attr[27] = a.category as f64;
-    (
-        json!([a.x, a.y, 0.0, a.w, a.l, 1.5, a.yaw, 0.0, 0.0]),
-        json!(attr),
-    )
+    (json!([a.x, a.y, 0.0, a.w, a.l, 1.5, a.yaw, 0.0, 0.0]), json!(attr))
 }
 
 fn frame_json(
@@ -578,15 +470,8 @@ fn write_scene(dir: &Path, frames: Vec<Value>) -> PathBuf {
 }
 
 fn write_preds(path: &Path, preds: &[(&str, Traj)]) {
-    let m: serde_json::Map<String, Value> = preds
-        .iter()
-        .map(|(t, p)| (t.to_string(), json!(p)))
-        .collect();
-    std::fs::write(
-        path,
-        serde_json::to_string(&json!({"predictions": m})).unwrap(),
-    )
-    .unwrap();
+    let m: serde_json::Map<String, Value> = preds.iter().map(|(t, p)| (t.to_string(), json!(p))).collect();
+    std::fs::write(path, serde_json::to_string(&json!({"predictions": m})).unwrap()).unwrap();
 }
 
 fn bin() -> Proc {
@@ -631,40 +516,22 @@ fn cli_eval_writes_json_and_png() {
         .output()
         .unwrap();
     let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "stdout:\n{stdout}\nstderr:\n{}", String::from_utf8_lossy(&o.stderr));
     assert!(
-        o.status.success(),
-        "stdout:\n{stdout}\nstderr:\n{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    assert!(
-        stdout.contains("AVG")
-            && stdout.contains("MAX")
-            && stdout.contains("L2 (m)")
-            && stdout.contains("CR (%)"),
+        stdout.contains("AVG") && stdout.contains("MAX") && stdout.contains("L2 (m)") && stdout.contains("CR (%)"),
         "{stdout}"
     );
-    assert!(
-        stdout.contains("straight") && stdout.contains("turns"),
-        "{stdout}"
-    );
+    assert!(stdout.contains("straight") && stdout.contains("turns"), "{stdout}");
     let v: Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
     assert_eq!(v["n_samples"], 3);
     assert_eq!(v["n_valid"], 2);
-    let toks: Vec<&str> = v["per_sample"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|s| s["token"].as_str().unwrap())
-        .collect();
+    let toks: Vec<&str> = v["per_sample"].as_array().unwrap().iter().map(|s| s["token"].as_str().unwrap()).collect();
     assert_eq!(toks, ["f0", "f1", "f2"]);
     assert_eq!(v["per_sample"][2]["valid"], false);
     // f0: L2 0, f1: L2 6.0 at every step → mean 3.0 in both protocols
     for p in ["AVG", "MAX"] {
         for k in ["1s", "2s", "3s", "avg"] {
-            assert!(
-                (v["protocols"][p]["L2_m"][k].as_f64().unwrap() - 3.0).abs() < 1e-9,
-                "{p} {k}"
-            );
+            assert!((v["protocols"][p]["L2_m"][k].as_f64().unwrap() - 3.0).abs() < 1e-9, "{p} {k}");
         }
     }
     // f1 collides from step 2: AVG per sample 0/2, 2/4, 4/6 → over 2 samples ×100: 0, 25, 33.3
@@ -679,23 +546,12 @@ fn cli_eval_writes_json_and_png() {
     assert_eq!(cr["3s"].as_f64().unwrap(), 50.0);
     assert_eq!(v["per_command"]["straight"]["n_valid"], 1);
     assert_eq!(v["per_command"]["turns"]["n_valid"], 1);
-    assert_eq!(
-        v["per_command"]["turns"]["protocols"]["MAX"]["CR_pct"]["3s"]
-            .as_f64()
-            .unwrap(),
-        100.0
-    );
+    assert_eq!(v["per_command"]["turns"]["protocols"]["MAX"]["CR_pct"]["3s"].as_f64().unwrap(), 100.0);
     let bytes = std::fs::read(&png).unwrap();
     assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
     // no temporary files left behind
-    let left: Vec<_> = std::fs::read_dir(tmp.path())
-        .unwrap()
-        .map(|e| e.unwrap().file_name())
-        .collect();
-    assert!(
-        left.iter().all(|n| !n.to_string_lossy().contains(".tmp-")),
-        "{left:?}"
-    );
+    let left: Vec<_> = std::fs::read_dir(tmp.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+    assert!(left.iter().all(|n| !n.to_string_lossy().contains(".tmp-")), "{left:?}");
 }
 
 /// Runs `eval` on a broken input: must fail, name what it should, and write no output file.
@@ -737,21 +593,11 @@ fn cli_eval_rejects_bad_input_clearly() {
     expect_failure(&scene, &preds, &["scene.json", "\"f1\"", "gt"]);
     // wrong array lengths
     set(&|d| {
-        d["frames"][1]["gt"]["ego_fut_trajs"]
-            .as_array_mut()
-            .unwrap()
-            .pop();
+        d["frames"][1]["gt"]["ego_fut_trajs"].as_array_mut().unwrap().pop();
     });
-    expect_failure(
-        &scene,
-        &preds,
-        &["scene.json", "\"f1\"", "ego_fut_trajs", "expected 6"],
-    );
+    expect_failure(&scene, &preds, &["scene.json", "\"f1\"", "ego_fut_trajs", "expected 6"]);
     set(&|d| {
-        d["frames"][2]["gt"]["gt_attr_labels"][0]
-            .as_array_mut()
-            .unwrap()
-            .pop();
+        d["frames"][2]["gt"]["gt_attr_labels"][0].as_array_mut().unwrap().pop();
     });
     expect_failure(&scene, &preds, &["\"f2\"", "gt_attr_labels[0]", "34"]);
     set(&|d| {
@@ -763,52 +609,23 @@ fn cli_eval_rejects_bad_input_clearly() {
     let text = std::fs::read_to_string(&sj).unwrap();
     let nan = text.replacen("1.5,", "NaN,", 1); // the z-size of the first box of f1
     std::fs::write(&sj, &nan).unwrap();
-    expect_failure(
-        &scene,
-        &preds,
-        &[
-            "scene.json",
-            "\"f1\"",
-            "gt.gt_bboxes_3d[0][5]",
-            "non-finite",
-        ],
-    );
+    expect_failure(&scene, &preds, &["scene.json", "\"f1\"", "gt.gt_bboxes_3d[0][5]", "non-finite"]);
     // malformed JSON
     std::fs::write(&sj, &text[..text.len() / 2]).unwrap();
     expect_failure(&scene, &preds, &["scene.json", "malformed JSON"]);
     std::fs::write(&sj, &text).unwrap();
     // a prediction token not in the scene
     let p2 = tmp.path().join("pred2.json");
-    write_preds(
-        &p2,
-        &[
-            ("f0", straight_gt()),
-            ("f1", straight_gt()),
-            ("f2", straight_gt()),
-            ("zz", straight_gt()),
-        ],
-    );
+    write_preds(&p2, &[("f0", straight_gt()), ("f1", straight_gt()), ("f2", straight_gt()), ("zz", straight_gt())]);
     expect_failure(&scene, &p2, &["pred2.json", "\"zz\"", "no frame"]);
     // a frame without prediction
     write_preds(&p2, &[("f0", straight_gt()), ("f1", straight_gt())]);
     expect_failure(&scene, &p2, &["pred2.json", "\"f2\""]);
     // a prediction of the wrong shape, and a non-finite one
-    std::fs::write(
-        &p2,
-        r#"{"predictions": {"f0": [[0,1],[0,2]], "f1": [], "f2": []}}"#,
-    )
-    .unwrap();
+    std::fs::write(&p2, r#"{"predictions": {"f0": [[0,1],[0,2]], "f1": [], "f2": []}}"#).unwrap();
     expect_failure(&scene, &p2, &["pred2.json", "\"f0\"", "expected 6"]);
-    std::fs::write(
-        &p2,
-        r#"{"predictions": {"f0": [[0,1],[0,2],[0,3],[0,4],[0,5],[Infinity,6]]}}"#,
-    )
-    .unwrap();
-    expect_failure(
-        &scene,
-        &p2,
-        &["pred2.json", "\"f0\"", "[5][0]", "non-finite"],
-    );
+    std::fs::write(&p2, r#"{"predictions": {"f0": [[0,1],[0,2],[0,3],[0,4],[0,5],[Infinity,6]]}}"#).unwrap();
+    expect_failure(&scene, &p2, &["pred2.json", "\"f0\"", "[5][0]", "non-finite"]);
     // --weights together with --predictions is refused
     let o = bin()
         .args(["eval", "--weights", "w.safetensors", "--predictions"])
@@ -858,16 +675,10 @@ fn random_agent(rng: &mut Rng, near: bool) -> Agent {
         rng.int(0, 25)
     };
     let ped = (2..=8).contains(&cat);
-    let (mut x, mut y) = if near {
-        (rng.unif(-3.0, 3.0), rng.unif(-2.0, 20.0))
-    } else {
-        (rng.unif(-14.9, 14.9), rng.unif(-29.9, 29.9))
-    };
-    let (mut l, mut w) = if ped {
-        (rng.unif(0.3, 1.0), rng.unif(0.3, 1.0))
-    } else {
-        (rng.unif(3.0, 6.0), rng.unif(1.5, 2.6))
-    };
+    let (mut x, mut y) =
+        if near { (rng.unif(-3.0, 3.0), rng.unif(-2.0, 20.0)) } else { (rng.unif(-14.9, 14.9), rng.unif(-29.9, 29.9)) };
+    let (mut l, mut w) =
+        if ped { (rng.unif(0.3, 1.0), rng.unif(0.3, 1.0)) } else { (rng.unif(3.0, 6.0), rng.unif(1.5, 2.6)) };
     if rng.chance(0.05) {
         l = rng.unif(8.0, 40.0); // buses, trailers, walls
     }
@@ -879,18 +690,12 @@ fn random_agent(rng: &mut Rng, near: bool) -> Agent {
         w = rng.q(w).max(0.25);
         yaw = -FRAC_PI_2 + [0.0, FRAC_PI_2, std::f64::consts::PI][rng.int(0, 2) as usize];
     }
-    let speed = if rng.chance(0.1) {
-        25.0
-    } else {
-        rng.unif(0.0, 8.0)
-    };
+    let speed = if rng.chance(0.1) { 25.0 } else { rng.unif(0.0, 8.0) };
     let dir = rng.unif(-std::f64::consts::PI, std::f64::consts::PI);
     let mut a = agent(x, y, l, w, yaw, cat);
     for t in 0..STEPS {
-        a.fut_offsets[t] = [
-            speed * 0.5 * dir.cos() + rng.unif(-0.3, 0.3),
-            speed * 0.5 * dir.sin() + rng.unif(-0.3, 0.3),
-        ];
+        a.fut_offsets[t] =
+            [speed * 0.5 * dir.cos() + rng.unif(-0.3, 0.3), speed * 0.5 * dir.sin() + rng.unif(-0.3, 0.3)];
         a.fut_masks[t] = rng.chance(0.85);
         a.fut_yaw_deltas[t] = rng.unif(-0.3, 0.3);
     }
@@ -911,11 +716,7 @@ fn random_case(rng: &mut Rng, i: usize) -> (Value, Traj) {
         }
         gt[t] = [x, y];
     }
-    let sigma = if rng.chance(0.15) {
-        0.0
-    } else {
-        rng.unif(0.1, 3.0)
-    };
+    let sigma = if rng.chance(0.15) { 0.0 } else { rng.unif(0.1, 3.0) };
     let mut pred: Traj = std::array::from_fn(|t| {
         let s = sigma * (t as f64 + 1.0) / 3.0;
         [gt[t][0] + rng.unif(-s, s), gt[t][1] + rng.unif(-s, s)]
@@ -957,10 +758,7 @@ fn random_case(rng: &mut Rng, i: usize) -> (Value, Traj) {
         _ => None,
     };
     let cmd = ["straight", "left", "right"][rng.int(0, 2) as usize];
-    (
-        frame_json(&format!("tok{i:04}"), cmd, &gt, &agents, valid, masks),
-        pred,
-    )
+    (frame_json(&format!("tok{i:04}"), cmd, &gt, &agents, valid, masks), pred)
 }
 
 fn python3() -> String {
@@ -970,16 +768,16 @@ fn python3() -> String {
 #[test]
 fn cross_check_against_python_reference_on_random_cases() {
     let py = python3();
-    let probe = Proc::new(&py)
-        .args(["-c", "import numpy; print(numpy.__version__)"])
-        .output();
+    let probe = Proc::new(&py).args(["-c", "import numpy; print(numpy.__version__)"]).output();
     match probe {
         Ok(o) if o.status.success() => {}
         Ok(o) => panic!(
             "the metric cross-check needs {py} with numpy (pip install numpy, see tools/requirements.txt): {}",
             String::from_utf8_lossy(&o.stderr)
         ),
-        Err(e) => panic!("the metric cross-check needs {py} with numpy (set PYTHON=... to choose the interpreter): {e}"),
+        Err(e) => {
+            panic!("the metric cross-check needs {py} with numpy (set PYTHON=... to choose the interpreter): {e}")
+        }
     }
     let tmp = tempfile::tempdir().unwrap();
     let mut rng = Rng(0x5EED_2025);
@@ -1003,26 +801,17 @@ fn cross_check_against_python_reference_on_random_cases() {
     let rj = ssr_gpu::eval::to_json(&rust);
     let py_out = tmp.path().join("py.json");
     let mut cmd = Proc::new(&py);
-    cmd.arg(Path::new(REPO).join("tools/metric_reference.py"))
-        .arg("--predictions")
-        .arg(&pred_path);
+    cmd.arg(Path::new(REPO).join("tools/metric_reference.py")).arg("--predictions").arg(&pred_path);
     for s in &scenes {
         cmd.arg("--scene").arg(s);
     }
     let o = cmd.arg("--out").arg(&py_out).output().unwrap();
-    assert!(
-        o.status.success(),
-        "metric_reference.py failed: {}",
-        String::from_utf8_lossy(&o.stderr)
-    );
+    assert!(o.status.success(), "metric_reference.py failed: {}", String::from_utf8_lossy(&o.stderr));
     let pj: Value = serde_json::from_str(&std::fs::read_to_string(&py_out).unwrap()).unwrap();
 
     assert_eq!(rj["n_samples"], pj["n_samples"]);
     assert_eq!(rj["n_valid"], pj["n_valid"]);
-    let (rs, ps) = (
-        rj["per_sample"].as_array().unwrap(),
-        pj["per_sample"].as_array().unwrap(),
-    );
+    let (rs, ps) = (rj["per_sample"].as_array().unwrap(), pj["per_sample"].as_array().unwrap());
     assert!(rs.len() >= 200);
     assert_eq!(rs.len(), ps.len());
     let keys: Vec<String> = ssr_gpu::eval::metrics::HORIZONS
@@ -1049,60 +838,28 @@ fn cross_check_against_python_reference_on_random_cases() {
             max_diff = max_diff.max((a - b).abs());
             assert!((a - b).abs() <= 1e-6, "{tok} {k}: rust {a} python {b}");
         }
-        for k in [
-            "gt_coll",
-            "obj_box_coll",
-            "obj_coll",
-            "occupied_cells",
-            "occupied_index_sum",
-        ] {
+        for k in ["gt_coll", "obj_box_coll", "obj_coll", "occupied_cells", "occupied_index_sum"] {
             assert_eq!(r["steps"][k], p["steps"][k], "{tok} steps.{k}");
         }
         for t in 0..STEPS {
-            let (a, b) = (
-                r["steps"]["l2"][t].as_f64().unwrap(),
-                p["steps"]["l2"][t].as_f64().unwrap(),
-            );
+            let (a, b) = (r["steps"]["l2"][t].as_f64().unwrap(), p["steps"]["l2"][t].as_f64().unwrap());
             assert!((a - b).abs() <= 1e-6, "{tok} l2[{t}]");
         }
-        n_coll += r["steps"]["obj_box_coll"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .filter(|v| v.as_i64() == Some(1))
-            .count();
-        n_gt_coll += r["steps"]["gt_coll"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .filter(|v| v.as_i64() == Some(1))
-            .count();
-        n_ctr += r["steps"]["obj_coll"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .filter(|v| v.as_i64() == Some(1))
-            .count();
+        n_coll += r["steps"]["obj_box_coll"].as_array().unwrap().iter().filter(|v| v.as_i64() == Some(1)).count();
+        n_gt_coll += r["steps"]["gt_coll"].as_array().unwrap().iter().filter(|v| v.as_i64() == Some(1)).count();
+        n_ctr += r["steps"]["obj_coll"].as_array().unwrap().iter().filter(|v| v.as_i64() == Some(1)).count();
     }
     for proto in ["AVG", "MAX"] {
         for m in ["L2_m", "CR_pct", "CR_centre_pct"] {
             for k in ["1s", "2s", "3s", "avg"] {
-                let (a, b) = (
-                    rj["protocols"][proto][m][k].as_f64().unwrap(),
-                    pj["protocols"][proto][m][k].as_f64().unwrap(),
-                );
-                assert!(
-                    (a - b).abs() <= 1e-6,
-                    "{proto} {m} {k}: rust {a} python {b}"
-                );
+                let (a, b) =
+                    (rj["protocols"][proto][m][k].as_f64().unwrap(), pj["protocols"][proto][m][k].as_f64().unwrap());
+                assert!((a - b).abs() <= 1e-6, "{proto} {m} {k}: rust {a} python {b}");
             }
         }
     }
     for cmdname in ["straight", "left", "right", "turns"] {
-        assert_eq!(
-            rj["per_command"][cmdname]["n_valid"],
-            pj["per_command"][cmdname]["n_valid"]
-        );
+        assert_eq!(rj["per_command"][cmdname]["n_valid"], pj["per_command"][cmdname]["n_valid"]);
     }
     // the random cases must exercise the collision paths
     assert!(

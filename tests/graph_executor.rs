@@ -89,10 +89,15 @@ fn bad_runs_give_clear_errors() {
     let mut g = Graph::new(&gpu.ctx);
     let a = g.input("a", &[3, 4], DType::F32);
     let b = g.input("b", &[4, 2], DType::F32);
-    let c = matmul::matmul(&mut g, "c", a, b, None, None, ssr_gpu::kernels::matmul::MatmulOptions {
-        b_layout: BLayout::KN,
-        ..Default::default()
-    })
+    let c = matmul::matmul(
+        &mut g,
+        "c",
+        a,
+        b,
+        None,
+        None,
+        ssr_gpu::kernels::matmul::MatmulOptions { b_layout: BLayout::KN, ..Default::default() },
+    )
     .unwrap();
     g.mark_output(c).unwrap();
     let plan = g.compile(&gpu.ctx, &gpu.registry).unwrap();
@@ -142,7 +147,7 @@ fn shader_compile_error_is_typed() {
 /// The driver pipeline cache is persisted to disk and a second registry starts from it.
 #[test]
 fn pipeline_cache_persists_to_disk() {
-    use ssr_gpu::kernels::registry::{KernelRegistry};
+    use ssr_gpu::kernels::registry::KernelRegistry;
     let gpu = gpu();
     let dir = tempfile::tempdir().unwrap();
     let build = |reg: &KernelRegistry| {

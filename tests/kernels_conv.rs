@@ -120,7 +120,9 @@ fn stem_7x7_s2_p3_from_nchw() {
 #[test]
 fn conv_3x3_stride_1_and_2() {
     let mut seed = 30;
-    for &(n, h, w, cin, cout, s) in &[(1, 13, 11, 20, 70, 1), (3, 9, 7, 33, 130, 1), (1, 17, 15, 24, 65, 2), (3, 8, 11, 19, 36, 2)] {
+    for &(n, h, w, cin, cout, s) in
+        &[(1, 13, 11, 20, 70, 1), (3, 9, 7, 33, 130, 1), (1, 17, 15, 24, 65, 2), (3, 8, 11, 19, 36, 2)]
+    {
         for (act, res) in [(Activation::None, false), (Activation::Relu, true)] {
             let mut c = case(n, h, w, cin, cout, 3, s, 1);
             c.act = act;
@@ -134,8 +136,12 @@ fn conv_3x3_stride_1_and_2() {
 #[test]
 fn conv_1x1_stride_1_and_2() {
     let mut seed = 50;
-    for &(n, h, w, cin, cout, s) in &[(1, 11, 9, 37, 150, 1), (3, 7, 5, 64, 45, 1), (1, 13, 11, 70, 129, 2), (3, 9, 6, 24, 40, 2)] {
-        for (act, res, bias) in [(Activation::None, false, false), (Activation::Relu, true, true), (Activation::Relu, false, true)] {
+    for &(n, h, w, cin, cout, s) in
+        &[(1, 11, 9, 37, 150, 1), (3, 7, 5, 64, 45, 1), (1, 13, 11, 70, 129, 2), (3, 9, 6, 24, 40, 2)]
+    {
+        for (act, res, bias) in
+            [(Activation::None, false, false), (Activation::Relu, true, true), (Activation::Relu, false, true)]
+        {
             let mut c = case(n, h, w, cin, cout, 1, s, 0);
             c.act = act;
             c.residual = res;
@@ -248,7 +254,20 @@ fn long_k_is_split() {
     assert_eq!(g.ops().len(), 5);
     g.mark_output(y.id).unwrap();
     let (_, out) = run(g, &[("x", &x), ("w", &wv), ("b", &b), ("r", &r)]);
-    let geo = RefConv { n, h, w, cin, cout, kh: 3, kw: 3, stride: 1, pad: 1, input: Layout::Nhwc, output: Layout::Nchw, act: Activation::Relu };
+    let geo = RefConv {
+        n,
+        h,
+        w,
+        cin,
+        cout,
+        kh: 3,
+        kw: 3,
+        stride: 1,
+        pad: 1,
+        input: Layout::Nhwc,
+        output: Layout::Nchw,
+        act: Activation::Relu,
+    };
     let want = conv2d_reference(&x, &wv, Some(&b), Some(&r), geo);
     assert_close("conv with forced K split", &out.tensors["y"], &want, 1e-4);
 }

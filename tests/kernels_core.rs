@@ -89,7 +89,13 @@ fn unary_activation_and_scale() {
     let gpu = gpu();
     let mut seed = 200;
     for &n in &[1usize, 3, 1023, 100_001] {
-        for (act, s) in [(Activation::Relu, 1.0), (Activation::Gelu, 1.0), (Activation::Sigmoid, 1.0), (Activation::None, -0.37), (Activation::Gelu, 2.5)] {
+        for (act, s) in [
+            (Activation::Relu, 1.0),
+            (Activation::Gelu, 1.0),
+            (Activation::Sigmoid, 1.0),
+            (Activation::None, -0.37),
+            (Activation::Gelu, 2.5),
+        ] {
             let mut rng = Rng::new(seed);
             seed += 1;
             let x = rng.vec(n, -4.0, 4.0);
@@ -98,7 +104,12 @@ fn unary_activation_and_scale() {
             let y = elementwise::unary(&mut g, "y", tx, act, s).unwrap();
             g.mark_output(y).unwrap();
             let (_, out) = run(g, &[("x", &x)]);
-            assert_close(&format!("unary {act:?} scale {s} n={n}"), &out.tensors["y"], &unary_reference(&x, act, s), BOUND);
+            assert_close(
+                &format!("unary {act:?} scale {s} n={n}"),
+                &out.tensors["y"],
+                &unary_reference(&x, act, s),
+                BOUND,
+            );
         }
     }
 }
@@ -179,7 +190,11 @@ fn check_group_norm(seed: u64, l: usize, c: usize, affine: bool, offset: f32) {
     let bt = rng.vec(c, -0.5, 0.5);
     let mut g = new_graph(&gpu.ctx);
     let tx = g.input("x", &[l, c], DType::F32);
-    let (tg, tb) = if affine { (Some(g.input("g", &[c], DType::F32)), Some(g.input("b", &[c], DType::F32))) } else { (None, None) };
+    let (tg, tb) = if affine {
+        (Some(g.input("g", &[c], DType::F32)), Some(g.input("b", &[c], DType::F32)))
+    } else {
+        (None, None)
+    };
     let y = norm::group_norm1(&mut g, "y", tx, tg, tb, 1e-6).unwrap();
     g.mark_output(y).unwrap();
     let mut inputs: Vec<(&str, &[f32])> = vec![("x", &x)];
@@ -459,7 +474,11 @@ fn core_kernel_timings() {
     let gm = g.input("g", &[512], DType::F32);
     let y = norm::group_norm1_concat(&mut g, "y", a, b, Some(gm), Some(gm), 1e-6).unwrap();
     g.mark_output(y).unwrap();
-    time_graph("group_norm1 concat [10000,256+256]", g, &[("a", &big[..2_560_000]), ("b", &big[2_560_000..]), ("g", &chan)]);
+    time_graph(
+        "group_norm1 concat [10000,256+256]",
+        g,
+        &[("a", &big[..2_560_000]), ("b", &big[2_560_000..]), ("g", &chan)],
+    );
 
     let mut g = new_graph(&gpu.ctx);
     let a = g.input("a", &[16, 10000], DType::F32);

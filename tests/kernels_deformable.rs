@@ -59,7 +59,9 @@ fn random_tsa(seed: u64, s: DeformShape, ref_lo: f32, ref_hi: f32) -> TsaCase {
 
 #[test]
 fn tsa_random_awkward_sizes() {
-    for (i, &(n, heads, dh, h, w)) in [(1, 1, 4, 1, 1), (37, 3, 8, 7, 11), (130, 8, 32, 13, 29), (257, 2, 12, 100, 3)].iter().enumerate() {
+    for (i, &(n, heads, dh, h, w)) in
+        [(1, 1, 4, 1, 1), (37, 3, 8, 7, 11), (130, 8, 32, 13, 29), (257, 2, 12, 100, 3)].iter().enumerate()
+    {
         let s = DeformShape { n, heads, head_dim: dh, h, w };
         let c = random_tsa(10 + i as u64, s, -0.3, 1.3);
         let (got, want) = run_tsa(&c, false);
@@ -82,7 +84,22 @@ fn tsa_full_head_layout_100x100() {
 
 /// Special pixel positions along one axis of a map of size `size` (exact in f32 for size 16/8).
 fn border_px(size: f32) -> Vec<f32> {
-    vec![-1.0, -0.999, -0.5, 0.0, 0.25, size - 1.0, size - 0.75, size - 0.5, size - 0.001, size, size + 0.5, -1.5, 1e7, -1e7]
+    vec![
+        -1.0,
+        -0.999,
+        -0.5,
+        0.0,
+        0.25,
+        size - 1.0,
+        size - 0.75,
+        size - 0.5,
+        size - 0.001,
+        size,
+        size + 0.5,
+        -1.5,
+        1e7,
+        -1e7,
+    ]
 }
 
 #[test]

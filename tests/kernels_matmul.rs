@@ -9,7 +9,19 @@ use ssr_gpu::kernels::matmul::{self, matmul_reference, Activation, BLayout, Matm
 use ssr_gpu::tensor::DType;
 
 #[allow(clippy::too_many_arguments)]
-fn check(seed: u64, batch: usize, m: usize, n: usize, k: usize, layout: BLayout, act: Activation, bias: bool, residual: bool, b_batched: bool, tiles: Option<Tiles>) {
+fn check(
+    seed: u64,
+    batch: usize,
+    m: usize,
+    n: usize,
+    k: usize,
+    layout: BLayout,
+    act: Activation,
+    bias: bool,
+    residual: bool,
+    b_batched: bool,
+    tiles: Option<Tiles>,
+) {
     let gpu = gpu();
     let mut rng = Rng::new(seed);
     let a = rng.vec(batch * m * k, -1.0, 1.0);
@@ -20,7 +32,10 @@ fn check(seed: u64, batch: usize, m: usize, n: usize, k: usize, layout: BLayout,
 
     let mut g = Graph::new(&gpu.ctx);
     let a_shape: Vec<usize> = if batch > 1 { vec![batch, m, k] } else { vec![m, k] };
-    let mut b_shape: Vec<usize> = match layout { BLayout::KN => vec![k, n], BLayout::NK => vec![n, k] };
+    let mut b_shape: Vec<usize> = match layout {
+        BLayout::KN => vec![k, n],
+        BLayout::NK => vec![n, k],
+    };
     if b_batched {
         b_shape.insert(0, batch);
     }
@@ -39,7 +54,18 @@ fn check(seed: u64, batch: usize, m: usize, n: usize, k: usize, layout: BLayout,
         inputs.push(("res", &res_v));
     }
     let (_, out) = run(g, &inputs);
-    let want = matmul_reference(&a, &b, bias.then_some(&bias_v[..]), residual.then_some(&res_v[..]), batch, m, n, k, layout, act);
+    let want = matmul_reference(
+        &a,
+        &b,
+        bias.then_some(&bias_v[..]),
+        residual.then_some(&res_v[..]),
+        batch,
+        m,
+        n,
+        k,
+        layout,
+        act,
+    );
     let what = format!("matmul b{batch} {m}x{n}x{k} {layout:?} {act:?} bias={bias} res={residual} tiles={tiles:?}");
     assert_close(&what, &out.tensors["c"], &want, 1e-4);
 }

@@ -22,7 +22,8 @@ fn head_weights() -> (tempfile::TempDir, Weights) {
     let wanted = |name: &str| {
         keys.iter().any(|k| {
             k.name == name
-                && (matches!(k.group, KeyGroup::Head | KeyGroup::FuturePredictor) || name.contains("positional_encoding"))
+                && (matches!(k.group, KeyGroup::Head | KeyGroup::FuturePredictor)
+                    || name.contains("positional_encoding"))
         })
     };
     let data: Vec<(String, Vec<usize>, Vec<u8>)> = recipe
@@ -114,7 +115,9 @@ fn head_and_ffp_match_cpu_reference() {
             for t in 0..6 {
                 x += d[(m * 6 + t) * 2] as f64;
                 y += d[(m * 6 + t) * 2 + 1] as f64;
-                assert!((tr[(m * 6 + t) * 2] as f64 - x).abs() < 1e-5 && (tr[(m * 6 + t) * 2 + 1] as f64 - y).abs() < 1e-5);
+                assert!(
+                    (tr[(m * 6 + t) * 2] as f64 - x).abs() < 1e-5 && (tr[(m * 6 + t) * 2 + 1] as f64 - y).abs() < 1e-5
+                );
             }
         }
         assert!(c.stages.iter().any(|s| s.starts_with("ffp.")));

@@ -138,7 +138,12 @@ fn hand_camera() -> scene::Camera {
 fn assert_mat_close(a: &Mat4, b: &Mat4, tol: f64, what: &str) {
     for i in 0..4 {
         for j in 0..4 {
-            assert!((a[i][j] - b[i][j]).abs() <= tol * (1.0 + b[i][j].abs()), "{what}: [{i}][{j}] {} vs {}\n{a:?}\n{b:?}", a[i][j], b[i][j]);
+            assert!(
+                (a[i][j] - b[i][j]).abs() <= tol * (1.0 + b[i][j].abs()),
+                "{what}: [{i}][{j}] {} vs {}\n{a:?}\n{b:?}",
+                a[i][j],
+                b[i][j]
+            );
         }
     }
 }
@@ -147,7 +152,8 @@ fn assert_mat_close(a: &Mat4, b: &Mat4, tol: f64, what: &str) {
 fn lidar2img_equals_hand_computation() {
     // R = R_clᵀ = [[1,0,0],[0,0,−1],[0,1,0]], −R·t = (0, −0.5, −1);
     // K4·lidar2cam rows: [1000, 800, 0, −800], [0, 450, −1000, −950], [0, 1, 0, −1]; S = 0.4.
-    let want: Mat4 = [[400.0, 320.0, 0.0, -320.0], [0.0, 180.0, -400.0, -380.0], [0.0, 1.0, 0.0, -1.0], [0.0, 0.0, 0.0, 1.0]];
+    let want: Mat4 =
+        [[400.0, 320.0, 0.0, -320.0], [0.0, 180.0, -400.0, -380.0], [0.0, 1.0, 0.0, -1.0], [0.0, 0.0, 0.0, 1.0]];
     let cam = hand_camera();
     let got = cam.lidar2img(1600, 900).unwrap();
     assert_mat_close(&got, &want, 1e-12, "1600x900");
@@ -237,7 +243,9 @@ fn synthetic_scene(root: &Path) -> Value {
         let mut imgs = Vec::new();
         for c in 0..6 {
             let (w, h) = (160 + 32 * c as u32, 90 + 18 * c as u32);
-            let img = RgbImage::from_fn(w, h, |x, y| Rgb([(x * 255 / w) as u8, (y * 255 / h) as u8, (40 * c + 10 * f) as u8]));
+            let img = RgbImage::from_fn(w, h, |x, y| {
+                Rgb([(x * 255 / w) as u8, (y * 255 / h) as u8, (40 * c + 10 * f) as u8])
+            });
             let name = format!("img/f{f}_c{c}.png");
             img.save(root.join(&name)).unwrap();
             imgs.push(name);
@@ -352,7 +360,10 @@ fn bad_scenes_give_clear_errors() {
     let mut w = v.clone();
     w["frames"][0]["cameras"][2]["sensor2lidar_rotation"][1] = json!([0.0, 1.0]);
     write(&w);
-    assert_contains(&load_err(tmp.path()), &["CAM_FRONT_LEFT", "sensor2lidar_rotation[1]", "expected 3 numbers, got 2"]);
+    assert_contains(
+        &load_err(tmp.path()),
+        &["CAM_FRONT_LEFT", "sensor2lidar_rotation[1]", "expected 3 numbers, got 2"],
+    );
     let mut w = v.clone();
     w["frames"][0]["command"] = json!("uturn");
     write(&w);
@@ -421,7 +432,12 @@ fn pngs_are_written_with_the_expected_sizes() {
             traj[m * 12 + t * 2 + 1] = y;
         }
     }
-    let front = RgbImage::from_fn(800, 450, |x, y| if y < 225 { Rgb([120, 160, 220]) } else { Rgb([90, 90, 90 + (x % 7) as u8]) });
+    let front =
+        RgbImage::from_fn(
+            800,
+            450,
+            |x, y| if y < 225 { Rgb([120, 160, 220]) } else { Rgb([90, 90, 90 + (x % 7) as u8]) },
+        );
     let cam = hand_camera();
     let l2i = cam.lidar2img_scaled(0.5, 0.5).unwrap();
     let out = viz::write_frame_pngs(tmp.path(), "tok-0", &att, &traj, 2, Some((&front, &l2i))).unwrap();
@@ -439,11 +455,13 @@ fn pngs_are_written_with_the_expected_sizes() {
     // the projected straight trajectory runs up the image centre column: pixels there changed
     let drawn = image::open(&fp).unwrap().to_rgb8();
     let (u, v, _) = scene::project(&l2i, [0.0, 6.0, viz::GROUND_Z]).unwrap();
-    let changed = (-3..=3).any(|d| drawn.get_pixel((u as i64 + d) as u32, v as u32) != front.get_pixel((u as i64 + d) as u32, v as u32));
+    let changed = (-3..=3)
+        .any(|d| drawn.get_pixel((u as i64 + d) as u32, v as u32) != front.get_pixel((u as i64 + d) as u32, v as u32));
     assert!(changed, "trajectory not drawn near ({u}, {v})");
     // forward is up in the attention tile of token 0: its blob (row 10 = rear) is in the lower part
     let a = viz::attention_grid(&att).unwrap();
-    let bright = |y: u32| (0..viz::ATT_TILE_W).map(|x| a.get_pixel(viz::ATT_GAP + x, viz::ATT_GAP + y)[1] as u32).sum::<u32>();
+    let bright =
+        |y: u32| (0..viz::ATT_TILE_W).map(|x| a.get_pixel(viz::ATT_GAP + x, viz::ATT_GAP + y)[1] as u32).sum::<u32>();
     assert!(bright(viz::ATT_TILE_H * 9 / 10) > bright(viz::ATT_TILE_H / 10));
     // bad lengths are errors, not panics
     assert!(viz::attention_grid(&att[..100]).is_err());

@@ -25,20 +25,12 @@ fn every_weight_matches_its_checksum() {
         assert_eq!(t.name, e.name);
         assert_eq!(t.data.len(), e.numel(), "{}", e.name);
         assert_eq!(t.dtype == WeightDType::I64, e.dtype == "I64");
-        let check = e
-            .check
-            .as_ref()
-            .unwrap_or_else(|| panic!("{}: no check in recipe", e.name));
+        let check = e.check.as_ref().unwrap_or_else(|| panic!("{}: no check in recipe", e.name));
         if let Err(m) = check.verify(&t.data) {
             failures.push(format!("{}: {m}", e.name));
         }
     }
-    assert!(
-        failures.is_empty(),
-        "{} keys differ:\n{}",
-        failures.len(),
-        failures.join("\n")
-    );
+    assert!(failures.is_empty(), "{} keys differ:\n{}", failures.len(), failures.join("\n"));
 }
 
 #[test]
@@ -49,31 +41,15 @@ fn every_frame_image_matches_its_checksum() {
         let d = synthetic::generate_frame(f, r.seed).expect("frame");
         assert_eq!(d.img.len(), 6 * 3 * 384 * 640);
         let check = f.img.check.as_ref().expect("image check");
-        check
-            .verify(&d.img)
-            .unwrap_or_else(|m| panic!("{}: {m}", f.name));
+        check.verify(&d.img).unwrap_or_else(|m| panic!("{}: {m}", f.name));
         // padding rows 360..384 are exactly zero, the content is not constant
         for plane in 0..18 {
             let p = &d.img[plane * 384 * 640..(plane + 1) * 384 * 640];
-            assert!(
-                p[360 * 640..].iter().all(|&v| v == 0.0),
-                "{}: padding",
-                f.name
-            );
-            let (mn, mx) = p[..360 * 640]
-                .iter()
-                .fold((f32::MAX, f32::MIN), |(a, b), &v| (a.min(v), b.max(v)));
-            assert!(
-                mx - mn > 1.0,
-                "{}: image plane {plane} nearly constant",
-                f.name
-            );
+            assert!(p[360 * 640..].iter().all(|&v| v == 0.0), "{}: padding", f.name);
+            let (mn, mx) = p[..360 * 640].iter().fold((f32::MAX, f32::MIN), |(a, b), &v| (a.min(v), b.max(v)));
+            assert!(mx - mn > 1.0, "{}: image plane {plane} nearly constant", f.name);
         }
-        assert_eq!(
-            d.command.iter().filter(|&&c| c == 1.0).count(),
-            1,
-            "one-hot command"
-        );
+        assert_eq!(d.command.iter().filter(|&&c| c == 1.0).count(), 1, "one-hot command");
     }
     // frame 2 continues frame 1's scene, frame 3 starts another one
     assert_eq!(r.frames[0].scene_token, r.frames[1].scene_token);
@@ -93,29 +69,14 @@ fn frame_bundle_round_trips_through_safetensors() {
     let img = st.tensor("img").unwrap();
     assert_eq!(img.shape(), &[6, 3, 384, 640]);
     assert_eq!(img.dtype(), safetensors::Dtype::F32);
-    let back: Vec<f32> = img
-        .data()
-        .chunks_exact(4)
-        .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
-        .collect();
+    let back: Vec<f32> = img.data().chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect();
     assert_eq!(back, d.img);
     let cb = st.tensor("can_bus").unwrap();
     assert_eq!(cb.dtype(), safetensors::Dtype::F64);
-    let cbv: Vec<f64> = cb
-        .data()
-        .chunks_exact(8)
-        .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
-        .collect();
+    let cbv: Vec<f64> = cb.data().chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect();
     assert_eq!(cbv, d.can_bus.to_vec());
     let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
-    assert_eq!(
-        meta.metadata()
-            .as_ref()
-            .unwrap()
-            .get("scene_token")
-            .unwrap(),
-        &d.scene_token
-    );
+    assert_eq!(meta.metadata().as_ref().unwrap().get("scene_token").unwrap(), &d.scene_token);
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -129,27 +90,16 @@ fn weights_file_has_all_keys_with_original_dtypes() {
     let bytes = std::fs::read(&path).unwrap();
     let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
     assert_eq!(st.len(), 583);
-    let nbt = st
-        .tensor("img_backbone.layer4.2.bn3.num_batches_tracked")
-        .unwrap();
+    let nbt = st.tensor("img_backbone.layer4.2.bn3.num_batches_tracked").unwrap();
     assert_eq!(nbt.dtype(), safetensors::Dtype::I64);
     assert!(nbt.shape().is_empty());
-    let w = st.tensor("pts_bbox_head.transformer.encoder.layers.2.attentions.1.deformable_attention.sampling_offsets.bias").unwrap();
-    assert_eq!(
-        (w.dtype(), w.shape()),
-        (safetensors::Dtype::F32, &[128usize][..])
-    );
-    let e = r
-        .weights
-        .iter()
-        .find(|e| e.name == "pts_bbox_head.bev_embedding.weight")
+    let w = st
+        .tensor("pts_bbox_head.transformer.encoder.layers.2.attentions.1.deformable_attention.sampling_offsets.bias")
         .unwrap();
+    assert_eq!((w.dtype(), w.shape()), (safetensors::Dtype::F32, &[128usize][..]));
+    let e = r.weights.iter().find(|e| e.name == "pts_bbox_head.bev_embedding.weight").unwrap();
     let t = st.tensor(&e.name).unwrap();
-    let v: Vec<f32> = t
-        .data()
-        .chunks_exact(4)
-        .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
-        .collect();
+    let v: Vec<f32> = t.data().chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect();
     e.check.as_ref().unwrap().verify(&v).unwrap();
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -6,17 +6,12 @@ use std::path::{Path, PathBuf};
 
 use ssr_gpu::model::keys::{model_keys, KeyGroup, KeySpec};
 use ssr_gpu::weights::{
-    encode_bf16, encode_f16, encode_f32, encode_i64, write_safetensors, Dtype, LoadOptions,
-    Weights, WeightsError,
+    encode_bf16, encode_f16, encode_f32, encode_i64, write_safetensors, Dtype, LoadOptions, Weights, WeightsError,
 };
 
 const BIG: &str = "pts_bbox_head.transformer.encoder.layers.0.attentions.0.sampling_offsets.weight";
-const NO_FFP: LoadOptions = LoadOptions {
-    future_predictor: false,
-};
-const FFP: LoadOptions = LoadOptions {
-    future_predictor: true,
-};
+const NO_FFP: LoadOptions = LoadOptions { future_predictor: false };
+const FFP: LoadOptions = LoadOptions { future_predictor: true };
 
 /// Deterministic values k/32 - 1.5 (k < 97): exact in F32, F16 and BF16.
 fn value(key: usize, i: usize) -> f32 {
@@ -44,41 +39,18 @@ fn tensor(key: usize, spec: &KeySpec, dtype: Dtype) -> T {
             other => panic!("tensor(): unsupported {other}"),
         }
     };
-    let dtype = if spec.group == KeyGroup::NumBatchesTracked {
-        Dtype::I64
-    } else {
-        dtype
-    };
-    T {
-        name: spec.name.clone(),
-        shape: spec.shape.clone(),
-        dtype,
-        data,
-    }
+    let dtype = if spec.group == KeyGroup::NumBatchesTracked { Dtype::I64 } else { dtype };
+    T { name: spec.name.clone(), shape: spec.shape.clone(), dtype, data }
 }
 
 /// One tensor per table entry accepted by `keep`, all floats in `dtype`, NBT as I64.
 fn build(table: &[KeySpec], dtype: Dtype, keep: impl Fn(&KeySpec) -> bool) -> Vec<T> {
-    table
-        .iter()
-        .enumerate()
-        .filter(|(_, s)| keep(s))
-        .map(|(k, s)| tensor(k, s, dtype))
-        .collect()
+    table.iter().enumerate().filter(|(_, s)| keep(s)).map(|(k, s)| tensor(k, s, dtype)).collect()
 }
 
 fn write(path: &Path, ts: &[T]) {
-    let refs: Vec<(&str, &[usize], Dtype, &[u8])> = ts
-        .iter()
-        .map(|t| {
-            (
-                t.name.as_str(),
-                t.shape.as_slice(),
-                t.dtype,
-                t.data.as_slice(),
-            )
-        })
-        .collect();
+    let refs: Vec<(&str, &[usize], Dtype, &[u8])> =
+        ts.iter().map(|t| (t.name.as_str(), t.shape.as_slice(), t.dtype, t.data.as_slice())).collect();
     write_safetensors(path, &refs, None).expect("write_safetensors");
 }
 
@@ -98,18 +70,11 @@ fn mini_table() -> Vec<KeySpec> {
 }
 
 fn set_f32(ts: &mut [T], name: &str, index: usize, v: f32) {
-    let t = ts
-        .iter_mut()
-        .find(|t| t.name == name)
-        .expect("tensor present");
+    let t = ts.iter_mut().find(|t| t.name == name).expect("tensor present");
     match t.dtype {
         Dtype::F32 => t.data[4 * index..4 * index + 4].copy_from_slice(&v.to_le_bytes()),
-        Dtype::F16 => {
-            t.data[2 * index..2 * index + 2].copy_from_slice(&half::f16::from_f32(v).to_le_bytes())
-        }
-        Dtype::BF16 => {
-            t.data[2 * index..2 * index + 2].copy_from_slice(&half::bf16::from_f32(v).to_le_bytes())
-        }
+        Dtype::F16 => t.data[2 * index..2 * index + 2].copy_from_slice(&half::f16::from_f32(v).to_le_bytes()),
+        Dtype::BF16 => t.data[2 * index..2 * index + 2].copy_from_slice(&half::bf16::from_f32(v).to_le_bytes()),
         _ => panic!("not a float tensor"),
     }
 }
@@ -167,11 +132,7 @@ fn full_model_loads_with_mixed_dtypes() {
             [Dtype::F32, Dtype::F16, Dtype::BF16][k % 3]
         }
     };
-    let ts: Vec<T> = table
-        .iter()
-        .enumerate()
-        .map(|(k, s)| tensor(k, s, dtype_of(k, s)))
-        .collect();
+    let ts: Vec<T> = table.iter().enumerate().map(|(k, s)| tensor(k, s, dtype_of(k, s))).collect();
     write(&path, &ts);
     drop(ts);
 
@@ -204,18 +165,10 @@ fn full_model_loads_with_mixed_dtypes() {
             borrowed += 1;
         }
         if let Some(i) = vals.iter().enumerate().position(|(i, &x)| x != value(k, i)) {
-            panic!(
-                "{}: element {i} is {} not {}",
-                spec.name,
-                vals[i],
-                value(k, i)
-            );
+            panic!("{}: element {i} is {} not {}", spec.name, vals[i], value(k, i));
         }
     }
-    assert!(
-        borrowed > 0,
-        "aligned F32 tensors should be borrowed from the map"
-    );
+    assert!(borrowed > 0, "aligned F32 tensors should be borrowed from the map");
 
     // Also fine without the FFP requirement.
     open(&path, &table, &NO_FFP).expect("loads without FFP requirement");
@@ -238,10 +191,7 @@ fn each_float_dtype_round_trips_exactly() {
             let expect: Vec<f32> = (0..spec.numel()).map(|i| value(k, i)).collect();
             assert_eq!(&*v.to_f32(), expect.as_slice(), "{dtype} {}", spec.name);
         }
-        assert_eq!(
-            &*w.get_f32(BIG).unwrap(),
-            w.get(BIG).unwrap().to_f32().as_ref()
-        );
+        assert_eq!(&*w.get_f32(BIG).unwrap(), w.get(BIG).unwrap().to_f32().as_ref());
         let s = w.summary();
         assert_eq!(s.per_dtype.get(&dtype.to_string()), Some(&530));
     }
@@ -286,16 +236,9 @@ fn many_missing_keys_are_capped_in_the_message() {
     let d = dir();
     let path = d.path().join("w.safetensors");
     let table = mini_table();
-    write(
-        &path,
-        &build(&table, Dtype::F16, |s| {
-            !s.name.starts_with("img_backbone.layer1.")
-        }),
-    );
+    write(&path, &build(&table, Dtype::F16, |s| !s.name.starts_with("img_backbone.layer1.")));
     let e = err(&path, &table, &NO_FFP);
-    let WeightsError::MissingKeys { keys, .. } = &e else {
-        panic!("expected MissingKeys, got {e:?}")
-    };
+    let WeightsError::MissingKeys { keys, .. } = &e else { panic!("expected MissingKeys, got {e:?}") };
     // layer1: 3 blocks x 18 + downsample 6 = 60 keys, 10 of them num_batches_tracked (optional).
     assert_eq!(keys.len(), 50);
     let msg = e.to_string();
@@ -324,10 +267,7 @@ fn unexpected_key_is_named() {
         }
         other => panic!("expected UnexpectedKeys, got {other:?}"),
     }
-    assert!(
-        e.to_string().contains("module.pts_bbox_head.bogus.weight"),
-        "{e}"
-    );
+    assert!(e.to_string().contains("module.pts_bbox_head.bogus.weight"), "{e}");
 }
 
 #[test]
@@ -342,12 +282,7 @@ fn wrong_shape_names_key_and_both_shapes() {
     write(&path, &ts);
     let e = err(&path, &table, &NO_FFP);
     match &e {
-        WeightsError::ShapeMismatch {
-            key,
-            expected,
-            found,
-            ..
-        } => {
+        WeightsError::ShapeMismatch { key, expected, found, .. } => {
             assert_eq!(key, BIG);
             assert_eq!(expected, &[128, 512]);
             assert_eq!(found, &[128, 511]);
@@ -355,10 +290,7 @@ fn wrong_shape_names_key_and_both_shapes() {
         other => panic!("expected ShapeMismatch, got {other:?}"),
     }
     let msg = e.to_string();
-    assert!(
-        msg.contains(BIG) && msg.contains("expected [128, 512], found [128, 511]"),
-        "{msg}"
-    );
+    assert!(msg.contains(BIG) && msg.contains("expected [128, 512], found [128, 511]"), "{msg}");
 }
 
 #[test]
@@ -388,28 +320,20 @@ fn wrong_dtype_is_named() {
     t.dtype = Dtype::I64;
     t.data = vec![0u8; 9 * 8];
     write(&path, &ts);
-    assert!(
-        matches!(err(&path, &table, &NO_FFP), WeightsError::BadDtype { ref dtype, .. } if dtype == "I64")
-    );
+    assert!(matches!(err(&path, &table, &NO_FFP), WeightsError::BadDtype { ref dtype, .. } if dtype == "I64"));
 
     // F64 too.
     let t = ts.iter_mut().find(|t| t.name == key).unwrap();
     t.dtype = Dtype::F64;
     write(&path, &ts);
-    assert!(
-        matches!(err(&path, &table, &NO_FFP), WeightsError::BadDtype { ref dtype, .. } if dtype == "F64")
-    );
+    assert!(matches!(err(&path, &table, &NO_FFP), WeightsError::BadDtype { ref dtype, .. } if dtype == "F64"));
 }
 
 #[test]
 fn unknown_dtype_string_is_bad_dtype() {
     let d = dir();
     let path = d.path().join("w.safetensors");
-    raw_file(
-        &path,
-        r#"{"a":{"dtype":"Q4_K","shape":[2],"data_offsets":[0,8]}}"#,
-        &[0u8; 8],
-    );
+    raw_file(&path, r#"{"a":{"dtype":"Q4_K","shape":[2],"data_offsets":[0,8]}}"#, &[0u8; 8]);
     let e = err(&path, &small_table(), &NO_FFP);
     match &e {
         WeightsError::BadDtype { key, dtype, .. } => {
@@ -424,49 +348,24 @@ fn all_problems_are_reported_together() {
     let d = dir();
     let path = d.path().join("w.safetensors");
     let table = mini_table();
-    let mut ts = build(&table, Dtype::F32, |s| {
-        s.name != "img_neck.fpn_convs.0.conv.bias"
-    });
-    ts.iter_mut()
-        .find(|t| t.name == "pts_bbox_head.way_point.weight")
-        .unwrap()
-        .shape = vec![9, 1];
+    let mut ts = build(&table, Dtype::F32, |s| s.name != "img_neck.fpn_convs.0.conv.bias");
+    ts.iter_mut().find(|t| t.name == "pts_bbox_head.way_point.weight").unwrap().shape = vec![9, 1];
     set_f32(&mut ts, "img_backbone.conv1.weight", 7, f32::NAN);
-    set_f32(
-        &mut ts,
-        "pts_bbox_head.navi_se.mlp_reduce.bias",
-        1,
-        f32::INFINITY,
-    );
-    ts.push(T {
-        name: "extra".into(),
-        shape: vec![],
-        dtype: Dtype::F32,
-        data: encode_f32(&[0.0]),
-    });
+    set_f32(&mut ts, "pts_bbox_head.navi_se.mlp_reduce.bias", 1, f32::INFINITY);
+    ts.push(T { name: "extra".into(), shape: vec![], dtype: Dtype::F32, data: encode_f32(&[0.0]) });
     write(&path, &ts);
     let e = err(&path, &table, &NO_FFP);
-    let WeightsError::Multiple { problems, .. } = &e else {
-        panic!("expected Multiple, got {e:?}")
-    };
+    let WeightsError::Multiple { problems, .. } = &e else { panic!("expected Multiple, got {e:?}") };
     assert_eq!(problems.len(), 5, "{e}");
     // Specific problems first, the (long) missing-key list last.
-    assert!(
-        matches!(problems[0], WeightsError::ShapeMismatch { .. }),
-        "{e}"
-    );
-    assert!(
-        matches!(problems[4], WeightsError::MissingKeys { .. }),
-        "{e}"
-    );
+    assert!(matches!(problems[0], WeightsError::ShapeMismatch { .. }), "{e}");
+    assert!(matches!(problems[4], WeightsError::MissingKeys { .. }), "{e}");
     let ps = e.problems();
+    assert!(ps.iter().any(|p| matches!(p, WeightsError::MissingKeys { .. })));
+    assert!(ps.iter().any(|p| matches!(p, WeightsError::UnexpectedKeys { .. })));
     assert!(ps
         .iter()
-        .any(|p| matches!(p, WeightsError::MissingKeys { .. })));
-    assert!(ps
-        .iter()
-        .any(|p| matches!(p, WeightsError::UnexpectedKeys { .. })));
-    assert!(ps.iter().any(|p| matches!(p, WeightsError::ShapeMismatch { key, .. } if key == "pts_bbox_head.way_point.weight")));
+        .any(|p| matches!(p, WeightsError::ShapeMismatch { key, .. } if key == "pts_bbox_head.way_point.weight")));
     assert!(ps
         .iter()
         .any(|p| matches!(p, WeightsError::NonFinite { key, index: 7, .. } if key == "img_backbone.conv1.weight")));
@@ -500,10 +399,7 @@ fn truncated_mid_data() {
     for cut in [bytes.len() - 1, bytes.len() - 1000, bytes.len() - 100_000] {
         std::fs::write(&path, &bytes[..cut]).unwrap();
         let e = err(&path, &table, &NO_FFP);
-        assert!(
-            matches!(e, WeightsError::Truncated { .. }),
-            "cut {cut}: {e:?}"
-        );
+        assert!(matches!(e, WeightsError::Truncated { .. }), "cut {cut}: {e:?}");
         assert!(e.to_string().contains("truncated"), "{e}");
     }
 }
@@ -519,10 +415,7 @@ fn truncated_mid_header() {
     for cut in [8 + n / 2, 8 + n - 3, 9, 3, 0] {
         std::fs::write(&path, &bytes[..cut]).unwrap();
         let e = err(&path, &table, &NO_FFP);
-        assert!(
-            matches!(e, WeightsError::Truncated { .. }),
-            "cut {cut}: {e:?}"
-        );
+        assert!(matches!(e, WeightsError::Truncated { .. }), "cut {cut}: {e:?}");
         assert!(e.to_string().contains("truncated"), "{e}");
     }
 }
@@ -537,9 +430,7 @@ fn header_length_larger_than_file() {
     std::fs::write(&path, &bytes).unwrap();
     let e = err(&path, &small_table(), &NO_FFP);
     match &e {
-        WeightsError::HeaderLength {
-            declared, file_len, ..
-        } => {
+        WeightsError::HeaderLength { declared, file_len, .. } => {
             assert_eq!((*declared, *file_len), (10_000, 24));
         }
         other => panic!("expected HeaderLength, got {other:?}"),
@@ -550,17 +441,11 @@ fn header_length_larger_than_file() {
     let mut bytes = b"PK\x03\x04\x14\x00\x00\x00".to_vec();
     bytes.extend_from_slice(&[0x55; 100]);
     std::fs::write(&path, &bytes).unwrap();
-    assert!(matches!(
-        err(&path, &small_table(), &NO_FFP),
-        WeightsError::HeaderLength { .. }
-    ));
+    assert!(matches!(err(&path, &small_table(), &NO_FFP), WeightsError::HeaderLength { .. }));
     let mut bytes = u64::MAX.to_le_bytes().to_vec();
     bytes.extend_from_slice(b"{\"a\":");
     std::fs::write(&path, &bytes).unwrap();
-    assert!(matches!(
-        err(&path, &small_table(), &NO_FFP),
-        WeightsError::HeaderLength { .. }
-    ));
+    assert!(matches!(err(&path, &small_table(), &NO_FFP), WeightsError::HeaderLength { .. }));
 }
 
 #[test]
@@ -575,16 +460,7 @@ fn header_over_the_format_limit() {
         f.set_len(150_000_000).unwrap();
     }
     let e = err(&path, &small_table(), &NO_FFP);
-    assert!(
-        matches!(
-            e,
-            WeightsError::HeaderTooLarge {
-                declared: 120_000_000,
-                ..
-            }
-        ),
-        "{e:?}"
-    );
+    assert!(matches!(e, WeightsError::HeaderTooLarge { declared: 120_000_000, .. }), "{e:?}");
 }
 
 #[test]
@@ -609,11 +485,7 @@ fn corrupt_header() {
         bytes.extend_from_slice(&h);
         std::fs::write(&path, &bytes).unwrap();
         let e = err(&path, &small_table(), &NO_FFP);
-        assert!(
-            matches!(e, WeightsError::CorruptHeader { .. }),
-            "{}: {e:?}",
-            String::from_utf8_lossy(case)
-        );
+        assert!(matches!(e, WeightsError::CorruptHeader { .. }), "{}: {e:?}", String::from_utf8_lossy(case));
         assert!(e.to_string().contains("corrupt safetensors header"), "{e}");
     }
 }
@@ -633,10 +505,7 @@ fn duplicate_keys_in_header() {
     // The same duplicate with identical offsets (which a HashMap would silently merge).
     let header = r#"{"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]},"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]}}"#;
     raw_file(&path, header, &encode_f32(&[0.0; 2]));
-    assert!(matches!(
-        Weights::open_unchecked(&path),
-        Err(WeightsError::DuplicateKey { .. })
-    ));
+    assert!(matches!(Weights::open_unchecked(&path), Err(WeightsError::DuplicateKey { .. })));
 }
 
 #[test]
@@ -658,37 +527,18 @@ fn bad_data_offsets() {
             "gap",
         ),
         // size does not match the shape
-        (
-            r#"{"a":{"dtype":"F32","shape":[2],"data_offsets":[0,12]}}"#,
-            12,
-            "needs 8",
-        ),
+        (r#"{"a":{"dtype":"F32","shape":[2],"data_offsets":[0,12]}}"#, 12, "needs 8"),
         // end before start
-        (
-            r#"{"a":{"dtype":"F32","shape":[0],"data_offsets":[8,0]}}"#,
-            8,
-            "end before",
-        ),
+        (r#"{"a":{"dtype":"F32","shape":[0],"data_offsets":[8,0]}}"#, 8, "end before"),
         // trailing bytes after the data
-        (
-            r#"{"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]}}"#,
-            16,
-            "after the end",
-        ),
+        (r#"{"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]}}"#, 16, "after the end"),
         // overflowing shape
-        (
-            r#"{"a":{"dtype":"F32","shape":[4294967296,4294967296,16],"data_offsets":[0,8]}}"#,
-            8,
-            "impossible",
-        ),
+        (r#"{"a":{"dtype":"F32","shape":[4294967296,4294967296,16],"data_offsets":[0,8]}}"#, 8, "impossible"),
     ];
     for (header, len, needle) in cases {
         raw_file(&path, header, &vec![0u8; len]);
         let e = err(&path, &table, &NO_FFP);
-        assert!(
-            matches!(e, WeightsError::DataLayout { .. }),
-            "{header}: {e:?}"
-        );
+        assert!(matches!(e, WeightsError::DataLayout { .. }), "{header}: {e:?}");
         assert!(e.to_string().contains(needle), "{needle}: {e}");
     }
     // Offsets beyond the end of the file: truncated, naming the tensor.
@@ -698,10 +548,7 @@ fn bad_data_offsets() {
         &[0u8; 20],
     );
     let e = err(&path, &table, &NO_FFP);
-    assert!(
-        matches!(e, WeightsError::Truncated { .. }) && e.to_string().contains("`b`"),
-        "{e:?}"
-    );
+    assert!(matches!(e, WeightsError::Truncated { .. }) && e.to_string().contains("`b`"), "{e:?}");
 }
 
 // ------------------------------------------------------------------------------------------------
@@ -719,14 +566,8 @@ fn nan_in_a_used_weight_is_rejected() {
         write(&path, &ts);
         let e = err(&path, &table, &NO_FFP);
         match &e {
-            WeightsError::NonFinite {
-                key, index, value, ..
-            } => {
-                assert_eq!(
-                    (key.as_str(), *index, value.as_str()),
-                    (BIG, 12345, "NaN"),
-                    "{dtype}"
-                );
+            WeightsError::NonFinite { key, index, value, .. } => {
+                assert_eq!((key.as_str(), *index, value.as_str()), (BIG, 12345, "NaN"), "{dtype}");
             }
             other => panic!("{dtype}: expected NonFinite, got {other:?}"),
         }
@@ -761,10 +602,7 @@ fn future_predictor_keys_optional_unless_requested() {
     let d = dir();
     let path = d.path().join("w.safetensors");
     let table = mini_table();
-    write(
-        &path,
-        &build(&table, Dtype::F16, |s| s.group != KeyGroup::FuturePredictor),
-    );
+    write(&path, &build(&table, Dtype::F16, |s| s.group != KeyGroup::FuturePredictor));
     let w = open(&path, &table, &NO_FFP).expect("FFP keys are optional");
     let s = w.summary();
     assert!(!s.future_predictor);
@@ -783,16 +621,10 @@ fn future_predictor_keys_optional_unless_requested() {
 
     // Present but wrong shape: an error even when not requested.
     let mut ts = build(&table, Dtype::F16, |_| true);
-    ts.iter_mut()
-        .find(|t| t.name == "tokenfuser.dense.weight")
-        .unwrap()
-        .shape = vec![1, 9];
+    ts.iter_mut().find(|t| t.name == "tokenfuser.dense.weight").unwrap().shape = vec![1, 9];
     write(&path, &ts);
     let e = err(&path, &table, &NO_FFP);
-    assert!(
-        matches!(&e, WeightsError::ShapeMismatch { key, .. } if key == "tokenfuser.dense.weight"),
-        "{e:?}"
-    );
+    assert!(matches!(&e, WeightsError::ShapeMismatch { key, .. } if key == "tokenfuser.dense.weight"), "{e:?}");
 }
 
 #[test]
@@ -800,10 +632,7 @@ fn unused_keys_may_be_absent_or_present() {
     let d = dir();
     let path = d.path().join("w.safetensors");
     let table = mini_table();
-    write(
-        &path,
-        &build(&table, Dtype::F16, |s| s.group != KeyGroup::Unused),
-    );
+    write(&path, &build(&table, Dtype::F16, |s| s.group != KeyGroup::Unused));
     let w = open(&path, &table, &FFP).expect("unused keys absent");
     assert_eq!(w.summary().unused_keys, 0);
     assert!(!w.contains("pts_bbox_head.transformer.reference_points.weight"));
@@ -814,10 +643,7 @@ fn unused_keys_may_be_absent_or_present() {
 
     // Present with a wrong shape is still an error.
     let mut ts = build(&table, Dtype::F16, |_| true);
-    let t = ts
-        .iter_mut()
-        .find(|t| t.name == "pts_bbox_head.code_weights")
-        .unwrap();
+    let t = ts.iter_mut().find(|t| t.name == "pts_bbox_head.code_weights").unwrap();
     t.shape = vec![2];
     t.data.truncate(4);
     write(&path, &ts);
@@ -843,12 +669,7 @@ fn num_batches_tracked_as_i64_present_or_absent() {
     assert_eq!(&*v.to_f32(), &[k as f32]);
     assert_eq!(w.summary().num_batches_tracked_keys, 53);
 
-    write(
-        &path,
-        &build(&table, Dtype::F16, |s| {
-            s.group != KeyGroup::NumBatchesTracked
-        }),
-    );
+    write(&path, &build(&table, Dtype::F16, |s| s.group != KeyGroup::NumBatchesTracked));
     let w = open(&path, &table, &NO_FFP).expect("num_batches_tracked absent");
     assert_eq!(w.summary().num_batches_tracked_keys, 0);
 
@@ -857,10 +678,7 @@ fn num_batches_tracked_as_i64_present_or_absent() {
     ts.iter_mut().find(|t| t.name == nbt).unwrap().shape = vec![1];
     write(&path, &ts);
     let e = err(&path, &table, &NO_FFP);
-    assert!(
-        matches!(&e, WeightsError::ShapeMismatch { key, .. } if key == nbt),
-        "{e:?}"
-    );
+    assert!(matches!(&e, WeightsError::ShapeMismatch { key, .. } if key == nbt), "{e:?}");
     assert!(e.to_string().contains("expected [], found [1]"), "{e}");
 }
 
@@ -885,38 +703,20 @@ fn writer_is_atomic_and_validates() {
     write_safetensors(&path, &[("b", &[1], Dtype::F32, &a[..4])], None).unwrap();
     assert!(Weights::open_unchecked(&path).unwrap().contains("b"));
     let e = write_safetensors(&path, &[("c", &[3], Dtype::F32, &a)], None).unwrap_err();
-    assert!(
-        matches!(e, WeightsError::Write { .. }) && e.to_string().contains("`c`"),
-        "{e}"
-    );
-    let e = write_safetensors(
-        &path,
-        &[("c", &[2], Dtype::F32, &a), ("c", &[2], Dtype::F32, &a)],
-        None,
-    )
-    .unwrap_err();
+    assert!(matches!(e, WeightsError::Write { .. }) && e.to_string().contains("`c`"), "{e}");
+    let e = write_safetensors(&path, &[("c", &[2], Dtype::F32, &a), ("c", &[2], Dtype::F32, &a)], None).unwrap_err();
     assert!(matches!(e, WeightsError::Write { .. }), "{e}");
     // The previous file is intact and no temporary files are left.
     assert!(Weights::open_unchecked(&path).unwrap().contains("b"));
-    let names: Vec<PathBuf> = std::fs::read_dir(d.path())
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .collect();
+    let names: Vec<PathBuf> = std::fs::read_dir(d.path()).unwrap().map(|e| e.unwrap().path()).collect();
     assert_eq!(names, vec![path.clone()]);
 }
 
 #[test]
 fn io_error_names_the_path() {
-    let e = err(
-        Path::new("/nonexistent/dir/ssr.safetensors"),
-        &small_table(),
-        &NO_FFP,
-    );
+    let e = err(Path::new("/nonexistent/dir/ssr.safetensors"), &small_table(), &NO_FFP);
     assert!(matches!(e, WeightsError::Io { .. }), "{e:?}");
-    assert!(
-        e.to_string().contains("/nonexistent/dir/ssr.safetensors"),
-        "{e}"
-    );
+    assert!(e.to_string().contains("/nonexistent/dir/ssr.safetensors"), "{e}");
 }
 
 // ------------------------------------------------------------------------------------------------
@@ -930,11 +730,8 @@ fn random_mutations_never_panic() {
     let good = d.path().join("good.safetensors");
     let path = d.path().join("fuzz.safetensors");
     let table = small_table();
-    let ts: Vec<T> = table
-        .iter()
-        .enumerate()
-        .map(|(k, s)| tensor(k, s, [Dtype::F32, Dtype::F16, Dtype::BF16][k % 3]))
-        .collect();
+    let ts: Vec<T> =
+        table.iter().enumerate().map(|(k, s)| tensor(k, s, [Dtype::F32, Dtype::F16, Dtype::BF16][k % 3])).collect();
     write(&good, &ts);
     open(&good, &table, &FFP).expect("fuzz seed file is valid");
     let bytes = std::fs::read(&good).unwrap();
@@ -956,11 +753,7 @@ fn random_mutations_never_panic() {
                 let n = match rng() % 3 {
                     0 => rng(),
                     1 => rng() % (b.len() as u64 + 16),
-                    _ => {
-                        (u64::from_le_bytes(b[..8].try_into().unwrap()) as i64
-                            + (rng() % 17) as i64
-                            - 8) as u64
-                    }
+                    _ => (u64::from_le_bytes(b[..8].try_into().unwrap()) as i64 + (rng() % 17) as i64 - 8) as u64,
                 };
                 b[..8].copy_from_slice(&n.to_le_bytes());
             }
@@ -1011,8 +804,5 @@ fn random_mutations_never_panic() {
     }
     eprintln!("fuzz: ok {ok} err {errs}");
     assert_eq!(ok + errs, 300);
-    assert!(
-        errs > 200,
-        "most mutations should be rejected (ok {ok}, err {errs})"
-    );
+    assert!(errs > 200, "most mutations should be rejected (ok {ok}, err {errs})");
 }

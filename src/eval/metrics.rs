@@ -116,11 +116,7 @@ fn b2f(b: bool) -> f64 {
 }
 
 /// Metrics of one sample: `pred` and `gt` are positions (cumulative), same frame.
-pub fn sample_metrics(
-    pred: &[[f64; 2]; STEPS],
-    gt: &[[f64; 2]; STEPS],
-    occ: &Occupancy,
-) -> SampleMetrics {
+pub fn sample_metrics(pred: &[[f64; 2]; STEPS], gt: &[[f64; 2]; STEPS], occ: &Occupancy) -> SampleMetrics {
     let mut l2 = [0.0; STEPS];
     for t in 0..STEPS {
         let dx = pred[t][0] - gt[t][0];
@@ -146,20 +142,9 @@ pub fn sample_metrics(
             box_col: obj_box_coll[..n].iter().map(|&b| b2f(b)).sum::<f64>() / nf,
             centre_col: obj_coll[..n].iter().map(|&b| b2f(b)).sum::<f64>() / nf,
         };
-        max[hi] = HorizonValues {
-            l2: l2[n - 1],
-            box_col: b2f(obj_box_coll[n - 1]),
-            centre_col: b2f(obj_coll[n - 1]),
-        };
+        max[hi] = HorizonValues { l2: l2[n - 1], box_col: b2f(obj_box_coll[n - 1]), centre_col: b2f(obj_coll[n - 1]) };
     }
-    SampleMetrics {
-        l2,
-        gt_coll,
-        obj_box_coll,
-        obj_coll,
-        avg,
-        max,
-    }
+    SampleMetrics { l2, gt_coll, obj_box_coll, obj_coll, avg, max }
 }
 
 /// Dataset-level values of one protocol: per horizon and the mean of the three ("avg").
@@ -221,9 +206,5 @@ pub fn aggregate<'a>(samples: impl IntoIterator<Item = &'a SampleMetrics>) -> Op
         cr_pct: [0, 1, 2].map(|h| a[h].box_col / nf * 100.0),
         cr_centre_pct: [0, 1, 2].map(|h| a[h].centre_col / nf * 100.0),
     };
-    Some(Summary {
-        n,
-        avg: summ(&acc[0]),
-        max: summ(&acc[1]),
-    })
+    Some(Summary { n, avg: summ(&acc[0]), max: summ(&acc[1]) })
 }

@@ -17,9 +17,7 @@ use std::path::{Path, PathBuf};
 pub use metrics::{aggregate, sample_metrics, SampleMetrics, Summary};
 pub use occupancy::{fill_poly, occupancy, Mask, Occupancy};
 pub use report::{render_png, render_table, to_json, write_atomic};
-pub use scene_gt::{
-    load_predictions, load_scene, Command, EvalFrame, FrameGt, Predictions, Scene, STEPS,
-};
+pub use scene_gt::{load_predictions, load_scene, Command, EvalFrame, FrameGt, Predictions, Scene, STEPS};
 
 /// Errors of the metric's inputs; each names the file (and, inside it, the frame and field).
 #[derive(Debug, thiserror::Error)]
@@ -89,19 +87,9 @@ pub fn score_frame(frame: &EvalFrame, pred: &[[f64; 2]; STEPS], scene: &Path) ->
 }
 
 /// Builds the report from scored samples (aggregation over the `fut_valid_flag` samples).
-pub fn build_report(
-    samples: Vec<ScoredSample>,
-    predictions: Option<PathBuf>,
-    scenes: Vec<PathBuf>,
-) -> EvalReport {
-    let valid = |f: &dyn Fn(&ScoredSample) -> bool| {
-        aggregate(
-            samples
-                .iter()
-                .filter(|s| s.valid && f(s))
-                .map(|s| &s.metrics),
-        )
-    };
+pub fn build_report(samples: Vec<ScoredSample>, predictions: Option<PathBuf>, scenes: Vec<PathBuf>) -> EvalReport {
+    let valid =
+        |f: &dyn Fn(&ScoredSample) -> bool| aggregate(samples.iter().filter(|s| s.valid && f(s)).map(|s| &s.metrics));
     let overall = valid(&|_| true);
     let per_command = vec![
         ("straight", valid(&|s| s.command == Command::Straight)),
@@ -109,87 +97,51 @@ pub fn build_report(
         ("right", valid(&|s| s.command == Command::Right)),
         ("turns", valid(&|s| s.command != Command::Straight)),
     ];
-    EvalReport {
-        predictions,
-        scenes,
-        samples,
-        overall,
-        per_command,
-    }
+    EvalReport { predictions, scenes, samples, overall, per_command }
 }
 
 /// `eval --predictions PRED.json --scene DIR …`: every frame of every scene must have a
 /// prediction and a `gt`, and every prediction token must be a frame of one of the scenes.
 pub fn evaluate_files(predictions: &Path, scenes: &[PathBuf]) -> Result<EvalReport, EvalError> {
     if scenes.is_empty() {
-        return Err(EvalError::Other(
-            "eval needs at least one --scene DIR".into(),
-        ));
+        return Err(EvalError::Other("eval needs at least one --scene DIR".into()));
     }
     let preds = load_predictions(predictions)?;
     evaluate_predictions(&preds, scenes)
 }
 
 /// Scores `preds` (from a file, or produced by the engine) against the scenes' `gt`.
-pub fn evaluate_predictions(
-    preds: &Predictions,
-    scenes: &[PathBuf],
-) -> Result<EvalReport, EvalError> {
+pub fn evaluate_predictions(preds: &Predictions, scenes: &[PathBuf]) -> Result<EvalReport, EvalError> {
     if scenes.is_empty() {
-        return Err(EvalError::Other(
-            "eval needs at least one --scene DIR".into(),
-        ));
+        return Err(EvalError::Other("eval needs at least one --scene DIR".into()));
     }
-    let loaded = scenes
-        .iter()
-        .map(|p| load_scene(p))
-        .collect::<Result<Vec<_>, _>>()?;
+    let loaded = scenes.iter().map(|p| load_scene(p)).collect::<Result<Vec<_>, _>>()?;
     let frames = scene_gt::collect_frames(&loaded)?;
-    let known: std::collections::HashSet<&str> =
-        frames.iter().map(|(_, f)| f.token.as_str()).collect();
+    let known: std::collections::HashSet<&str> = frames.iter().map(|(_, f)| f.token.as_str()).collect();
     let pred_file = preds.path.clone();
     if let Some(tok) = preds.order.iter().find(|t| !known.contains(t.as_str())) {
         return Err(EvalError::Input {
             file: pred_file,
             msg: format!(
                 "predictions[{tok:?}]: no frame with this token in the scene(s) {}",
-                loaded
-                    .iter()
-                    .map(|s| s.path.display().to_string())
-                    .collect::<Vec<_>>()
-                    .join(", ")
+                loaded.iter().map(|s| s.path.display().to_string()).collect::<Vec<_>>().join(", ")
             ),
         });
     }
     let mut samples = Vec::with_capacity(frames.len());
     for (scene, frame) in frames {
-        let pred = preds
-            .by_token
-            .get(&frame.token)
-            .ok_or_else(|| EvalError::Input {
-                file: pred_file.clone(),
-                msg: format!(
-                    "no prediction for frame {:?} of {}",
-                    frame.token,
-                    scene.path.display()
-                ),
-            })?;
+        let pred = preds.by_token.get(&frame.token).ok_or_else(|| EvalError::Input {
+            file: pred_file.clone(),
+            msg: format!("no prediction for frame {:?} of {}", frame.token, scene.path.display()),
+        })?;
         samples.push(score_frame(frame, pred, &scene.path));
     }
-    Ok(build_report(
-        samples,
-        Some(pred_file),
-        loaded.iter().map(|s| s.path.clone()).collect(),
-    ))
+    Ok(build_report(samples, Some(pred_file), loaded.iter().map(|s| s.path.clone()).collect()))
 }
 
 /// Renders the requested outputs in memory first, then writes each through a temporary file and
 /// a rename: on any error no output file is created or changed.
-pub fn write_outputs(
-    report: &EvalReport,
-    out: Option<&Path>,
-    png: Option<&Path>,
-) -> Result<(), EvalError> {
+pub fn write_outputs(report: &EvalReport, out: Option<&Path>, png: Option<&Path>) -> Result<(), EvalError> {
     let json_bytes = match out {
         Some(_) => {
             let mut b = serde_json::to_vec_pretty(&to_json(report))

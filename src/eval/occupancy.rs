@@ -43,11 +43,7 @@ pub struct Mask {
 
 impl Mask {
     pub fn new(h: usize, w: usize) -> Mask {
-        Mask {
-            h,
-            w,
-            cells: vec![0; h * w],
-        }
+        Mask { h, w, cells: vec![0; h * w] }
     }
     #[inline]
     pub fn get(&self, row: usize, col: usize) -> bool {
@@ -64,17 +60,11 @@ impl Mask {
     }
     /// The set cells as (row, col), row-major order.
     pub fn cells_rc(&self) -> Vec<(usize, usize)> {
-        (0..self.h * self.w)
-            .filter(|&i| self.cells[i] != 0)
-            .map(|i| (i / self.w, i % self.w))
-            .collect()
+        (0..self.h * self.w).filter(|&i| self.cells[i] != 0).map(|i| (i / self.w, i % self.w)).collect()
     }
     /// Sum of the flat indices of the set cells (a cheap fingerprint for cross-checks).
     pub fn index_sum(&self) -> u64 {
-        (0..self.cells.len())
-            .filter(|&i| self.cells[i] != 0)
-            .map(|i| i as u64)
-            .sum()
+        (0..self.cells.len()).filter(|&i| self.cells[i] != 0).map(|i| i as u64).sum()
     }
     /// Cell-wise OR.
     pub fn or_assign(&mut self, other: &Mask) {
@@ -92,12 +82,7 @@ fn cdiv(a: i128, b: i128) -> i128 {
 
 /// Clips the segment to `[0, w−1] × [0, h−1]` with OpenCV's integer Cohen–Sutherland steps.
 /// `None` when nothing of it is left.
-pub fn clip_segment(
-    w: i128,
-    h: i128,
-    p1: (i128, i128),
-    p2: (i128, i128),
-) -> Option<((i128, i128), (i128, i128))> {
+pub fn clip_segment(w: i128, h: i128, p1: (i128, i128), p2: (i128, i128)) -> Option<((i128, i128), (i128, i128))> {
     let (right, bottom) = (w - 1, h - 1);
     let (mut x1, mut y1) = p1;
     let (mut x2, mut y2) = p2;
@@ -164,11 +149,8 @@ pub fn draw_line(m: &mut Mask, p: (i64, i64), q: (i64, i64)) {
     let sy: i128 = if ddy >= 0 { 1 } else { -1 };
     let ddy = ddy.abs();
     // (major, minor) lengths and the unit steps along them
-    let (major, minor, step_major, step_minor) = if ddy > ddx {
-        (ddy, ddx, (0, sy), (1, 0))
-    } else {
-        (ddx, ddy, (1, 0), (0, sy))
-    };
+    let (major, minor, step_major, step_minor) =
+        if ddy > ddx { (ddy, ddx, (0, sy), (1, 0)) } else { (ddx, ddy, (1, 0), (0, sy)) };
     let mut err = major - 2 * minor;
     let (mut x, mut y) = a;
     for _ in 0..=major {
@@ -222,12 +204,7 @@ pub fn fill_poly(m: &mut Mask, pts: &[(i64, i64)]) {
     let mut active: Vec<i128> = Vec::with_capacity(edges.len());
     for y in y_min.max(0)..y_max.min(h) {
         active.clear();
-        active.extend(
-            edges
-                .iter()
-                .filter(|e| e.0 <= y && y < e.1)
-                .map(|e| e.2 + (y - e.0) * e.3),
-        );
+        active.extend(edges.iter().filter(|e| e.0 <= y && y < e.1).map(|e| e.2 + (y - e.0) * e.3));
         active.sort_unstable();
         for pair in active.chunks_exact(2) {
             let c0 = (pair[0] + XY_ONE - 1) >> XY_SHIFT;
@@ -255,12 +232,7 @@ pub fn to_pixel(x: f64, y: f64) -> (i64, i64) {
 /// (−l/2, +w/2), (−l/2, −w/2), (+l/2, −w/2), rotated counter-clockwise by `yaw`.
 pub fn agent_polygon(px: f64, py: f64, yaw: f64, l: f64, w: f64) -> [(i64, i64); 4] {
     let (s, c) = (yaw.sin(), yaw.cos());
-    let corners = [
-        (l / 2.0, w / 2.0),
-        (-l / 2.0, w / 2.0),
-        (-l / 2.0, -w / 2.0),
-        (l / 2.0, -w / 2.0),
-    ];
+    let corners = [(l / 2.0, w / 2.0), (-l / 2.0, w / 2.0), (-l / 2.0, -w / 2.0), (l / 2.0, -w / 2.0)];
     corners.map(|(ax, ay)| {
         let x = px + (ax * c - ay * s);
         let y = py + (ax * s + ay * c);

@@ -92,10 +92,8 @@ pub fn to_json(r: &EvalReport) -> Value {
         .collect();
     let mut per_command = Map::new();
     for (name, summ) in &r.per_command {
-        per_command.insert(
-            (*name).into(),
-            json!({"n_valid": summ.map_or(0, |s| s.n), "protocols": protocols_json(summ)}),
-        );
+        per_command
+            .insert((*name).into(), json!({"n_valid": summ.map_or(0, |s| s.n), "protocols": protocols_json(summ)}));
     }
     let mut metrics = Map::new();
     if let Some(first) = r.samples.first() {
@@ -104,13 +102,7 @@ pub fn to_json(r: &EvalReport) -> Value {
             let v = if valid.is_empty() {
                 Value::Null
             } else {
-                json!(
-                    valid
-                        .iter()
-                        .map(|s| s.metrics.original_keys()[i].1)
-                        .sum::<f64>()
-                        / valid.len() as f64
-                )
+                json!(valid.iter().map(|s| s.metrics.original_keys()[i].1).sum::<f64>() / valid.len() as f64)
             };
             metrics.insert(key, v);
         }
@@ -158,20 +150,8 @@ fn rows(out: &mut String, label: &str, s: &Option<Summary>) {
                     fmt(ma)
                 )
             };
-            out.push_str(&line(
-                "L2 (m)",
-                s.avg.l2_m,
-                s.avg.l2_avg(),
-                s.max.l2_m,
-                s.max.l2_avg(),
-            ));
-            out.push_str(&line(
-                "CR (%)",
-                s.avg.cr_pct,
-                s.avg.cr_avg(),
-                s.max.cr_pct,
-                s.max.cr_avg(),
-            ));
+            out.push_str(&line("L2 (m)", s.avg.l2_m, s.avg.l2_avg(), s.max.l2_m, s.max.l2_avg()));
+            out.push_str(&line("CR (%)", s.avg.cr_pct, s.avg.cr_avg(), s.max.cr_pct, s.max.cr_avg()));
             out.push_str(&line(
                 "CRc (%)",
                 s.avg.cr_centre_pct,
@@ -194,18 +174,7 @@ pub fn render_table(r: &EvalReport) -> String {
     ));
     out.push_str(&format!(
         "{:<25}|{:^27} |{:^27}\n{:<25}|{:>6} {:>6} {:>6} {:>6} |{:>6} {:>6} {:>6} {:>6}\n",
-        "",
-        "AVG (VAD)",
-        "MAX (UniAD, last step)",
-        "",
-        "1s",
-        "2s",
-        "3s",
-        "avg",
-        "1s",
-        "2s",
-        "3s",
-        "avg"
+        "", "AVG (VAD)", "MAX (UniAD, last step)", "", "1s", "2s", "3s", "avg", "1s", "2s", "3s", "avg"
     ));
     out.push_str(&format!("{}\n", "-".repeat(25 + 29 + 29)));
     rows(&mut out, "all", &r.overall);
@@ -279,11 +248,7 @@ impl Canvas {
                         if bits >> (2 - k) & 1 == 1 {
                             for sy in 0..scale {
                                 for sx in 0..scale {
-                                    self.put(
-                                        x + (i as i64 * 4 + k) * scale + sx,
-                                        y + r as i64 * scale + sy,
-                                        c,
-                                    );
+                                    self.put(x + (i as i64 * 4 + k) * scale + sx, y + r as i64 * scale + sy, c);
                                 }
                             }
                         }
@@ -305,19 +270,13 @@ pub fn render_png(r: &EvalReport) -> Result<Vec<u8>, EvalError> {
         acc += per_step[t];
         running[t] = acc / (t + 1) as f64;
     }
-    let vmax = per_step
-        .iter()
-        .chain(&running)
-        .cloned()
-        .fold(0.0f64, f64::max);
+    let vmax = per_step.iter().chain(&running).cloned().fold(0.0f64, f64::max);
     let tick = [0.1, 0.2, 0.25, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0]
         .into_iter()
         .find(|&s| vmax / s <= 6.0)
         .unwrap_or(200.0);
     let ymax = ((vmax / tick).ceil().max(1.0)) * tick;
-    let mut cv = Canvas {
-        img: image::RgbImage::from_pixel(PLOT_W, PLOT_H, image::Rgb([255, 255, 255])),
-    };
+    let mut cv = Canvas { img: image::RgbImage::from_pixel(PLOT_W, PLOT_H, image::Rgb([255, 255, 255])) };
     let (pw, ph) = (PLOT_W as i64 - LEFT - RIGHT, PLOT_H as i64 - TOP - BOTTOM);
     let px = |t: f64| LEFT + (t / 3.0 * pw as f64).round() as i64;
     let py = |v: f64| TOP + ph - (v / ymax * ph as f64).round() as i64;
@@ -342,8 +301,7 @@ pub fn render_png(r: &EvalReport) -> Result<Vec<u8>, EvalError> {
     cv.text(8, TOP, "m", black);
     cv.line((LEFT, TOP), (LEFT, TOP + ph), black, 1);
     cv.line((LEFT, TOP + ph), (LEFT + pw, TOP + ph), black, 1);
-    let curves: [(&[f64; STEPS], [u8; 3]); 2] =
-        [(&per_step, [200, 30, 30]), (&running, [30, 60, 200])];
+    let curves: [(&[f64; STEPS], [u8; 3]); 2] = [(&per_step, [200, 30, 30]), (&running, [30, 60, 200])];
     for (vals, col) in curves {
         let mut prev = (px(0.0), py(0.0));
         for t in 0..STEPS {
@@ -361,10 +319,7 @@ pub fn render_png(r: &EvalReport) -> Result<Vec<u8>, EvalError> {
     }
     let mut bytes = Vec::new();
     cv.img
-        .write_to(
-            &mut std::io::Cursor::new(&mut bytes),
-            image::ImageFormat::Png,
-        )
+        .write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png)
         .map_err(|e| EvalError::Other(format!("PNG encoding failed: {e}")))?;
     Ok(bytes)
 }
@@ -372,22 +327,13 @@ pub fn render_png(r: &EvalReport) -> Result<Vec<u8>, EvalError> {
 /// Writes `bytes` to `path` through a temporary file in the same directory and a rename, so the
 /// target is either the complete new file or untouched.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), EvalError> {
-    let io = |e: std::io::Error| EvalError::Io {
-        file: path.to_path_buf(),
-        source: e,
-    };
+    let io = |e: std::io::Error| EvalError::Io { file: path.to_path_buf(), source: e };
     let dir = match path.parent() {
         Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
         _ => std::path::PathBuf::from("."),
     };
-    let name = path
-        .file_name()
-        .ok_or_else(|| EvalError::Other(format!("{}: not a file name", path.display())))?;
-    let tmp = dir.join(format!(
-        ".{}.tmp-{}",
-        name.to_string_lossy(),
-        std::process::id()
-    ));
+    let name = path.file_name().ok_or_else(|| EvalError::Other(format!("{}: not a file name", path.display())))?;
+    let tmp = dir.join(format!(".{}.tmp-{}", name.to_string_lossy(), std::process::id()));
     let res = (|| {
         let mut f = std::fs::File::create(&tmp)?;
         f.write_all(bytes)?;

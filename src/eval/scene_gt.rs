@@ -123,27 +123,16 @@ pub struct Predictions {
 }
 
 fn err(file: &Path, msg: impl Into<String>) -> EvalError {
-    EvalError::Input {
-        file: file.to_path_buf(),
-        msg: msg.into(),
-    }
+    EvalError::Input { file: file.to_path_buf(), msg: msg.into() }
 }
-
 
 /// The path (`a.b[3][1]`) and token of the first non-finite marker in `v`.
 fn find_nonfinite(v: &Value, path: &str) -> Option<(String, String)> {
     match v {
         Value::String(s) => crate::io::json_non_finite::marked(s).map(|t| (path.to_string(), t.to_string())),
-        Value::Array(a) => a
-            .iter()
-            .enumerate()
-            .find_map(|(i, x)| find_nonfinite(x, &format!("{path}[{i}]"))),
+        Value::Array(a) => a.iter().enumerate().find_map(|(i, x)| find_nonfinite(x, &format!("{path}[{i}]"))),
         Value::Object(o) => o.iter().find_map(|(k, x)| {
-            let p = if path.is_empty() {
-                k.clone()
-            } else {
-                format!("{path}.{k}")
-            };
+            let p = if path.is_empty() { k.clone() } else { format!("{path}.{k}") };
             find_nonfinite(x, &p)
         }),
         _ => None,
@@ -152,14 +141,8 @@ fn find_nonfinite(v: &Value, path: &str) -> Option<(String, String)> {
 
 /// Reads a JSON file. A bare NaN/Infinity is reported with the path of the field holding it,
 /// which `describe` turns into a message (it knows how to name frames).
-fn read_json_with(
-    file: &Path,
-    describe: &dyn Fn(&Value, &str, &str) -> String,
-) -> Result<Value, EvalError> {
-    let text = std::fs::read_to_string(file).map_err(|e| EvalError::Io {
-        file: file.to_path_buf(),
-        source: e,
-    })?;
+fn read_json_with(file: &Path, describe: &dyn Fn(&Value, &str, &str) -> String) -> Result<Value, EvalError> {
+    let text = std::fs::read_to_string(file).map_err(|e| EvalError::Io { file: file.to_path_buf(), source: e })?;
     match serde_json::from_str(&text) {
         Ok(v) => Ok(v),
         Err(e) => {
@@ -170,14 +153,7 @@ fn read_json_with(
                     }
                 }
             }
-            Err(err(
-                file,
-                format!(
-                    "malformed JSON at line {} column {}: {e}",
-                    e.line(),
-                    e.column()
-                ),
-            ))
+            Err(err(file, format!("malformed JSON at line {} column {}: {e}", e.line(), e.column())))
         }
     }
 }
@@ -190,31 +166,19 @@ fn finite(v: f64, what: &dyn Fn() -> String) -> Result<f64, String> {
     }
 }
 
-fn field<T: serde::de::DeserializeOwned>(
-    obj: &Map<String, Value>,
-    name: &str,
-    ctx: &str,
-) -> Result<T, String> {
-    let v = obj
-        .get(name)
-        .ok_or_else(|| format!("{ctx}.{name}: missing"))?;
+fn field<T: serde::de::DeserializeOwned>(obj: &Map<String, Value>, name: &str, ctx: &str) -> Result<T, String> {
+    let v = obj.get(name).ok_or_else(|| format!("{ctx}.{name}: missing"))?;
     serde_json::from_value(v.clone()).map_err(|e| format!("{ctx}.{name}: {e}"))
 }
 
 fn traj6(rows: &[Vec<f64>], name: &str) -> Result<[[f64; 2]; STEPS], String> {
     if rows.len() != STEPS {
-        return Err(format!(
-            "{name}: expected {STEPS} steps, got {}",
-            rows.len()
-        ));
+        return Err(format!("{name}: expected {STEPS} steps, got {}", rows.len()));
     }
     let mut out = [[0.0; 2]; STEPS];
     for (t, r) in rows.iter().enumerate() {
         if r.len() != 2 {
-            return Err(format!(
-                "{name}[{t}]: expected 2 numbers [x, y], got {}",
-                r.len()
-            ));
+            return Err(format!("{name}[{t}]: expected 2 numbers [x, y], got {}", r.len()));
         }
         for k in 0..2 {
             out[t][k] = finite(r[k], &|| format!("{name}[{t}][{k}]"))?;
@@ -226,9 +190,7 @@ fn traj6(rows: &[Vec<f64>], name: &str) -> Result<[[f64; 2]; STEPS], String> {
 impl GtJson {
     /// Parses the `gt` object field by field, so that a type error names the field.
     pub fn from_value(v: &Value) -> Result<GtJson, String> {
-        let obj = v
-            .as_object()
-            .ok_or_else(|| "gt: expected an object".to_string())?;
+        let obj = v.as_object().ok_or_else(|| "gt: expected an object".to_string())?;
         Ok(GtJson {
             ego_fut_trajs: field(obj, "ego_fut_trajs", "gt")?,
             ego_fut_masks: field(obj, "ego_fut_masks", "gt")?,
@@ -245,22 +207,16 @@ impl GtJson {
     pub fn check(&self) -> Result<FrameGt, String> {
         let ego_fut_trajs = traj6(&self.ego_fut_trajs, "gt.ego_fut_trajs")?;
         if self.ego_fut_masks.len() != STEPS {
-            return Err(format!(
-                "gt.ego_fut_masks: expected {STEPS} values, got {}",
-                self.ego_fut_masks.len()
-            ));
+            return Err(format!("gt.ego_fut_masks: expected {STEPS} values, got {}", self.ego_fut_masks.len()));
         }
         let mut ego_fut_masks = [false; STEPS];
         for (t, m) in self.ego_fut_masks.iter().enumerate() {
-            ego_fut_masks[t] = m
-                .to_bool()
-                .ok_or_else(|| format!("gt.ego_fut_masks[{t}]: expected 0 or 1, got {m:?}"))?;
+            ego_fut_masks[t] =
+                m.to_bool().ok_or_else(|| format!("gt.ego_fut_masks[{t}]: expected 0 or 1, got {m:?}"))?;
         }
         let fut_valid = match self.fut_valid_flag {
             None => ego_fut_masks.iter().all(|&m| m),
-            Some(f) => f
-                .to_bool()
-                .ok_or_else(|| format!("gt.fut_valid_flag: expected a bool (or 0/1), got {f:?}"))?,
+            Some(f) => f.to_bool().ok_or_else(|| format!("gt.fut_valid_flag: expected a bool (or 0/1), got {f:?}"))?,
         };
         if self.gt_bboxes_3d.len() != self.gt_attr_labels.len() {
             return Err(format!(
@@ -270,23 +226,12 @@ impl GtJson {
             ));
         }
         let mut agents = Vec::with_capacity(self.gt_bboxes_3d.len());
-        for (i, (b, a)) in self
-            .gt_bboxes_3d
-            .iter()
-            .zip(&self.gt_attr_labels)
-            .enumerate()
-        {
+        for (i, (b, a)) in self.gt_bboxes_3d.iter().zip(&self.gt_attr_labels).enumerate() {
             if b.len() != BOX_LEN {
-                return Err(format!(
-                    "gt.gt_bboxes_3d[{i}]: expected {BOX_LEN} numbers, got {}",
-                    b.len()
-                ));
+                return Err(format!("gt.gt_bboxes_3d[{i}]: expected {BOX_LEN} numbers, got {}", b.len()));
             }
             if a.len() != ATTR_LEN {
-                return Err(format!(
-                    "gt.gt_attr_labels[{i}]: expected {ATTR_LEN} numbers, got {}",
-                    a.len()
-                ));
+                return Err(format!("gt.gt_attr_labels[{i}]: expected {ATTR_LEN} numbers, got {}", a.len()));
             }
             for (k, &v) in b.iter().enumerate() {
                 finite(v, &|| format!("gt.gt_bboxes_3d[{i}][{k}]"))?;
@@ -305,21 +250,19 @@ impl GtJson {
                 } else if m == 0.0 {
                     false
                 } else {
-                    return Err(format!("gt.gt_attr_labels[{i}][{}] (future mask, step {t}): expected 0 or 1, got {m}", 12 + t));
+                    return Err(format!(
+                        "gt.gt_attr_labels[{i}][{}] (future mask, step {t}): expected 0 or 1, got {m}",
+                        12 + t
+                    ));
                 };
                 fut_yaw_deltas[t] = a[28 + t];
             }
             let c = a[27];
             if c.fract() != 0.0 || c.abs() > 1e9 {
-                return Err(format!(
-                    "gt.gt_attr_labels[{i}][27] (category index): expected an integer, got {c}"
-                ));
+                return Err(format!("gt.gt_attr_labels[{i}][27] (category index): expected an integer, got {c}"));
             }
             if b[3] < 0.0 || b[4] < 0.0 {
-                return Err(format!(
-                    "gt.gt_bboxes_3d[{i}]: negative box size (w = {}, l = {})",
-                    b[3], b[4]
-                ));
+                return Err(format!("gt.gt_bboxes_3d[{i}]: negative box size (w = {}, l = {})", b[3], b[4]));
             }
             agents.push(Agent {
                 x: b[0],
@@ -333,12 +276,7 @@ impl GtJson {
                 fut_yaw_deltas,
             });
         }
-        Ok(FrameGt {
-            ego_fut_trajs,
-            ego_fut_masks,
-            fut_valid,
-            agents,
-        })
+        Ok(FrameGt { ego_fut_trajs, ego_fut_masks, fut_valid, agents })
     }
 }
 
@@ -371,9 +309,7 @@ pub fn load_scene(path: &Path) -> Result<Scene, EvalError> {
         format!("{path}: non-finite number {tok}")
     };
     let doc = read_json_with(&file, &describe)?;
-    let obj = doc
-        .as_object()
-        .ok_or_else(|| err(&file, "expected a JSON object with `frames`"))?;
+    let obj = doc.as_object().ok_or_else(|| err(&file, "expected a JSON object with `frames`"))?;
     if let Some(v) = obj.get("version") {
         if v.as_u64() != Some(1) {
             return Err(err(&file, format!("version: expected 1, got {v}")));
@@ -386,43 +322,28 @@ pub fn load_scene(path: &Path) -> Result<Scene, EvalError> {
         .ok_or_else(|| err(&file, "frames: expected an array"))?;
     let mut out = Vec::with_capacity(frames.len());
     for (i, fr) in frames.iter().enumerate() {
-        let fo = fr
-            .as_object()
-            .ok_or_else(|| err(&file, format!("frames[{i}]: expected an object")))?;
+        let fo = fr.as_object().ok_or_else(|| err(&file, format!("frames[{i}]: expected an object")))?;
         let token = match fo.get("token") {
             Some(Value::String(s)) => s.clone(),
-            Some(v) => {
-                return Err(err(
-                    &file,
-                    format!("frames[{i}].token: expected a string, got {v}"),
-                ))
-            }
+            Some(v) => return Err(err(&file, format!("frames[{i}].token: expected a string, got {v}"))),
             None => return Err(err(&file, format!("frames[{i}].token: missing"))),
         };
         let at = |msg: String| err(&file, format!("frame {token:?} (index {i}): {msg}"));
         let command = match fo.get("command") {
-            Some(Value::String(s)) => Command::parse(s).ok_or_else(|| {
-                at(format!(
-                    "command: expected \"straight\", \"left\" or \"right\", got {s:?}"
-                ))
-            })?,
+            Some(Value::String(s)) => Command::parse(s)
+                .ok_or_else(|| at(format!("command: expected \"straight\", \"left\" or \"right\", got {s:?}")))?,
             Some(v) => return Err(at(format!("command: expected a string, got {v}"))),
             None => return Err(at("command: missing".into())),
         };
         let gt = match fo.get("gt") {
             Some(Value::Null) | None => {
-                return Err(at(
-                    "gt: missing (the metric needs the ground truth of every frame)".into(),
-                ))
+                return Err(at("gt: missing (the metric needs the ground truth of every frame)".into()))
             }
             Some(v) => GtJson::from_value(v).and_then(|g| g.check()).map_err(at)?,
         };
         out.push(EvalFrame { token, command, gt });
     }
-    Ok(Scene {
-        path: file,
-        frames: out,
-    })
+    Ok(Scene { path: file, frames: out })
 }
 
 /// Reads `PRED.json`: `{ "predictions": { "<token>": [[x, y] × 6], … } }` (positions, metres).
@@ -430,10 +351,7 @@ pub fn load_predictions(path: &Path) -> Result<Predictions, EvalError> {
     let describe = |_: &Value, path: &str, tok: &str| -> String {
         match path.strip_prefix("predictions.") {
             Some(rest) => {
-                let (t, idx) = rest
-                    .split_once('[')
-                    .map(|(a, b)| (a, format!("[{b}")))
-                    .unwrap_or((rest, String::new()));
+                let (t, idx) = rest.split_once('[').map(|(a, b)| (a, format!("[{b}"))).unwrap_or((rest, String::new()));
                 format!("predictions[{t:?}]{idx}: non-finite number {tok}")
             }
             None => format!("{path}: non-finite number {tok}"),
@@ -443,30 +361,13 @@ pub fn load_predictions(path: &Path) -> Result<Predictions, EvalError> {
     let preds = doc
         .as_object()
         .and_then(|o| o.get("predictions"))
-        .ok_or_else(|| {
-            err(
-                path,
-                "predictions: missing (expected {\"predictions\": {\"<token>\": [[x, y] x 6]}})",
-            )
-        })?
+        .ok_or_else(|| err(path, "predictions: missing (expected {\"predictions\": {\"<token>\": [[x, y] x 6]}})"))?
         .as_object()
-        .ok_or_else(|| {
-            err(
-                path,
-                "predictions: expected an object mapping frame tokens to trajectories",
-            )
-        })?;
-    let mut out = Predictions {
-        path: path.to_path_buf(),
-        ..Default::default()
-    };
+        .ok_or_else(|| err(path, "predictions: expected an object mapping frame tokens to trajectories"))?;
+    let mut out = Predictions { path: path.to_path_buf(), ..Default::default() };
     for (tok, v) in preds {
-        let rows: Vec<Vec<f64>> = serde_json::from_value(v.clone()).map_err(|e| {
-            err(
-                path,
-                format!("predictions[{tok:?}]: expected [[x, y] x 6]: {e}"),
-            )
-        })?;
+        let rows: Vec<Vec<f64>> = serde_json::from_value(v.clone())
+            .map_err(|e| err(path, format!("predictions[{tok:?}]: expected [[x, y] x 6]: {e}")))?;
         let traj = traj6(&rows, &format!("predictions[{tok:?}]")).map_err(|m| err(path, m))?;
         out.order.push(tok.clone());
         out.by_token.insert(tok.clone(), traj);
@@ -483,11 +384,7 @@ pub fn collect_frames(scenes: &[Scene]) -> Result<Vec<(&Scene, &EvalFrame)>, Eva
             if let Some(prev) = seen.insert(&f.token, &s.path) {
                 return Err(err(
                     &s.path,
-                    format!(
-                        "frame {:?}: token appears twice (also in {})",
-                        f.token,
-                        prev.display()
-                    ),
+                    format!("frame {:?}: token appears twice (also in {})", f.token, prev.display()),
                 ));
             }
             out.push((s, f));

@@ -176,8 +176,8 @@ impl Plan {
                             }),
                         });
                     }
-                    let bind_group = ctx
-                        .scoped(&format!("bind group of '{}' ({})", op.label, d.key.label()), || {
+                    let bind_group =
+                        ctx.scoped(&format!("bind group of '{}' ({})", op.label, d.key.label()), || {
                             ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
                                 label: Some(&op.label),
                                 layout: &layout,
@@ -305,8 +305,7 @@ impl Plan {
     /// input must be given.
     pub fn run(&self, ctx: &GpuContext, inputs: &[(&str, &[f32])]) -> Result<RunOutputs> {
         if inputs.len() != self.inputs.len() {
-            let missing: Vec<&String> =
-                self.inputs.keys().filter(|k| !inputs.iter().any(|(n, _)| n == k)).collect();
+            let missing: Vec<&String> = self.inputs.keys().filter(|k| !inputs.iter().any(|(n, _)| n == k)).collect();
             if !missing.is_empty() {
                 return Err(Error::InvalidInput(format!("missing graph inputs: {missing:?}")));
             }
@@ -340,10 +339,8 @@ impl Plan {
                         stage_names.push(stage.clone());
                         q += 2;
                     }
-                    let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                        label: Some(stage),
-                        timestamp_writes: ts,
-                    });
+                    let mut pass = enc
+                        .begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some(stage), timestamp_writes: ts });
                     for d in ops {
                         pass.set_pipeline(&d.pipeline);
                         pass.set_bind_group(0, &d.bind_group, &[]);

@@ -84,7 +84,10 @@ pub struct Dispatch {
 pub enum OpKind {
     Dispatch(Dispatch),
     /// Buffer-to-buffer copy of a whole tensor (e.g. carrying state to the next frame).
-    Copy { src: TensorId, dst: TensorId },
+    Copy {
+        src: TensorId,
+        dst: TensorId,
+    },
 }
 
 #[derive(Clone, Debug)]

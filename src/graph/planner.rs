@@ -40,10 +40,7 @@ pub fn plan(tensors: &[TensorInfo], ops: &[Op]) -> Result<Assignment> {
             let info = &tensors[t];
             let produced = matches!(info.storage, Storage::Intermediate | Storage::Output);
             if matches!(access, Access::Read | Access::ReadWrite) && produced && !written[t] {
-                return Err(Error::Graph(format!(
-                    "op '{}' reads '{}' before any op writes it",
-                    op.label, info.name
-                )));
+                return Err(Error::Graph(format!("op '{}' reads '{}' before any op writes it", op.label, info.name)));
             }
         }
         // A tensor may be bound several times read-only, but a written tensor only once (a buffer
@@ -51,7 +48,10 @@ pub fn plan(tensors: &[TensorInfo], ops: &[Op]) -> Result<Assignment> {
         for &(TensorId(t), access) in &uses {
             let bound = uses.iter().filter(|(u, _)| u.0 == t).count();
             if bound > 1 && access != Access::Read {
-                return Err(Error::Graph(format!("op '{}' binds written tensor '{}' twice", op.label, tensors[t].name)));
+                return Err(Error::Graph(format!(
+                    "op '{}' binds written tensor '{}' twice",
+                    op.label, tensors[t].name
+                )));
             }
             if matches!(access, Access::Write | Access::ReadWrite) {
                 if matches!(tensors[t].storage, Storage::Input | Storage::Placeholder) {
@@ -91,9 +91,7 @@ pub fn plan(tensors: &[TensorInfo], ops: &[Op]) -> Result<Assignment> {
                 .filter(|(_, &s)| a.slot_bytes[s] >= size)
                 .min_by_key(|(_, &s)| a.slot_bytes[s])
                 .map(|(k, _)| k)
-                .or_else(|| {
-                    free_slots.iter().enumerate().max_by_key(|(_, &s)| a.slot_bytes[s]).map(|(k, _)| k)
-                });
+                .or_else(|| free_slots.iter().enumerate().max_by_key(|(_, &s)| a.slot_bytes[s]).map(|(k, _)| k));
             let slot = match fit {
                 Some(k) => free_slots.swap_remove(k),
                 None => {
@@ -154,7 +152,13 @@ mod tests {
             ts.push(t(n, 100 + 10 * k, Storage::Intermediate));
         }
         ts.push(t("out", 100, Storage::Output));
-        let ops = vec![op("0", &[0], &[1]), op("1", &[1], &[2]), op("2", &[2], &[3]), op("3", &[3], &[4]), op("4", &[4], &[5])];
+        let ops = vec![
+            op("0", &[0], &[1]),
+            op("1", &[1], &[2]),
+            op("2", &[2], &[3]),
+            op("3", &[3], &[4]),
+            op("4", &[4], &[5]),
+        ];
         let a = plan(&ts, &ops).unwrap();
         assert_eq!(a.slot_bytes.len(), 2, "{a:?}");
         assert!(a.pooled_bytes() < a.intermediate_bytes);

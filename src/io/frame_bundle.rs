@@ -27,7 +27,10 @@ fn floats(path: &Path, v: &WeightView<'_>, shape: &[usize], allow_f64: bool) -> 
             .chunks_exact(8)
             .map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
             .collect()),
-        d => Err(bad(path, format!("tensor '{}' has dtype {d}, expected F32{}", v.name, if allow_f64 { " or F64" } else { "" }))),
+        d => Err(bad(
+            path,
+            format!("tensor '{}' has dtype {d}, expected F32{}", v.name, if allow_f64 { " or F64" } else { "" }),
+        )),
     }
 }
 
@@ -38,7 +41,10 @@ pub fn read_frame_bundle(path: &Path) -> Result<Frame> {
     let get = |name: &str| w.get(name).map_err(|_| bad(path, format!("tensor '{name}' is missing")));
     let img_v = get("img")?;
     if img_v.shape != IMG_SHAPE || img_v.dtype != Dtype::F32 {
-        return Err(bad(path, format!("tensor 'img' is {} {:?}, expected F32 {IMG_SHAPE:?}", img_v.dtype, img_v.shape)));
+        return Err(bad(
+            path,
+            format!("tensor 'img' is {} {:?}, expected F32 {IMG_SHAPE:?}", img_v.dtype, img_v.shape),
+        ));
     }
     let img = img_v.to_f32().into_owned();
     let l2i = floats(path, &get("lidar2img")?, &[6, 4, 4], true)?;
@@ -104,7 +110,8 @@ pub fn write_output_bundle(path: &Path, out: &Outputs) -> Result<()> {
             return Err(Error::Graph(format!("output '{n}': {} bytes for shape {s:?}", b.len())));
         }
     }
-    let tensors: Vec<(&str, &[usize], Dtype, &[u8])> = owned.iter().map(|(n, s, b)| (n.as_str(), s.as_slice(), Dtype::F32, b.as_slice())).collect();
+    let tensors: Vec<(&str, &[usize], Dtype, &[u8])> =
+        owned.iter().map(|(n, s, b)| (n.as_str(), s.as_slice(), Dtype::F32, b.as_slice())).collect();
     write_safetensors(path, &tensors, None)?;
     Ok(())
 }

@@ -186,14 +186,18 @@ pub struct LoadedFrame {
 /// Decode and pre-process the 6 images of `scene.frames[index]`, build lidar2img for each image's
 /// own size, and return the model [`Frame`]. Errors name the frame, the camera and the file.
 pub fn load_frame(scene: &Scene, index: usize, keep_front: bool) -> Result<LoadedFrame> {
-    let f: &SceneFrame = scene
-        .frames
-        .get(index)
-        .ok_or_else(|| Error::InvalidArgument(format!("frame index {index} out of range ({} frames)", scene.frames.len())))?;
+    let f: &SceneFrame = scene.frames.get(index).ok_or_else(|| {
+        Error::InvalidArgument(format!("frame index {index} out of range ({} frames)", scene.frames.len()))
+    })?;
     if f.cameras.len() != 6 {
-        return Err(Error::InvalidInput(format!("frame {index} (token '{}'): {} cameras, 6 required", f.token, f.cameras.len())));
+        return Err(Error::InvalidInput(format!(
+            "frame {index} (token '{}'): {} cameras, 6 required",
+            f.token,
+            f.cameras.len()
+        )));
     }
-    let ctx = |cam: &str, e: Error| Error::InvalidInput(format!("frame {index} (token '{}'), camera {cam}: {e}", f.token));
+    let ctx =
+        |cam: &str, e: Error| Error::InvalidInput(format!("frame {index} (token '{}'), camera {cam}: {e}", f.token));
     let mut img = vec![0f32; 6 * CAMERA_LEN];
     let mut lidar2img = [[0f64; 16]; 6];
     let mut image_sizes = [(0u32, 0u32); 6];
@@ -215,6 +219,7 @@ pub fn load_frame(scene: &Scene, index: usize, keep_front: bool) -> Result<Loade
             }
         }
     }
-    let frame = Frame { img, lidar2img, can_bus: f.can_bus, command: f.command.one_hot(), scene_token: f.scene_token.clone() };
+    let frame =
+        Frame { img, lidar2img, can_bus: f.can_bus, command: f.command.one_hot(), scene_token: f.scene_token.clone() };
     Ok(LoadedFrame { frame, image_sizes, front_image, front_lidar2img_original: front_l2i })
 }

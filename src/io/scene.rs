@@ -282,16 +282,19 @@ impl Ctx<'_> {
                 Some(x) if x.is_finite() => Ok(x),
                 _ => Err(self.err(field, format!("{n} is not a finite number"))),
             },
-            Value::String(s) if super::json_non_finite::marked(s).is_some() => {
-                Err(self.err(field, format!("non-finite value {} (must be finite)", super::json_non_finite::marked(s).unwrap_or_default())))
-            }
+            Value::String(s) if super::json_non_finite::marked(s).is_some() => Err(self.err(
+                field,
+                format!("non-finite value {} (must be finite)", super::json_non_finite::marked(s).unwrap_or_default()),
+            )),
             other => Err(self.err(field, format!("expected a number, got {}", kind(other)))),
         }
     }
 
     fn vec(&self, field: &str, v: Option<&Value>, n: usize) -> Result<Vec<f64>> {
         let v = v.ok_or_else(|| self.err(field, "missing"))?;
-        let a = v.as_array().ok_or_else(|| self.err(field, format!("expected an array of {n} numbers, got {}", kind(v))))?;
+        let a = v
+            .as_array()
+            .ok_or_else(|| self.err(field, format!("expected an array of {n} numbers, got {}", kind(v))))?;
         if a.len() != n {
             return Err(self.err(field, format!("expected {n} numbers, got {}", a.len())));
         }
@@ -353,8 +356,9 @@ fn parse_frame(fi: usize, fv: &Value, label: &str, opts: SceneOptions) -> Result
         None => return Err(ctx.err("timestamp_us", "missing")),
     };
     let command = match o.get("command") {
-        Some(Value::String(s)) => Command::parse(s)
-            .ok_or_else(|| ctx.err("command", format!("unknown command '{s}' (expected \"straight\", \"left\" or \"right\")")))?,
+        Some(Value::String(s)) => Command::parse(s).ok_or_else(|| {
+            ctx.err("command", format!("unknown command '{s}' (expected \"straight\", \"left\" or \"right\")"))
+        })?,
         Some(v) => return Err(ctx.err("command", format!("expected a string, got {}", kind(v)))),
         None => return Err(ctx.err("command", "missing")),
     };
@@ -381,7 +385,8 @@ fn parse_frame(fi: usize, fv: &Value, label: &str, opts: SceneOptions) -> Result
 
 fn parse_cameras(ctx: &mut Ctx<'_>, v: Option<&Value>) -> Result<Vec<Camera>> {
     let v = v.ok_or_else(|| ctx.err("cameras", "missing (6 cameras expected)"))?;
-    let arr = v.as_array().ok_or_else(|| ctx.err("cameras", format!("expected an array of 6 cameras, got {}", kind(v))))?;
+    let arr =
+        v.as_array().ok_or_else(|| ctx.err("cameras", format!("expected an array of 6 cameras, got {}", kind(v))))?;
     let mut slots: [Option<Camera>; 6] = Default::default();
     for (ci, cv) in arr.iter().enumerate() {
         ctx.camera = Some(format!("#{ci}"));
@@ -417,7 +422,12 @@ fn parse_cameras(ctx: &mut Ctx<'_>, v: Option<&Value>) -> Result<Vec<Camera>> {
     if !missing.is_empty() {
         return Err(ctx.err(
             "cameras",
-            format!("{} cameras given, 6 required ({}); missing: {}", arr.len(), CAMERA_NAMES.join(", "), missing.join(", ")),
+            format!(
+                "{} cameras given, 6 required ({}); missing: {}",
+                arr.len(),
+                CAMERA_NAMES.join(", "),
+                missing.join(", ")
+            ),
         ));
     }
     Ok(slots.into_iter().map(|s| s.expect("checked above")).collect())
@@ -435,9 +445,21 @@ pub fn inverse3(m: &Mat3) -> Option<Mat3> {
     }
     let inv_det = 1.0 / det;
     Some([
-        [c00 * inv_det, (m[0][2] * m[2][1] - m[0][1] * m[2][2]) * inv_det, (m[0][1] * m[1][2] - m[0][2] * m[1][1]) * inv_det],
-        [c01 * inv_det, (m[0][0] * m[2][2] - m[0][2] * m[2][0]) * inv_det, (m[0][2] * m[1][0] - m[0][0] * m[1][2]) * inv_det],
-        [c02 * inv_det, (m[0][1] * m[2][0] - m[0][0] * m[2][1]) * inv_det, (m[0][0] * m[1][1] - m[0][1] * m[1][0]) * inv_det],
+        [
+            c00 * inv_det,
+            (m[0][2] * m[2][1] - m[0][1] * m[2][2]) * inv_det,
+            (m[0][1] * m[1][2] - m[0][2] * m[1][1]) * inv_det,
+        ],
+        [
+            c01 * inv_det,
+            (m[0][0] * m[2][2] - m[0][2] * m[2][0]) * inv_det,
+            (m[0][2] * m[1][0] - m[0][0] * m[1][2]) * inv_det,
+        ],
+        [
+            c02 * inv_det,
+            (m[0][1] * m[2][0] - m[0][0] * m[2][1]) * inv_det,
+            (m[0][0] * m[1][1] - m[0][1] * m[1][0]) * inv_det,
+        ],
     ])
 }
 

@@ -67,7 +67,8 @@ impl FrameReport {
 
 /// A token made safe as a file name.
 pub fn file_stem_for(token: &str) -> String {
-    let s: String = token.chars().map(|c| if c.is_ascii_alphanumeric() || "-_.".contains(c) { c } else { '_' }).collect();
+    let s: String =
+        token.chars().map(|c| if c.is_ascii_alphanumeric() || "-_.".contains(c) { c } else { '_' }).collect();
     if s.is_empty() || s.starts_with('.') {
         format!("frame{s}")
     } else {
@@ -86,14 +87,17 @@ pub fn run_scene(
 ) -> Result<Vec<FrameReport>> {
     std::fs::create_dir_all(out).map_err(|e| Error::io(format!("creating {}", out.display()), e))?;
     let jsonl_path = out.join("results.jsonl");
-    let mut jsonl = std::fs::File::create(&jsonl_path).map_err(|e| Error::io(format!("creating {}", jsonl_path.display()), e))?;
+    let mut jsonl =
+        std::fs::File::create(&jsonl_path).map_err(|e| Error::io(format!("creating {}", jsonl_path.display()), e))?;
     let mut reports = Vec::with_capacity(scene.frames.len());
     let mut predictions = serde_json::Map::new();
     for (i, sf) in scene.frames.iter().enumerate() {
         let t0 = Instant::now();
         let lf = load_frame(scene, i, png)?;
         let t1 = Instant::now();
-        let o = session.run(&lf.frame).map_err(|e| Error::InvalidInput(format!("frame {i} (token '{}'): {e}", sf.token)))?;
+        let o = session
+            .run(&lf.frame)
+            .map_err(|e| Error::InvalidInput(format!("frame {i} (token '{}'): {e}", sf.token)))?;
         let t2 = Instant::now();
         let stem = file_stem_for(&sf.token);
         let output = out.join(format!("{stem}.out.safetensors"));
@@ -120,7 +124,8 @@ pub fn run_scene(
             output,
             pngs,
         };
-        writeln!(jsonl, "{}", report.to_json()).map_err(|e| Error::io(format!("writing {}", jsonl_path.display()), e))?;
+        writeln!(jsonl, "{}", report.to_json())
+            .map_err(|e| Error::io(format!("writing {}", jsonl_path.display()), e))?;
         predictions.insert(sf.token.clone(), json!(pairs(&o.trajectory)));
         on_frame(&report);
         reports.push(report);

@@ -48,7 +48,16 @@ fn rows_cols(g: &Graph, label: &str, what: &str, c: Cols, width: usize) -> Resul
 /// `o[i, h·D + d] = Σ_j softmax_j(scale · q[i, h·D..]·k[j, h·D..]) · v[j, h·D + d]`.
 /// q is `[Lq, ≥ H·D]`, k and v `[Lk, ≥ H·D]` (column windows); returns o `[Lq, H·D]`.
 #[allow(clippy::too_many_arguments)]
-pub fn attention(g: &mut Graph, label: &str, q: Cols, k: Cols, v: Cols, heads: usize, head_dim: usize, scale: f32) -> Result<TensorId> {
+pub fn attention(
+    g: &mut Graph,
+    label: &str,
+    q: Cols,
+    k: Cols,
+    v: Cols,
+    heads: usize,
+    head_dim: usize,
+    scale: f32,
+) -> Result<TensorId> {
     let e = heads * head_dim;
     if heads == 0 || head_dim == 0 {
         return Err(Error::Graph(format!("{label}: attention with {heads} heads of dimension {head_dim}")));
@@ -61,7 +70,17 @@ pub fn attention(g: &mut Graph, label: &str, q: Cols, k: Cols, v: Cols, heads: u
 
 /// As [`attention`], writing into an existing `o` of shape `[Lq, H·D]`.
 #[allow(clippy::too_many_arguments)]
-pub fn attention_into(g: &mut Graph, label: &str, q: Cols, k: Cols, v: Cols, heads: usize, head_dim: usize, scale: f32, o: TensorId) -> Result<()> {
+pub fn attention_into(
+    g: &mut Graph,
+    label: &str,
+    q: Cols,
+    k: Cols,
+    v: Cols,
+    heads: usize,
+    head_dim: usize,
+    scale: f32,
+    o: TensorId,
+) -> Result<()> {
     let e = heads * head_dim;
     let (lq, qs) = rows_cols(g, label, "q", q, e)?;
     let (lk, ks) = rows_cols(g, label, "k", k, e)?;
@@ -70,7 +89,9 @@ pub fn attention_into(g: &mut Graph, label: &str, q: Cols, k: Cols, v: Cols, hea
         return Err(Error::Graph(format!("{label}: k has {lk} rows but v has {lv}")));
     }
     if lq == 0 || lk == 0 || lk > MAX_KEYS {
-        return Err(Error::Graph(format!("{label}: attention of {lq} queries over {lk} keys (1..={MAX_KEYS} keys supported)")));
+        return Err(Error::Graph(format!(
+            "{label}: attention of {lq} queries over {lk} keys (1..={MAX_KEYS} keys supported)"
+        )));
     }
     if g.shape(o) != [lq, e] {
         return Err(Error::Graph(format!("{label}: output shape {:?}, expected [{lq}, {e}]", g.shape(o))));
@@ -108,7 +129,16 @@ pub fn attention_into(g: &mut Graph, label: &str, q: Cols, k: Cols, v: Cols, hea
 
 /// CPU reference (f64) on contiguous q `[lq, H·D]`, k and v `[lk, H·D]`.
 #[allow(clippy::too_many_arguments)]
-pub fn attention_reference(q: &[f32], k: &[f32], v: &[f32], lq: usize, lk: usize, heads: usize, head_dim: usize, scale: f32) -> Vec<f32> {
+pub fn attention_reference(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    lq: usize,
+    lk: usize,
+    heads: usize,
+    head_dim: usize,
+    scale: f32,
+) -> Vec<f32> {
     let e = heads * head_dim;
     let mut o = vec![0f32; lq * e];
     let mut s = vec![0f64; lk];

@@ -69,14 +69,24 @@ fn check(g: &Graph, label: &str, what: &str, t: TensorId, n: usize) -> Result<()
     Ok(())
 }
 
-fn infer(g: &Graph, label: &str, offlog: TensorId, value_numel: usize, heads: usize, hw: (usize, usize), maps: usize) -> Result<DeformShape> {
+fn infer(
+    g: &Graph,
+    label: &str,
+    offlog: TensorId,
+    value_numel: usize,
+    heads: usize,
+    hw: (usize, usize),
+    maps: usize,
+) -> Result<DeformShape> {
     let so = g.shape(offlog);
     if so.len() != 2 || so[1] != heads * ROW_PER_HEAD {
         return Err(Error::Graph(format!("{label}: offlog shape {so:?}, expected [n, {}]", heads * ROW_PER_HEAD)));
     }
     let (h, w) = hw;
     if h == 0 || w == 0 || heads == 0 || !value_numel.is_multiple_of(maps * h * w * heads) {
-        return Err(Error::Graph(format!("{label}: value of {value_numel} values is not {maps} maps of {h}x{w}x({heads} heads)")));
+        return Err(Error::Graph(format!(
+            "{label}: value of {value_numel} values is not {maps} maps of {h}x{w}x({heads} heads)"
+        )));
     }
     let head_dim = value_numel / (maps * h * w * heads);
     if head_dim == 0 || !head_dim.is_multiple_of(4) {
@@ -112,13 +122,7 @@ fn dispatch(
             Define::U32("WG", wg),
         ],
     );
-    let params = Params::new()
-        .usize(s.n)
-        .usize(s.h)
-        .usize(s.w)
-        .usize(cams)
-        .usize(s.h * s.w * c / 4)
-        .build();
+    let params = Params::new().usize(s.n).usize(s.h).usize(s.w).usize(cams).usize(s.h * s.w * c / 4).build();
     let [offlog, refs, v0, v1, hit, count] = bind;
     let bindings = vec![
         Binding { slot: 1, tensor: offlog, access: Access::Read },
@@ -193,14 +197,25 @@ pub fn deformable_sca(
     // Work depends on the hit mask; count the typical ~1.1 cameras per query as 1.
     let flops = s.n as u64 * c * 8 * FLOPS_PER_POINT_CHANNEL;
     // Compulsory traffic: offlog, refs, hit, count read, output written, every camera map read once.
-    let bytes = 4 * (s.n as u64 * (heads * ROW_PER_HEAD + 1 + cams * 9) as u64 + s.n as u64 * c + (cams * s.h * s.w) as u64 * c);
+    let bytes = 4
+        * (s.n as u64 * (heads * ROW_PER_HEAD + 1 + cams * 9) as u64 + s.n as u64 * c + (cams * s.h * s.w) as u64 * c);
     dispatch(g, label, true, s, cams, [offlog, ref_cam, value, ph, hit, count], flops, bytes)
 }
 
 /// CPU reference of `sample()` (§9) for one location, accumulating `weight · bilinear` into
 /// `acc` (f64) for channels `[ch0, ch0 + acc.len())` of a map `[h·w, c]`.
 #[allow(clippy::too_many_arguments)]
-pub fn sample_reference(map: &[f32], h: usize, w: usize, c: usize, ch0: usize, lx: f64, ly: f64, weight: f64, acc: &mut [f64]) {
+pub fn sample_reference(
+    map: &[f32],
+    h: usize,
+    w: usize,
+    c: usize,
+    ch0: usize,
+    lx: f64,
+    ly: f64,
+    weight: f64,
+    acc: &mut [f64],
+) {
     let px = lx * w as f64 - 0.5;
     let py = ly * h as f64 - 0.5;
     if !(py > -1.0 && px > -1.0 && py < h as f64 && px < w as f64) {
@@ -211,7 +226,9 @@ pub fn sample_reference(map: &[f32], h: usize, w: usize, c: usize, ch0: usize, l
     let fx = px - x0;
     let fy = py - y0;
     let (x0, y0) = (x0 as i64, y0 as i64);
-    for (dy, dx, cw) in [(0, 0, (1.0 - fy) * (1.0 - fx)), (0, 1, (1.0 - fy) * fx), (1, 0, fy * (1.0 - fx)), (1, 1, fy * fx)] {
+    for (dy, dx, cw) in
+        [(0, 0, (1.0 - fy) * (1.0 - fx)), (0, 1, (1.0 - fy) * fx), (1, 0, fy * (1.0 - fx)), (1, 1, fy * fx)]
+    {
         let (x, y) = (x0 + dx, y0 + dy);
         if x < 0 || y < 0 || x > w as i64 - 1 || y > h as i64 - 1 {
             continue;
@@ -233,7 +250,13 @@ fn softmax64(l: &[f32]) -> Vec<f64> {
 /// CPU reference of [`deformable_tsa`] (f64 accumulation). Locations are formed in f32 as on the
 /// GPU (`ref + off / W`), then sampled in f64.
 #[allow(clippy::needless_range_loop)]
-pub fn deformable_tsa_reference(offlog: &[f32], ref_2d: &[f32], value0: &[f32], value1: &[f32], s: DeformShape) -> Vec<f32> {
+pub fn deformable_tsa_reference(
+    offlog: &[f32],
+    ref_2d: &[f32],
+    value0: &[f32],
+    value1: &[f32],
+    s: DeformShape,
+) -> Vec<f32> {
     let (n, nh, dh) = (s.n, s.heads, s.head_dim);
     let c = s.channels();
     let row = nh * ROW_PER_HEAD;

@@ -88,8 +88,7 @@ pub fn collapse_dims(shape: &[usize], strides: &[Vec<usize>]) -> (Vec<usize>, Ve
         if shape[i] == 1 {
             continue;
         }
-        let mergeable = !dims.is_empty()
-            && strides.iter().zip(&st).all(|(s, c)| *c.last().unwrap() == s[i] * shape[i]);
+        let mergeable = !dims.is_empty() && strides.iter().zip(&st).all(|(s, c)| *c.last().unwrap() == s[i] * shape[i]);
         if mergeable {
             *dims.last_mut().unwrap() *= shape[i];
             for (s, c) in strides.iter().zip(st.iter_mut()) {
@@ -126,7 +125,11 @@ pub(crate) fn pad4(v: &[usize], fill: usize, what: &str) -> Result<[u32; 4]> {
 fn check_f32(g: &Graph, label: &str, ids: &[TensorId]) -> Result<()> {
     for &t in ids {
         if g.dtype(t) != DType::F32 {
-            return Err(Error::Graph(format!("{label}: '{}' is {:?}, element-wise kernels take f32", g.name(t), g.dtype(t))));
+            return Err(Error::Graph(format!(
+                "{label}: '{}' is {:?}, element-wise kernels take f32",
+                g.name(t),
+                g.dtype(t)
+            )));
         }
     }
     Ok(())
@@ -143,13 +146,24 @@ pub fn binary(g: &mut Graph, label: &str, op: BinaryOp, a: TensorId, b: TensorId
 }
 
 /// As [`binary`], writing into an existing tensor `y` of the broadcast shape.
-pub fn binary_into(g: &mut Graph, label: &str, op: BinaryOp, a: TensorId, b: TensorId, act: Activation, y: TensorId) -> Result<()> {
+pub fn binary_into(
+    g: &mut Graph,
+    label: &str,
+    op: BinaryOp,
+    a: TensorId,
+    b: TensorId,
+    act: Activation,
+    y: TensorId,
+) -> Result<()> {
     check_f32(g, label, &[a, b, y])?;
     let (sa, sb) = (g.shape(a).to_vec(), g.shape(b).to_vec());
     let out = broadcast_shape(&sa, &sb)
         .ok_or_else(|| Error::Graph(format!("{label}: shapes {sa:?} and {sb:?} do not broadcast")))?;
     if g.shape(y) != out.as_slice() {
-        return Err(Error::Graph(format!("{label}: output shape {:?}, broadcast of {sa:?} and {sb:?} is {out:?}", g.shape(y))));
+        return Err(Error::Graph(format!(
+            "{label}: output shape {:?}, broadcast of {sa:?} and {sb:?} is {out:?}",
+            g.shape(y)
+        )));
     }
     let strides = [broadcast_strides(&sa, &out), broadcast_strides(&sb, &out)];
     let (dims, st) = collapse_dims(&out, &strides);
@@ -252,7 +266,14 @@ fn ew_dispatch(
 }
 
 /// CPU reference of [`binary`]: `act(op(a, b))` with broadcasting (f64 arithmetic).
-pub fn binary_reference(a: &[f32], a_shape: &[usize], b: &[f32], b_shape: &[usize], op: BinaryOp, act: Activation) -> Vec<f32> {
+pub fn binary_reference(
+    a: &[f32],
+    a_shape: &[usize],
+    b: &[f32],
+    b_shape: &[usize],
+    op: BinaryOp,
+    act: Activation,
+) -> Vec<f32> {
     let out = broadcast_shape(a_shape, b_shape).expect("shapes do not broadcast");
     let sa = broadcast_strides(a_shape, &out);
     let sb = broadcast_strides(b_shape, &out);

@@ -48,7 +48,14 @@ fn check_x(g: &Graph, label: &str, x: TensorId) -> Result<(usize, usize)> {
 
 /// LayerNorm over the last axis of `x` ([..., C]): `(x − μ)/sqrt(σ² + eps)·γ + β` with biased σ²;
 /// `gamma`/`beta` ([C]) optional. Returns a tensor of x's shape.
-pub fn layer_norm(g: &mut Graph, label: &str, x: TensorId, gamma: Option<TensorId>, beta: Option<TensorId>, eps: f32) -> Result<TensorId> {
+pub fn layer_norm(
+    g: &mut Graph,
+    label: &str,
+    x: TensorId,
+    gamma: Option<TensorId>,
+    beta: Option<TensorId>,
+    eps: f32,
+) -> Result<TensorId> {
     let shape = g.shape(x).to_vec();
     check_x(g, label, x)?;
     let y = g.tensor(label, &shape, DType::F32);
@@ -76,7 +83,11 @@ pub fn layer_norm_into(
     let key = KernelKey::new(
         "layer_norm",
         "main",
-        vec![Define::U32("WG", wg), Define::Bool("HAS_GAMMA", gamma.is_some()), Define::Bool("HAS_BETA", beta.is_some())],
+        vec![
+            Define::U32("WG", wg),
+            Define::Bool("HAS_GAMMA", gamma.is_some()),
+            Define::Bool("HAS_BETA", beta.is_some()),
+        ],
     );
     let params = Params::new().usize(rows).usize(c).f32(eps).u32(0).build();
     let ph = g.placeholder();
@@ -115,7 +126,14 @@ pub fn layer_norm_reference(x: &[f32], c: usize, gamma: Option<&[f32]>, beta: Op
 /// GroupNorm(1, C) over all values of `x` ([..., C], channels last): one mean, one biased
 /// variance over every element, then the per-channel affine with `gamma`/`beta` ([C], optional).
 /// Three dispatches (partial statistics → combine → normalise). Returns a tensor of x's shape.
-pub fn group_norm1(g: &mut Graph, label: &str, x: TensorId, gamma: Option<TensorId>, beta: Option<TensorId>, eps: f32) -> Result<TensorId> {
+pub fn group_norm1(
+    g: &mut Graph,
+    label: &str,
+    x: TensorId,
+    gamma: Option<TensorId>,
+    beta: Option<TensorId>,
+    eps: f32,
+) -> Result<TensorId> {
     let (rows, c) = check_x(g, label, x)?;
     let shape = g.shape(x).to_vec();
     check_vec(g, label, "gamma", gamma, c)?;

@@ -56,7 +56,13 @@ pub fn transpose_last2(g: &mut Graph, label: &str, x: TensorId) -> Result<Tensor
 }
 
 /// [`permute`] with an explicit kernel choice (tests and benchmarks).
-pub fn permute_variant(g: &mut Graph, label: &str, x: TensorId, perm: &[usize], variant: PermuteVariant) -> Result<TensorId> {
+pub fn permute_variant(
+    g: &mut Graph,
+    label: &str,
+    x: TensorId,
+    perm: &[usize],
+    variant: PermuteVariant,
+) -> Result<TensorId> {
     let shape = g.shape(x).to_vec();
     let out = permuted_shape(&shape, perm)
         .ok_or_else(|| Error::Graph(format!("{label}: {perm:?} is not a permutation of the axes of {shape:?}")))?;
@@ -66,7 +72,14 @@ pub fn permute_variant(g: &mut Graph, label: &str, x: TensorId, perm: &[usize], 
 }
 
 /// As [`permute_variant`], writing into an existing `y` of the permuted shape.
-pub fn permute_into(g: &mut Graph, label: &str, x: TensorId, perm: &[usize], variant: PermuteVariant, y: TensorId) -> Result<()> {
+pub fn permute_into(
+    g: &mut Graph,
+    label: &str,
+    x: TensorId,
+    perm: &[usize],
+    variant: PermuteVariant,
+    y: TensorId,
+) -> Result<()> {
     let shape = g.shape(x).to_vec();
     let out = permuted_shape(&shape, perm)
         .ok_or_else(|| Error::Graph(format!("{label}: {perm:?} is not a permutation of the axes of {shape:?}")))?;
@@ -101,7 +114,9 @@ pub fn permute_into(g: &mut Graph, label: &str, x: TensorId, perm: &[usize], var
         PermuteVariant::Gather => false,
         PermuteVariant::Tiled => {
             if transpose.is_none() {
-                return Err(Error::Graph(format!("{label}: permute {perm:?} of {shape:?} is not a batched 2-D transpose")));
+                return Err(Error::Graph(format!(
+                    "{label}: permute {perm:?} of {shape:?} is not a batched 2-D transpose"
+                )));
             }
             true
         }

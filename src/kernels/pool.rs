@@ -10,14 +10,23 @@ const WG: u32 = 64;
 
 /// `win`×`win` max-pool with `stride` and `pad` (padding acts as −∞, as in PyTorch) of an NHWC
 /// map. ResNet's stem uses 3×3 / 2 / pad 1.
-pub fn max_pool2d(g: &mut Graph, label: &str, x: FeatureMap, win: usize, stride: usize, pad: usize) -> Result<FeatureMap> {
+pub fn max_pool2d(
+    g: &mut Graph,
+    label: &str,
+    x: FeatureMap,
+    win: usize,
+    stride: usize,
+    pad: usize,
+) -> Result<FeatureMap> {
     if x.layout != Layout::Nhwc {
         return Err(Error::Graph(format!("{label}: max_pool2d takes an NHWC map")));
     }
     if pad >= win {
         return Err(Error::Graph(format!("{label}: pad {pad} must be smaller than the window {win}")));
     }
-    if g.shape(x.id) != FeatureMap::graph_shape(Layout::Nhwc, x.n, x.h, x.w, x.c).as_slice() || g.dtype(x.id) != DType::F32 {
+    if g.shape(x.id) != FeatureMap::graph_shape(Layout::Nhwc, x.n, x.h, x.w, x.c).as_slice()
+        || g.dtype(x.id) != DType::F32
+    {
         return Err(Error::Graph(format!("{label}: input shape {:?} does not match {x:?}", g.shape(x.id))));
     }
     let ho = out_size(x.h, win, stride, pad).map_err(|e| Error::Graph(format!("{label}: {e}")))?;
@@ -42,7 +51,13 @@ pub fn max_pool2d(g: &mut Graph, label: &str, x: FeatureMap, win: usize, stride:
 }
 
 /// CPU reference of [`max_pool2d`] on an NHWC map `[n, h, w, c]`.
-pub fn max_pool_reference(x: &[f32], (n, h, w, c): (usize, usize, usize, usize), win: usize, stride: usize, pad: usize) -> Vec<f32> {
+pub fn max_pool_reference(
+    x: &[f32],
+    (n, h, w, c): (usize, usize, usize, usize),
+    win: usize,
+    stride: usize,
+    pad: usize,
+) -> Vec<f32> {
     let ho = (h + 2 * pad - win) / stride + 1;
     let wo = (w + 2 * pad - win) / stride + 1;
     let mut out = vec![f32::NEG_INFINITY; n * ho * wo * c];

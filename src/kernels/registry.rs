@@ -107,8 +107,8 @@ impl KernelKey {
 
     /// The full WGSL text of this variant: header then the file.
     pub fn source(&self) -> Result<String> {
-        let body = shader_source(self.shader)
-            .ok_or_else(|| Error::Graph(format!("unknown shader '{}'", self.shader)))?;
+        let body =
+            shader_source(self.shader).ok_or_else(|| Error::Graph(format!("unknown shader '{}'", self.shader)))?;
         let mut s = String::new();
         if self.f16 {
             s.push_str("enable f16;\n");
@@ -124,9 +124,10 @@ impl KernelKey {
         for line in body.lines() {
             if let Some(name) = line.trim().strip_prefix("//!gen ") {
                 let name = name.trim();
-                let code = self.generated.iter().find(|(n, _)| *n == name).ok_or_else(|| {
-                    Error::Graph(format!("{}: no generated code for '//!gen {name}'", self.label()))
-                })?;
+                let code =
+                    self.generated.iter().find(|(n, _)| *n == name).ok_or_else(|| {
+                        Error::Graph(format!("{}: no generated code for '//!gen {name}'", self.label()))
+                    })?;
                 s.push_str(&code.1);
                 s.push('\n');
                 continue;
@@ -134,9 +135,8 @@ impl KernelKey {
             match line.trim().strip_prefix("//!include ") {
                 Some(inc) => {
                     let inc = inc.trim();
-                    let src = shader_source(inc).ok_or_else(|| {
-                        Error::Graph(format!("{}: unknown include '{inc}'", self.label()))
-                    })?;
+                    let src = shader_source(inc)
+                        .ok_or_else(|| Error::Graph(format!("{}: unknown include '{inc}'", self.label())))?;
                     s.push_str(src);
                 }
                 None => s.push_str(line),

@@ -26,7 +26,13 @@ pub fn softmax(g: &mut Graph, label: &str, x: TensorId, scale: f32) -> Result<Te
 }
 
 /// [`softmax`] with an explicit row mapping (tests and benchmarks).
-pub fn softmax_variant(g: &mut Graph, label: &str, x: TensorId, scale: f32, variant: SoftmaxVariant) -> Result<TensorId> {
+pub fn softmax_variant(
+    g: &mut Graph,
+    label: &str,
+    x: TensorId,
+    scale: f32,
+    variant: SoftmaxVariant,
+) -> Result<TensorId> {
     let shape = g.shape(x).to_vec();
     let y = g.tensor(label, &shape, DType::F32);
     softmax_into(g, label, x, scale, variant, y)?;
@@ -34,7 +40,14 @@ pub fn softmax_variant(g: &mut Graph, label: &str, x: TensorId, scale: f32, vari
 }
 
 /// As [`softmax_variant`], writing into an existing `y` of x's shape.
-pub fn softmax_into(g: &mut Graph, label: &str, x: TensorId, scale: f32, variant: SoftmaxVariant, y: TensorId) -> Result<()> {
+pub fn softmax_into(
+    g: &mut Graph,
+    label: &str,
+    x: TensorId,
+    scale: f32,
+    variant: SoftmaxVariant,
+    y: TensorId,
+) -> Result<()> {
     let shape = g.shape(x).to_vec();
     if shape.is_empty() || numel(&shape) == 0 {
         return Err(Error::Graph(format!("{label}: softmax of a tensor of shape {shape:?}")));

@@ -79,14 +79,24 @@ fn tensor<'a>(w: &'a Weights, name: &str, shape: &[usize]) -> Result<Cow<'a, [f3
     }
     let data = v.to_f32();
     if data.len() != shape.iter().product::<usize>() {
-        return Err(Error::InvalidArgument(format!("backbone weights: '{name}' has dtype {:?}, expected a float type", v.dtype)));
+        return Err(Error::InvalidArgument(format!(
+            "backbone weights: '{name}' has dtype {:?}, expected a float type",
+            v.dtype
+        )));
     }
     Ok(data)
 }
 
 /// Read conv `conv_key` ([C_out, C_in, k, k]) and BatchNorm `bn_prefix` and fold them (f64):
 /// returns the weight re-laid out as `[C_out, k, k, C_in]` and the bias `[C_out]`.
-pub fn fold_conv_bn(w: &Weights, conv_key: &str, bn_prefix: &str, cout: usize, cin: usize, k: usize) -> Result<(Vec<f32>, Vec<f32>)> {
+pub fn fold_conv_bn(
+    w: &Weights,
+    conv_key: &str,
+    bn_prefix: &str,
+    cout: usize,
+    cin: usize,
+    k: usize,
+) -> Result<(Vec<f32>, Vec<f32>)> {
     let wt = tensor(w, conv_key, &[cout, cin, k, k])?;
     let gamma = tensor(w, &format!("{bn_prefix}.weight"), &[cout])?;
     let beta = tensor(w, &format!("{bn_prefix}.bias"), &[cout])?;
@@ -112,20 +122,48 @@ pub fn fold_conv_bn(w: &Weights, conv_key: &str, bn_prefix: &str, cout: usize, c
 }
 
 #[allow(clippy::too_many_arguments)]
-fn upload(ctx: &GpuContext, name: &str, wt: Vec<f32>, b: Vec<f32>, cout: usize, cin: usize, k: usize, stride: usize, pad: usize) -> Result<ConvWeights> {
+fn upload(
+    ctx: &GpuContext,
+    name: &str,
+    wt: Vec<f32>,
+    b: Vec<f32>,
+    cout: usize,
+    cin: usize,
+    k: usize,
+    stride: usize,
+    pad: usize,
+) -> Result<ConvWeights> {
     let w = GpuTensor::from_f32(ctx, &format!("{name} (folded)"), &[cout, k * k * cin], &wt, DType::F32)?;
     let b = GpuTensor::from_f32(ctx, &format!("{name} (folded bias)"), &[cout], &b, DType::F32)?;
     Ok(ConvWeights { name: name.to_string(), w, b, cin, cout, k, stride, pad })
 }
 
 #[allow(clippy::too_many_arguments)]
-fn conv_bn(ctx: &GpuContext, w: &Weights, conv_key: &str, bn_prefix: &str, cout: usize, cin: usize, k: usize, stride: usize, pad: usize) -> Result<ConvWeights> {
+fn conv_bn(
+    ctx: &GpuContext,
+    w: &Weights,
+    conv_key: &str,
+    bn_prefix: &str,
+    cout: usize,
+    cin: usize,
+    k: usize,
+    stride: usize,
+    pad: usize,
+) -> Result<ConvWeights> {
     let (wt, b) = fold_conv_bn(w, conv_key, bn_prefix, cout, cin, k)?;
     let name = conv_key.trim_end_matches(".weight");
     upload(ctx, name, wt, b, cout, cin, k, stride, pad)
 }
 
-fn conv_bias(ctx: &GpuContext, w: &Weights, prefix: &str, cout: usize, cin: usize, k: usize, pad: usize) -> Result<ConvWeights> {
+fn conv_bias(
+    ctx: &GpuContext,
+    w: &Weights,
+    prefix: &str,
+    cout: usize,
+    cin: usize,
+    k: usize,
+    pad: usize,
+) -> Result<ConvWeights> {
     let wt = tensor(w, &format!("{prefix}.weight"), &[cout, cin, k, k])?;
     let b = tensor(w, &format!("{prefix}.bias"), &[cout])?.into_owned();
     upload(ctx, prefix, relayout_oihw_to_ohwi(&wt, cout, cin, k, k), b, cout, cin, k, 1, pad)
@@ -145,10 +183,22 @@ impl BackboneWeights {
                 let p = format!("img_backbone.layer{}.{b}", s + 1);
                 let st = if b == 0 { stride } else { 1 };
                 let conv1 = conv_bn(ctx, w, &format!("{p}.conv1.weight"), &format!("{p}.bn1"), planes, cin, 1, 1, 0)?;
-                let conv2 = conv_bn(ctx, w, &format!("{p}.conv2.weight"), &format!("{p}.bn2"), planes, planes, 3, st, 1)?;
-                let conv3 = conv_bn(ctx, w, &format!("{p}.conv3.weight"), &format!("{p}.bn3"), planes * 4, planes, 1, 1, 0)?;
+                let conv2 =
+                    conv_bn(ctx, w, &format!("{p}.conv2.weight"), &format!("{p}.bn2"), planes, planes, 3, st, 1)?;
+                let conv3 =
+                    conv_bn(ctx, w, &format!("{p}.conv3.weight"), &format!("{p}.bn3"), planes * 4, planes, 1, 1, 0)?;
                 let downsample = if b == 0 {
-                    Some(conv_bn(ctx, w, &format!("{p}.downsample.0.weight"), &format!("{p}.downsample.1"), planes * 4, cin, 1, st, 0)?)
+                    Some(conv_bn(
+                        ctx,
+                        w,
+                        &format!("{p}.downsample.0.weight"),
+                        &format!("{p}.downsample.1"),
+                        planes * 4,
+                        cin,
+                        1,
+                        st,
+                        0,
+                    )?)
                 } else {
                     None
                 };
@@ -197,7 +247,10 @@ pub fn build_backbone(g: &mut Graph, w: &BackboneWeights, img_nchw: TensorId) ->
 pub fn build_resnet(g: &mut Graph, w: &BackboneWeights, img_nchw: TensorId, stages: usize) -> Result<FeatureMap> {
     let x = FeatureMap::from_nchw(g, img_nchw)?;
     if x.c != 3 {
-        return Err(Error::Graph(format!("backbone: the images must have 3 channels, got shape {:?}", g.shape(img_nchw))));
+        return Err(Error::Graph(format!(
+            "backbone: the images must have 3 channels, got shape {:?}",
+            g.shape(img_nchw)
+        )));
     }
     g.set_stage("backbone.stem");
     let stem = add_conv(g, "backbone.stem.conv1", x, &w.stem, None, Activation::Relu, Layout::Nhwc)?;
@@ -268,7 +321,18 @@ fn ref_conv(x: &RefMap, wt: &[f32], cout: usize, k: usize, stride: usize, pad: u
 
 /// Conv + BN (unfolded, f64) + optional residual + optional ReLU.
 #[allow(clippy::too_many_arguments)]
-fn ref_conv_bn(w: &Weights, x: &RefMap, conv_key: &str, bn: &str, cout: usize, k: usize, stride: usize, pad: usize, residual: Option<&RefMap>, relu: bool) -> Result<RefMap> {
+fn ref_conv_bn(
+    w: &Weights,
+    x: &RefMap,
+    conv_key: &str,
+    bn: &str,
+    cout: usize,
+    k: usize,
+    stride: usize,
+    pad: usize,
+    residual: Option<&RefMap>,
+    relu: bool,
+) -> Result<RefMap> {
     let wt = tensor(w, conv_key, &[cout, x.c, k, k])?;
     let gamma = tensor(w, &format!("{bn}.weight"), &[cout])?;
     let beta = tensor(w, &format!("{bn}.bias"), &[cout])?;
@@ -338,14 +402,24 @@ pub fn backbone_reference(w: &Weights, img: &[f32], n: usize, h: usize, wd: usiz
 
 /// CPU reference of [`build_resnet`]: the map after stage `stages` (0: stem + max-pool, 4: C5),
 /// NCHW, with its shape [n, c, h, w].
-pub fn resnet_reference(w: &Weights, img: &[f32], n: usize, h: usize, wd: usize, stages: usize) -> Result<(Vec<f32>, [usize; 4])> {
+pub fn resnet_reference(
+    w: &Weights,
+    img: &[f32],
+    n: usize,
+    h: usize,
+    wd: usize,
+    stages: usize,
+) -> Result<(Vec<f32>, [usize; 4])> {
     let x = resnet_reference_map(w, img, n, h, wd, stages)?;
     Ok((x.v, [x.n, x.c, x.h, x.w]))
 }
 
 fn resnet_reference_map(w: &Weights, img: &[f32], n: usize, h: usize, wd: usize, stages: usize) -> Result<RefMap> {
     if img.len() != n * 3 * h * wd {
-        return Err(Error::InvalidArgument(format!("backbone_reference: {} values for [{n}, 3, {h}, {wd}]", img.len())));
+        return Err(Error::InvalidArgument(format!(
+            "backbone_reference: {} values for [{n}, 3, {h}, {wd}]",
+            img.len()
+        )));
     }
     let x = RefMap { n, c: 3, h, w: wd, v: img.to_vec() };
     let x = ref_conv_bn(w, &x, "img_backbone.conv1.weight", "img_backbone.bn1", 64, 7, 2, 3, None, true)?;
@@ -356,14 +430,38 @@ fn resnet_reference_map(w: &Weights, img: &[f32], n: usize, h: usize, wd: usize,
             let p = format!("img_backbone.layer{}.{b}", s + 1);
             let st = if b == 0 && s > 0 { 2 } else { 1 };
             let shortcut = if b == 0 {
-                Some(ref_conv_bn(w, &x, &format!("{p}.downsample.0.weight"), &format!("{p}.downsample.1"), planes * 4, 1, st, 0, None, false)?)
+                Some(ref_conv_bn(
+                    w,
+                    &x,
+                    &format!("{p}.downsample.0.weight"),
+                    &format!("{p}.downsample.1"),
+                    planes * 4,
+                    1,
+                    st,
+                    0,
+                    None,
+                    false,
+                )?)
             } else {
                 None
             };
-            let y1 = ref_conv_bn(w, &x, &format!("{p}.conv1.weight"), &format!("{p}.bn1"), planes, 1, 1, 0, None, true)?;
-            let y2 = ref_conv_bn(w, &y1, &format!("{p}.conv2.weight"), &format!("{p}.bn2"), planes, 3, st, 1, None, true)?;
+            let y1 =
+                ref_conv_bn(w, &x, &format!("{p}.conv1.weight"), &format!("{p}.bn1"), planes, 1, 1, 0, None, true)?;
+            let y2 =
+                ref_conv_bn(w, &y1, &format!("{p}.conv2.weight"), &format!("{p}.bn2"), planes, 3, st, 1, None, true)?;
             let res = shortcut.as_ref().unwrap_or(&x);
-            let y3 = ref_conv_bn(w, &y2, &format!("{p}.conv3.weight"), &format!("{p}.bn3"), planes * 4, 1, 1, 0, Some(res), true)?;
+            let y3 = ref_conv_bn(
+                w,
+                &y2,
+                &format!("{p}.conv3.weight"),
+                &format!("{p}.bn3"),
+                planes * 4,
+                1,
+                1,
+                0,
+                Some(res),
+                true,
+            )?;
             x = y3;
         }
     }

@@ -114,11 +114,17 @@ fn get<'a>(w: &'a Weights, name: &str, shape: &[usize]) -> Result<Cow<'a, [f32]>
         .get(name)
         .map_err(|e| Error::InvalidArgument(format!("encoder weights: {e} (the BEV encoder needs key '{name}')")))?;
     if v.shape != shape {
-        return Err(Error::InvalidArgument(format!("encoder weights: '{name}' has shape {:?}, expected {shape:?}", v.shape)));
+        return Err(Error::InvalidArgument(format!(
+            "encoder weights: '{name}' has shape {:?}, expected {shape:?}",
+            v.shape
+        )));
     }
     let d = v.to_f32();
     if d.len() != shape.iter().product::<usize>() {
-        return Err(Error::InvalidArgument(format!("encoder weights: '{name}' has dtype {:?}, expected a float type", v.dtype)));
+        return Err(Error::InvalidArgument(format!(
+            "encoder weights: '{name}' has dtype {:?}, expected a float type",
+            v.dtype
+        )));
     }
     Ok(d)
 }
@@ -149,7 +155,10 @@ impl EncoderWeights {
         let bev_pos = up(ctx, "bev_pos", &[NUM_QUERIES, EMBED], &pos)?;
         let level = get(w, &format!("{T}.level_embeds"), &[4, EMBED])?;
         let cams = get(w, &format!("{T}.cams_embeds"), &[NUM_CAMS, EMBED])?;
-        let cl: Vec<f32> = (0..NUM_CAMS).flat_map(|c| (0..EMBED).map(move |k| (c, k))).map(|(c, k)| cams[c * EMBED + k] + level[k]).collect();
+        let cl: Vec<f32> = (0..NUM_CAMS)
+            .flat_map(|c| (0..EMBED).map(move |k| (c, k)))
+            .map(|(c, k)| cams[c * EMBED + k] + level[k])
+            .collect();
         let cam_level = up(ctx, "cams_embeds + level_embeds[0]", &[NUM_CAMS, 1, 1, EMBED], &cl)?;
         let m = format!("{T}.can_bus_mlp");
         let can_w0 = load_key(ctx, w, &format!("{m}.0.weight"), &[128, 18])?;
@@ -251,9 +260,18 @@ pub struct EncoderOutputs {
 /// [10000, 256], read only when `history` is true (TSA value = (prev_bev, Q0)); with
 /// `history = false` it is not bound and may be any tensor. Creates the 5 graph inputs of
 /// [`INPUT_NAMES`] (write them from [`EncoderFrameInputs::as_inputs`]).
-pub fn build_bev_encoder(g: &mut Graph, w: &EncoderWeights, img_feats: TensorId, prev_bev: TensorId, history: bool) -> Result<EncoderOutputs> {
+pub fn build_bev_encoder(
+    g: &mut Graph,
+    w: &EncoderWeights,
+    img_feats: TensorId,
+    prev_bev: TensorId,
+    history: bool,
+) -> Result<EncoderOutputs> {
     if g.shape(img_feats) != [NUM_CAMS, EMBED, FEAT_H, FEAT_W] {
-        return Err(Error::Graph(format!("encoder: img_feats shape {:?}, expected [6, 256, 12, 20]", g.shape(img_feats))));
+        return Err(Error::Graph(format!(
+            "encoder: img_feats shape {:?}, expected [6, 256, 12, 20]",
+            g.shape(img_feats)
+        )));
     }
     if history && g.shape(prev_bev) != [NUM_QUERIES, EMBED] {
         return Err(Error::Graph(format!("encoder: prev_bev shape {:?}, expected [10000, 256]", g.shape(prev_bev))));
@@ -275,7 +293,12 @@ pub fn build_bev_encoder(g: &mut Graph, w: &EncoderWeights, img_feats: TensorId,
     let cl = ext(g, "cams_embeds + level_embeds[0]", &w.cam_level);
     let feats = add(g, "encoder.camera_tokens", p_nhwc, cl)?;
     // §5 CAN-bus MLP and Q0.
-    let (w0, b0, w2, b2) = (ext(g, "can_bus_mlp.0.weight", &w.can_w0), ext(g, "can_bus_mlp.0.bias", &w.can_b0), ext(g, "can_bus_mlp.2.weight", &w.can_w2), ext(g, "can_bus_mlp.2.bias", &w.can_b2));
+    let (w0, b0, w2, b2) = (
+        ext(g, "can_bus_mlp.0.weight", &w.can_w0),
+        ext(g, "can_bus_mlp.0.bias", &w.can_b0),
+        ext(g, "can_bus_mlp.2.weight", &w.can_w2),
+        ext(g, "can_bus_mlp.2.bias", &w.can_b2),
+    );
     let h1 = linear(g, "encoder.can_bus_mlp.h1", can, w0, Some(b0), Activation::Relu)?;
     let h2 = linear(g, "encoder.can_bus_mlp.h2", h1, w2, Some(b2), Activation::Relu)?;
     let (lg, lb) = (ext(g, "can_bus_mlp.norm.weight", &w.can_ln_g), ext(g, "can_bus_mlp.norm.bias", &w.can_ln_b));
@@ -294,14 +317,24 @@ pub fn build_bev_encoder(g: &mut Graph, w: &EncoderWeights, img_feats: TensorId,
         g.set_stage(&n("tsa"));
         let (v0, v1) = if history { (prev_bev, q0) } else { (x, x) };
         let qp = add(g, &n("tsa.query_pos"), x, pos)?;
-        let (wv, wq, bo) = (e(g, "tsa offlog value half", &lw.tsa_offlog_w_value), e(g, "tsa offlog query half", &lw.tsa_offlog_w_query), e(g, "tsa offlog bias", &lw.tsa_offlog_b));
+        let (wv, wq, bo) = (
+            e(g, "tsa offlog value half", &lw.tsa_offlog_w_value),
+            e(g, "tsa offlog query half", &lw.tsa_offlog_w_query),
+            e(g, "tsa offlog bias", &lw.tsa_offlog_b),
+        );
         let part = linear(g, &n("tsa.offlog_value"), v0, wv, None, Activation::None)?;
         let offlog = linear_residual(g, &n("tsa.offlog"), qp, wq, Some(bo), Some(part), Activation::None)?;
-        let (vw, vb) = (e(g, "attentions.0.value_proj.weight", &lw.tsa_value_w), e(g, "attentions.0.value_proj.bias", &lw.tsa_value_b));
+        let (vw, vb) = (
+            e(g, "attentions.0.value_proj.weight", &lw.tsa_value_w),
+            e(g, "attentions.0.value_proj.bias", &lw.tsa_value_b),
+        );
         let vp0 = linear(g, &n("tsa.value0"), v0, vw, Some(vb), Activation::None)?;
         let vp1 = if history { linear(g, &n("tsa.value1"), v1, vw, Some(vb), Activation::None)? } else { vp0 };
         let samp = deformable_tsa(g, &n("tsa.sampling"), offlog, ref2d, vp0, vp1, HEADS, (BEV_H, BEV_W))?;
-        let (ow, ob) = (e(g, "attentions.0.output_proj.weight", &lw.tsa_out_w), e(g, "attentions.0.output_proj.bias", &lw.tsa_out_b));
+        let (ow, ob) = (
+            e(g, "attentions.0.output_proj.weight", &lw.tsa_out_w),
+            e(g, "attentions.0.output_proj.bias", &lw.tsa_out_b),
+        );
         let a = linear_residual(g, &n("tsa_out"), samp, ow, Some(ob), Some(x), Activation::None)?;
         let (g0, b0) = (e(g, "norms.0.weight", &lw.norms[0].0), e(g, "norms.0.bias", &lw.norms[0].1));
         let y = layer_norm(g, &n("norm0"), a, Some(g0), Some(b0), LN_EPS)?;
@@ -311,8 +344,12 @@ pub fn build_bev_encoder(g: &mut Graph, w: &EncoderWeights, img_feats: TensorId,
         let vc = linear(g, &n("sca.value"), feats, vw, Some(vb), Activation::None)?;
         let (sw, sb) = (e(g, "sca offlog", &lw.sca_offlog_w), e(g, "sca offlog bias", &lw.sca_offlog_b));
         let offlog = linear(g, &n("sca.offlog"), y, sw, Some(sb), Activation::None)?;
-        let slots = deformable_sca(g, &n("sca.sampling"), offlog, ref_cam, hit, count, vc, NUM_CAMS, HEADS, (FEAT_H, FEAT_W))?;
-        let (ow, ob) = (e(g, "attentions.1.output_proj.weight", &lw.sca_out_w), e(g, "attentions.1.output_proj.bias", &lw.sca_out_b));
+        let slots =
+            deformable_sca(g, &n("sca.sampling"), offlog, ref_cam, hit, count, vc, NUM_CAMS, HEADS, (FEAT_H, FEAT_W))?;
+        let (ow, ob) = (
+            e(g, "attentions.1.output_proj.weight", &lw.sca_out_w),
+            e(g, "attentions.1.output_proj.bias", &lw.sca_out_b),
+        );
         let b = linear_residual(g, &n("sca_out"), slots, ow, Some(ob), Some(y), Activation::None)?;
         let (g1, b1) = (e(g, "norms.1.weight", &lw.norms[1].0), e(g, "norms.1.bias", &lw.norms[1].1));
         let z = layer_norm(g, &n("norm1"), b, Some(g1), Some(b1), LN_EPS)?;
@@ -360,7 +397,7 @@ pub fn encoder_flops(history: bool, pairs: usize) -> u64 {
         + mm(q, OFFLOG as u64, c)                    // SCA offsets + logits
         + pairs as u64 * c * 8 * 10                  // SCA sampling (8 points per hit camera)
         + mm(q, c, c)                                // SCA output_proj
-        + mm(q, FFN_DIM as u64, c) * 2;              // FFN
+        + mm(q, FFN_DIM as u64, c) * 2; // FFN
     NUM_LAYERS as u64 * per_layer + mm(1, 128, 18) + mm(1, c, 128)
 }
 
@@ -388,7 +425,12 @@ impl EncoderFrameInputs {
     /// Reuse a computed [`CameraGeometry`] (it depends only on lidar2img).
     pub fn with_geometry(geometry: CameraGeometry, can_bus_modified: &[f64; 18]) -> Self {
         let shift = geometry::compute_shift(can_bus_modified);
-        Self { can_bus: geometry::can_bus_f32(can_bus_modified), shift, hybrid_ref_2d: geometry::hybrid_ref_2d(shift), geometry }
+        Self {
+            can_bus: geometry::can_bus_f32(can_bus_modified),
+            shift,
+            hybrid_ref_2d: geometry::hybrid_ref_2d(shift),
+            geometry,
+        }
     }
 
     /// (name, values) pairs for `Plan::run`, one per [`INPUT_NAMES`] entry.

@@ -16,7 +16,8 @@ use crate::kernels::elementwise::{add, mul};
 use crate::kernels::matmul::{linear, matmul, matmul_reference, Activation, BLayout, MatmulOptions};
 use crate::kernels::norm::{group_norm1, group_norm1_reference, layer_norm, layer_norm_reference};
 use crate::model::planning_head::{
-    lin_ref, transformer_layer, transformer_layer_reference, upload, weight, LayerGpu, LayerHost, C, FUT_TS, MODES, N_BEV, N_TOKENS, N_WAY,
+    lin_ref, transformer_layer, transformer_layer_reference, upload, weight, LayerGpu, LayerHost, C, FUT_TS, MODES,
+    N_BEV, N_TOKENS, N_WAY,
 };
 use crate::tensor::{DType, GpuTensor};
 use crate::weights::Weights;
@@ -72,7 +73,9 @@ impl FfpHost {
             gamma_b: g(&format!("{m}.gamma.bias"), &[C])?,
             beta_w: g(&format!("{m}.beta.weight"), &[C, C])?,
             beta_b: g(&format!("{m}.beta.bias"), &[C])?,
-            world_model: (0..2).map(|l| LayerHost::load(w, &format!("latent_world_model.layers.{l}"))).collect::<Result<_>>()?,
+            world_model: (0..2)
+                .map(|l| LayerHost::load(w, &format!("latent_world_model.layers.{l}")))
+                .collect::<Result<_>>()?,
             norm_w: g("tokenfuser.norm.weight", &[C])?,
             norm_b: g("tokenfuser.norm.bias", &[C])?,
             norm1_w: g("tokenfuser.norm1.weight", &[C])?,
@@ -138,11 +141,8 @@ impl FfpWeights {
     }
 
     fn bind(&self, g: &mut Graph, name: &str) -> Result<TensorId> {
-        let (n, t) = self
-            .t
-            .iter()
-            .find(|(n, _)| n == name)
-            .ok_or_else(|| Error::Graph(format!("ffp: no weight '{name}'")))?;
+        let (n, t) =
+            self.t.iter().find(|(n, _)| n == name).ok_or_else(|| Error::Graph(format!("ffp: no weight '{name}'")))?;
         Ok(g.external(n, t))
     }
 }
@@ -150,7 +150,13 @@ impl FfpWeights {
 /// Add the FFP: `B̂ = TokenFuser(WM(MLN(S, Δ_cmd)), B_t)`. `bev` is B_t [10000, 256], `s` the
 /// latent decoder output [16, 256], `ego_fut_preds` the head's [18, 2]. Adds the per-frame input
 /// [`COMMAND_ONEHOT_INPUT`]. Returns `future_bev` [10000, 256] (an intermediate; mark it).
-pub fn build_future_predictor(g: &mut Graph, w: &FfpWeights, bev: TensorId, s: TensorId, ego_fut_preds: TensorId) -> Result<TensorId> {
+pub fn build_future_predictor(
+    g: &mut Graph,
+    w: &FfpWeights,
+    bev: TensorId,
+    s: TensorId,
+    ego_fut_preds: TensorId,
+) -> Result<TensorId> {
     if g.shape(bev) != [N_BEV, C] || g.shape(s) != [N_TOKENS, C] || g.shape(ego_fut_preds) != [N_WAY, 2] {
         return Err(Error::Graph(format!(
             "ffp: shapes B_t {:?}, S {:?}, ego_fut_preds {:?}",
@@ -204,7 +210,13 @@ pub fn build_future_predictor(g: &mut Graph, w: &FfpWeights, bev: TensorId, s: T
 }
 
 /// CPU reference of the FFP (same inputs; `k_cmd` selects the mode).
-pub fn future_predictor_reference(h: &FfpHost, bev: &[f32], s: &[f32], ego_fut_preds: &[f32], k_cmd: usize) -> Vec<f32> {
+pub fn future_predictor_reference(
+    h: &FfpHost,
+    bev: &[f32],
+    s: &[f32],
+    ego_fut_preds: &[f32],
+    k_cmd: usize,
+) -> Vec<f32> {
     let wp = &ego_fut_preds[k_cmd * 2 * FUT_TS..(k_cmd + 1) * 2 * FUT_TS];
     let xhat = layer_norm_reference(s, C, None, None, LN_EPS);
     let c = lin_ref(wp, &h.reduce_w, Some(&h.reduce_b), C, Activation::Relu);
@@ -219,7 +231,8 @@ pub fn future_predictor_reference(h: &FfpHost, bev: &[f32], s: &[f32], ego_fut_p
         y = transformer_layer_reference(lw, &y, None, None);
     }
     let un = group_norm1_reference(&y, C, Some(&h.norm1_w), Some(&h.norm1_b), GN_EPS);
-    let mut vt = matmul_reference(&h.dense_w, &un, None, None, 1, TF_HIDDEN, C, N_TOKENS, BLayout::KN, Activation::None);
+    let mut vt =
+        matmul_reference(&h.dense_w, &un, None, None, 1, TF_HIDDEN, C, N_TOKENS, BLayout::KN, Activation::None);
     for (i, v) in vt.iter_mut().enumerate() {
         *v = (*v as f64 + h.dense_b[i / C] as f64) as f32;
     }

@@ -84,11 +84,7 @@ pub struct KeySpec {
 
 impl KeySpec {
     pub fn new(name: impl Into<String>, shape: &[usize], group: KeyGroup) -> KeySpec {
-        KeySpec {
-            name: name.into(),
-            shape: shape.to_vec(),
-            group,
-        }
+        KeySpec { name: name.into(), shape: shape.to_vec(), group }
     }
 
     /// Number of elements (1 for a scalar).
@@ -112,11 +108,7 @@ impl Table {
         for suffix in ["weight", "bias", "running_mean", "running_var"] {
             self.push(format!("{prefix}.{suffix}"), &[c], KeyGroup::Backbone);
         }
-        self.push(
-            format!("{prefix}.num_batches_tracked"),
-            &[],
-            KeyGroup::NumBatchesTracked,
-        );
+        self.push(format!("{prefix}.num_batches_tracked"), &[], KeyGroup::NumBatchesTracked);
     }
 
     /// Linear `out × in` with bias.
@@ -134,16 +126,8 @@ impl Table {
     /// mmcv `BaseTransformerLayer` with one nn.MultiheadAttention, one FFN, two norms (12 keys;
     /// ssr-head §7.1).
     fn mha_layer(&mut self, prefix: &str, group: KeyGroup) {
-        self.push(
-            format!("{prefix}.attentions.0.attn.in_proj_weight"),
-            &[3 * D, D],
-            group,
-        );
-        self.push(
-            format!("{prefix}.attentions.0.attn.in_proj_bias"),
-            &[3 * D],
-            group,
-        );
+        self.push(format!("{prefix}.attentions.0.attn.in_proj_weight"), &[3 * D, D], group);
+        self.push(format!("{prefix}.attentions.0.attn.in_proj_bias"), &[3 * D], group);
         self.linear(&format!("{prefix}.attentions.0.attn.out_proj"), D, D, group);
         self.linear(&format!("{prefix}.ffns.0.layers.0.0"), 2 * D, D, group);
         self.linear(&format!("{prefix}.ffns.0.layers.1"), D, 2 * D, group);
@@ -181,11 +165,7 @@ impl Table {
 /// ResNet-50 `img_backbone.*` (bev-encoder §11.1): 318 keys.
 fn backbone(t: &mut Table) {
     let p = "img_backbone";
-    t.push(
-        format!("{p}.conv1.weight"),
-        &[64, 3, 7, 7],
-        KeyGroup::Backbone,
-    );
+    t.push(format!("{p}.conv1.weight"), &[64, 3, 7, 7], KeyGroup::Backbone);
     t.batch_norm(&format!("{p}.bn1"), 64);
     let planes = [64usize, 128, 256, 512];
     let blocks = [3usize, 4, 6, 3];
@@ -226,27 +206,14 @@ fn encoder(t: &mut Table) {
     let g = KeyGroup::Encoder;
     let h = "pts_bbox_head";
     t.push(format!("{h}.bev_embedding.weight"), &[10000, D], g);
-    t.push(
-        format!("{h}.positional_encoding.row_embed.weight"),
-        &[100, D / 2],
-        g,
-    );
-    t.push(
-        format!("{h}.positional_encoding.col_embed.weight"),
-        &[100, D / 2],
-        g,
-    );
+    t.push(format!("{h}.positional_encoding.row_embed.weight"), &[100, D / 2], g);
+    t.push(format!("{h}.positional_encoding.col_embed.weight"), &[100, D / 2], g);
 
     let tr = format!("{h}.transformer");
     t.push(format!("{tr}.level_embeds"), &[4, D], g);
     t.push(format!("{tr}.cams_embeds"), &[6, D], g);
     t.linear(&format!("{tr}.reference_points"), 3, D, KeyGroup::Unused);
-    t.linear(
-        &format!("{tr}.map_reference_points"),
-        2,
-        D,
-        KeyGroup::Unused,
-    );
+    t.linear(&format!("{tr}.map_reference_points"), 2, D, KeyGroup::Unused);
     t.linear(&format!("{tr}.can_bus_mlp.0"), D / 2, 18, g);
     t.linear(&format!("{tr}.can_bus_mlp.2"), D, D / 2, g);
     t.norm(&format!("{tr}.can_bus_mlp.norm"), D, g);
@@ -261,18 +228,8 @@ fn encoder(t: &mut Table) {
         t.linear(&format!("{tsa}.output_proj"), D, D, g);
         // Spatial cross-attention: 8 heads x 8 points, one level.
         let sca = format!("{p}.attentions.1");
-        t.linear(
-            &format!("{sca}.deformable_attention.sampling_offsets"),
-            128,
-            D,
-            g,
-        );
-        t.linear(
-            &format!("{sca}.deformable_attention.attention_weights"),
-            64,
-            D,
-            g,
-        );
+        t.linear(&format!("{sca}.deformable_attention.sampling_offsets"), 128, D, g);
+        t.linear(&format!("{sca}.deformable_attention.attention_weights"), 64, D, g);
         t.linear(&format!("{sca}.deformable_attention.value_proj"), D, D, g);
         t.linear(&format!("{sca}.output_proj"), D, D, g);
         t.linear(&format!("{p}.ffns.0.layers.0.0"), 2 * D, D, g);
@@ -326,11 +283,7 @@ fn unused(t: &mut Table) {
     t.mln(&format!("{h}.pos_mln"), g);
     t.push(format!("{h}.ego_query.weight"), &[1, D], g);
     t.push(format!("{h}.query_embedding.weight"), &[300, 2 * D], g);
-    t.push(
-        format!("{h}.map_instance_embedding.weight"),
-        &[100, 2 * D],
-        g,
-    );
+    t.push(format!("{h}.map_instance_embedding.weight"), &[100, 2 * D], g);
     t.push(format!("{h}.map_pts_embedding.weight"), &[20, 2 * D], g);
     t.cls_branch(&format!("{h}.cls_branches.0"), D, 10);
     t.reg_branch(&format!("{h}.reg_branches.0"), D, 10);
@@ -382,19 +335,12 @@ mod tests {
         let nbt = count(&keys, |k| k.name.ends_with(".num_batches_tracked"));
         assert_eq!(nbt, 53);
         assert_eq!(count(&keys, |k| k.group == KeyGroup::NumBatchesTracked), 53);
-        assert!(keys
-            .iter()
-            .all(|k| (k.group == KeyGroup::NumBatchesTracked) == k.shape.is_empty()));
+        assert!(keys.iter().all(|k| (k.group == KeyGroup::NumBatchesTracked) == k.shape.is_empty()));
         assert_eq!(count(&keys, |k| k.shape.is_empty()), 53);
 
         assert_eq!(count(&keys, |k| k.name.starts_with("img_backbone.")), 318);
         assert_eq!(count(&keys, |k| k.name.starts_with("img_neck.")), 4);
-        assert_eq!(
-            count(&keys, |k| k
-                .name
-                .starts_with("pts_bbox_head.transformer.encoder.layers.")),
-            78
-        );
+        assert_eq!(count(&keys, |k| k.name.starts_with("pts_bbox_head.transformer.encoder.layers.")), 78);
         assert_eq!(
             count(&keys, |k| k.name.starts_with("pts_bbox_head.transformer.")
                 && !k.name.starts_with("pts_bbox_head.transformer.encoder.")),
@@ -423,9 +369,7 @@ mod tests {
         assert_eq!(encoder_scope, 415);
 
         // ssr-head.md §7: 68 planning (incl. the 2 shared positional-encoding keys) + 42 + 64.
-        let shared_pe = count(&keys, |k| {
-            k.name.starts_with("pts_bbox_head.positional_encoding.")
-        });
+        let shared_pe = count(&keys, |k| k.name.starts_with("pts_bbox_head.positional_encoding."));
         assert_eq!(shared_pe, 2);
         assert_eq!(per_group[&KeyGroup::Head] + shared_pe, 68);
         let head_spec = per_group[&KeyGroup::Head]
@@ -443,20 +387,12 @@ mod tests {
     fn scalar_counts_match_bev_encoder_totals() {
         let keys = model_keys();
         let learnable_backbone = scalars(&keys, |k| {
-            k.group == KeyGroup::Backbone
-                && !k.name.ends_with(".running_mean")
-                && !k.name.ends_with(".running_var")
+            k.group == KeyGroup::Backbone && !k.name.ends_with(".running_mean") && !k.name.ends_with(".running_var")
         });
         assert_eq!(learnable_backbone, 23_508_032);
-        let running = scalars(&keys, |k| {
-            k.name.ends_with(".running_mean") || k.name.ends_with(".running_var")
-        });
+        let running = scalars(&keys, |k| k.name.ends_with(".running_mean") || k.name.ends_with(".running_var"));
         assert_eq!(running, 53_120);
-        assert_eq!(
-            count(&keys, |k| k.name.ends_with(".running_mean")
-                || k.name.ends_with(".running_var")),
-            106
-        );
+        assert_eq!(count(&keys, |k| k.name.ends_with(".running_mean") || k.name.ends_with(".running_var")), 106);
         assert_eq!(scalars(&keys, |k| k.group == KeyGroup::Neck), 1_114_624);
         let pts3 = scalars(&keys, |k| {
             k.name.starts_with("pts_bbox_head.bev_embedding.")
@@ -468,22 +404,9 @@ mod tests {
                 && !k.name.starts_with("pts_bbox_head.transformer.encoder.")
         };
         assert_eq!(scalars(&keys, tr), 39_813);
-        assert_eq!(
-            scalars(&keys, |k| tr(k) && k.group == KeyGroup::Unused),
-            1_285
-        );
-        assert_eq!(
-            scalars(&keys, |k| k
-                .name
-                .starts_with("pts_bbox_head.transformer.encoder.")),
-            2_026_368
-        );
-        assert_eq!(
-            scalars(&keys, |k| k
-                .name
-                .starts_with("pts_bbox_head.transformer.encoder.layers.1.")),
-            675_456
-        );
+        assert_eq!(scalars(&keys, |k| tr(k) && k.group == KeyGroup::Unused), 1_285);
+        assert_eq!(scalars(&keys, |k| k.name.starts_with("pts_bbox_head.transformer.encoder.")), 2_026_368);
+        assert_eq!(scalars(&keys, |k| k.name.starts_with("pts_bbox_head.transformer.encoder.layers.1.")), 675_456);
     }
 
     #[test]
@@ -498,186 +421,58 @@ mod tests {
         use KeyGroup::*;
         // Appendix A.
         check("img_backbone.conv1.weight", &[64, 3, 7, 7], Backbone);
-        check(
-            "img_backbone.bn1.num_batches_tracked",
-            &[],
-            NumBatchesTracked,
-        );
-        check(
-            "img_backbone.layer1.0.conv1.weight",
-            &[64, 64, 1, 1],
-            Backbone,
-        );
-        check(
-            "img_backbone.layer1.0.downsample.0.weight",
-            &[256, 64, 1, 1],
-            Backbone,
-        );
-        check(
-            "img_backbone.layer1.1.conv1.weight",
-            &[64, 256, 1, 1],
-            Backbone,
-        );
-        check(
-            "img_backbone.layer2.0.conv1.weight",
-            &[128, 256, 1, 1],
-            Backbone,
-        );
-        check(
-            "img_backbone.layer2.0.downsample.0.weight",
-            &[512, 256, 1, 1],
-            Backbone,
-        );
+        check("img_backbone.bn1.num_batches_tracked", &[], NumBatchesTracked);
+        check("img_backbone.layer1.0.conv1.weight", &[64, 64, 1, 1], Backbone);
+        check("img_backbone.layer1.0.downsample.0.weight", &[256, 64, 1, 1], Backbone);
+        check("img_backbone.layer1.1.conv1.weight", &[64, 256, 1, 1], Backbone);
+        check("img_backbone.layer2.0.conv1.weight", &[128, 256, 1, 1], Backbone);
+        check("img_backbone.layer2.0.downsample.0.weight", &[512, 256, 1, 1], Backbone);
         check("img_backbone.layer2.3.bn3.running_var", &[512], Backbone);
-        check(
-            "img_backbone.layer3.5.conv2.weight",
-            &[256, 256, 3, 3],
-            Backbone,
-        );
-        check(
-            "img_backbone.layer3.0.downsample.1.num_batches_tracked",
-            &[],
-            NumBatchesTracked,
-        );
-        check(
-            "img_backbone.layer4.0.conv1.weight",
-            &[512, 1024, 1, 1],
-            Backbone,
-        );
-        check(
-            "img_backbone.layer4.1.conv3.weight",
-            &[2048, 512, 1, 1],
-            Backbone,
-        );
-        check(
-            "img_backbone.layer4.2.conv1.weight",
-            &[512, 2048, 1, 1],
-            Backbone,
-        );
+        check("img_backbone.layer3.5.conv2.weight", &[256, 256, 3, 3], Backbone);
+        check("img_backbone.layer3.0.downsample.1.num_batches_tracked", &[], NumBatchesTracked);
+        check("img_backbone.layer4.0.conv1.weight", &[512, 1024, 1, 1], Backbone);
+        check("img_backbone.layer4.1.conv3.weight", &[2048, 512, 1, 1], Backbone);
+        check("img_backbone.layer4.2.conv1.weight", &[512, 2048, 1, 1], Backbone);
         check("img_backbone.layer4.2.bn3.running_mean", &[2048], Backbone);
-        check(
-            "img_neck.lateral_convs.0.conv.weight",
-            &[256, 2048, 1, 1],
-            Neck,
-        );
+        check("img_neck.lateral_convs.0.conv.weight", &[256, 2048, 1, 1], Neck);
         check("img_neck.fpn_convs.0.conv.weight", &[256, 256, 3, 3], Neck);
         check("pts_bbox_head.bev_embedding.weight", &[10000, 256], Encoder);
-        check(
-            "pts_bbox_head.positional_encoding.row_embed.weight",
-            &[100, 128],
-            Encoder,
-        );
-        check(
-            "pts_bbox_head.positional_encoding.col_embed.weight",
-            &[100, 128],
-            Encoder,
-        );
+        check("pts_bbox_head.positional_encoding.row_embed.weight", &[100, 128], Encoder);
+        check("pts_bbox_head.positional_encoding.col_embed.weight", &[100, 128], Encoder);
         check("pts_bbox_head.transformer.level_embeds", &[4, 256], Encoder);
         check("pts_bbox_head.transformer.cams_embeds", &[6, 256], Encoder);
-        check(
-            "pts_bbox_head.transformer.reference_points.weight",
-            &[3, 256],
-            Unused,
-        );
-        check(
-            "pts_bbox_head.transformer.map_reference_points.bias",
-            &[2],
-            Unused,
-        );
-        check(
-            "pts_bbox_head.transformer.can_bus_mlp.0.weight",
-            &[128, 18],
-            Encoder,
-        );
-        check(
-            "pts_bbox_head.transformer.can_bus_mlp.2.weight",
-            &[256, 128],
-            Encoder,
-        );
-        check(
-            "pts_bbox_head.transformer.can_bus_mlp.norm.bias",
-            &[256],
-            Encoder,
-        );
+        check("pts_bbox_head.transformer.reference_points.weight", &[3, 256], Unused);
+        check("pts_bbox_head.transformer.map_reference_points.bias", &[2], Unused);
+        check("pts_bbox_head.transformer.can_bus_mlp.0.weight", &[128, 18], Encoder);
+        check("pts_bbox_head.transformer.can_bus_mlp.2.weight", &[256, 128], Encoder);
+        check("pts_bbox_head.transformer.can_bus_mlp.norm.bias", &[256], Encoder);
         let l = "pts_bbox_head.transformer.encoder.layers";
-        check(
-            &format!("{l}.0.attentions.0.sampling_offsets.weight"),
-            &[128, 512],
-            Encoder,
-        );
-        check(
-            &format!("{l}.1.attentions.0.attention_weights.weight"),
-            &[64, 512],
-            Encoder,
-        );
-        check(
-            &format!("{l}.2.attentions.1.deformable_attention.sampling_offsets.weight"),
-            &[128, 256],
-            Encoder,
-        );
-        check(
-            &format!("{l}.2.attentions.1.deformable_attention.attention_weights.bias"),
-            &[64],
-            Encoder,
-        );
-        check(
-            &format!("{l}.0.attentions.1.output_proj.weight"),
-            &[256, 256],
-            Encoder,
-        );
-        check(
-            &format!("{l}.1.ffns.0.layers.0.0.weight"),
-            &[512, 256],
-            Encoder,
-        );
-        check(
-            &format!("{l}.2.ffns.0.layers.1.weight"),
-            &[256, 512],
-            Encoder,
-        );
+        check(&format!("{l}.0.attentions.0.sampling_offsets.weight"), &[128, 512], Encoder);
+        check(&format!("{l}.1.attentions.0.attention_weights.weight"), &[64, 512], Encoder);
+        check(&format!("{l}.2.attentions.1.deformable_attention.sampling_offsets.weight"), &[128, 256], Encoder);
+        check(&format!("{l}.2.attentions.1.deformable_attention.attention_weights.bias"), &[64], Encoder);
+        check(&format!("{l}.0.attentions.1.output_proj.weight"), &[256, 256], Encoder);
+        check(&format!("{l}.1.ffns.0.layers.0.0.weight"), &[512, 256], Encoder);
+        check(&format!("{l}.2.ffns.0.layers.1.weight"), &[256, 512], Encoder);
         check(&format!("{l}.2.norms.2.bias"), &[256], Encoder);
         // ssr-head §7.
         check("pts_bbox_head.navi_embedding.weight", &[3, 256], Head);
         check("pts_bbox_head.tokenlearner.layer_norm.weight", &[512], Head);
         check("pts_bbox_head.tokenlearner.mlp.fc2.weight", &[16, 64], Head);
-        check(
-            "pts_bbox_head.latent_decoder.layers.2.attentions.0.attn.in_proj_weight",
-            &[768, 256],
-            Head,
-        );
+        check("pts_bbox_head.latent_decoder.layers.2.attentions.0.attn.in_proj_weight", &[768, 256], Head);
         check("pts_bbox_head.way_point.weight", &[18, 512], Head);
-        check(
-            "pts_bbox_head.way_decoder.layers.0.norms.1.bias",
-            &[256],
-            Head,
-        );
+        check("pts_bbox_head.way_decoder.layers.0.norms.1.bias", &[256], Head);
         check("pts_bbox_head.ego_fut_decoder.4.weight", &[2, 256], Head);
-        check(
-            "pts_bbox_head.action_mln.reduce.0.weight",
-            &[256, 12],
-            FuturePredictor,
-        );
-        check(
-            "latent_world_model.layers.1.attentions.0.attn.out_proj.weight",
-            &[256, 256],
-            FuturePredictor,
-        );
+        check("pts_bbox_head.action_mln.reduce.0.weight", &[256, 12], FuturePredictor);
+        check("latent_world_model.layers.1.attentions.0.attn.out_proj.weight", &[256, 256], FuturePredictor);
         check("tokenfuser.dense.weight", &[64, 16], FuturePredictor);
         check("tokenfuser.mlp.fc1.weight", &[64, 256], FuturePredictor);
         check("pts_bbox_head.pos_mln.beta.weight", &[256, 256], Unused);
         check("pts_bbox_head.query_embedding.weight", &[300, 512], Unused);
         check("pts_bbox_head.traj_branches.0.4.weight", &[12, 512], Unused);
-        check(
-            "pts_bbox_head.traj_cls_branches.0.6.weight",
-            &[1, 512],
-            Unused,
-        );
+        check("pts_bbox_head.traj_cls_branches.0.6.weight", &[1, 512], Unused);
         check("pts_bbox_head.map_cls_branches.0.6.bias", &[3], Unused);
-        check(
-            "pts_bbox_head.map_reg_branches.0.4.weight",
-            &[2, 256],
-            Unused,
-        );
+        check("pts_bbox_head.map_reg_branches.0.4.weight", &[2, 256], Unused);
         check("pts_bbox_head.code_weights", &[10], Unused);
         check("pts_bbox_head.map_code_weights", &[4], Unused);
     }
@@ -688,14 +483,8 @@ mod tests {
         assert_eq!(keys[0].name, "img_backbone.conv1.weight");
         assert_eq!(keys[5].name, "img_backbone.bn1.num_batches_tracked");
         assert_eq!(keys[6].name, "img_backbone.layer1.0.conv1.weight");
-        assert_eq!(
-            keys[317].name,
-            "img_backbone.layer4.2.bn3.num_batches_tracked"
-        );
+        assert_eq!(keys[317].name, "img_backbone.layer4.2.bn3.num_batches_tracked");
         assert_eq!(keys[318].name, "img_neck.lateral_convs.0.conv.weight");
-        assert_eq!(
-            keys[414].name,
-            "pts_bbox_head.transformer.encoder.layers.2.norms.2.bias"
-        );
+        assert_eq!(keys[414].name, "pts_bbox_head.transformer.encoder.layers.2.norms.2.bias");
     }
 }

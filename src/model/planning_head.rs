@@ -21,7 +21,9 @@ use crate::graph::{Graph, TensorId};
 use crate::kernels::attention::{attention, attention_reference, Cols};
 use crate::kernels::elementwise::{add, mul};
 use crate::kernels::matmul::{linear, linear_residual, matmul, matmul_reference, Activation, BLayout, MatmulOptions};
-use crate::kernels::norm::{concat_last_reference, group_norm1_concat, group_norm1_reference, layer_norm, layer_norm_reference};
+use crate::kernels::norm::{
+    concat_last_reference, group_norm1_concat, group_norm1_reference, layer_norm, layer_norm_reference,
+};
 use crate::kernels::softmax::{softmax, softmax_reference};
 use crate::tensor::{DType, GpuTensor};
 use crate::weights::Weights;
@@ -197,7 +199,16 @@ pub(crate) fn transformer_layer(
             // q | k from one projection of x + pos; v from x.
             let qk = linear(g, &format!("{label}.qk"), q_in, qk_w, Some(qk_b), Activation::None)?;
             let v = linear(g, &format!("{label}.v"), x, v_w, Some(v_b), Activation::None)?;
-            attention(g, &format!("{label}.attn"), Cols::at(qk, 0), Cols::at(qk, C), Cols::all(v), HEADS, HEAD_DIM, scale)?
+            attention(
+                g,
+                &format!("{label}.attn"),
+                Cols::at(qk, 0),
+                Cols::at(qk, C),
+                Cols::all(v),
+                HEADS,
+                HEAD_DIM,
+                scale,
+            )?
         }
         Some((m, mpos)) => {
             let k_in = match mpos {
@@ -208,19 +219,30 @@ pub(crate) fn transformer_layer(
             let qq = linear(g, &format!("{label}.q"), q_in, qk_w, Some(qk_b), Activation::None)?;
             let kk = linear(g, &format!("{label}.k"), k_in, qk_w, Some(qk_b), Activation::None)?;
             let v = linear(g, &format!("{label}.v"), m, v_w, Some(v_b), Activation::None)?;
-            attention(g, &format!("{label}.attn"), Cols::at(qq, 0), Cols::at(kk, C), Cols::all(v), HEADS, HEAD_DIM, scale)?
+            attention(
+                g,
+                &format!("{label}.attn"),
+                Cols::at(qq, 0),
+                Cols::at(kk, C),
+                Cols::all(v),
+                HEADS,
+                HEAD_DIM,
+                scale,
+            )?
         }
     };
     let out_w = ext(g, &lw.out_w, &format!("{n}.out_proj.weight"));
     let out_b = ext(g, &lw.out_b, &format!("{n}.out_proj.bias"));
     let a = linear_residual(g, &format!("{label}.attn_out"), o, out_w, Some(out_b), Some(x), Activation::None)?;
-    let (l0w, l0b) = (ext(g, &lw.ln0_w, &format!("{n}.norms.0.weight")), ext(g, &lw.ln0_b, &format!("{n}.norms.0.bias")));
+    let (l0w, l0b) =
+        (ext(g, &lw.ln0_w, &format!("{n}.norms.0.weight")), ext(g, &lw.ln0_b, &format!("{n}.norms.0.bias")));
     let x1 = layer_norm(g, &format!("{label}.norm0"), a, Some(l0w), Some(l0b), LN_EPS)?;
     let (w1, b1) = (ext(g, &lw.w1, &format!("{n}.ffn.w1")), ext(g, &lw.b1, &format!("{n}.ffn.b1")));
     let (w2, b2) = (ext(g, &lw.w2, &format!("{n}.ffn.w2")), ext(g, &lw.b2, &format!("{n}.ffn.b2")));
     let h = linear(g, &format!("{label}.ffn1"), x1, w1, Some(b1), Activation::Relu)?;
     let f = linear_residual(g, &format!("{label}.ffn2"), h, w2, Some(b2), Some(x1), Activation::None)?;
-    let (l1w, l1b) = (ext(g, &lw.ln1_w, &format!("{n}.norms.1.weight")), ext(g, &lw.ln1_b, &format!("{n}.norms.1.bias")));
+    let (l1w, l1b) =
+        (ext(g, &lw.ln1_w, &format!("{n}.norms.1.weight")), ext(g, &lw.ln1_b, &format!("{n}.norms.1.bias")));
     layer_norm(g, label, f, Some(l1w), Some(l1b), LN_EPS)
 }
 
@@ -235,7 +257,12 @@ fn add_ref(a: &[f32], b: &[f32]) -> Vec<f32> {
 }
 
 /// CPU reference of [`transformer_layer`] (same argument meanings; `q_in` defaults to x + pos).
-pub fn transformer_layer_reference(lw: &LayerHost, x: &[f32], pos: Option<&[f32]>, mem: Option<(&[f32], Option<&[f32]>)>) -> Vec<f32> {
+pub fn transformer_layer_reference(
+    lw: &LayerHost,
+    x: &[f32],
+    pos: Option<&[f32]>,
+    mem: Option<(&[f32], Option<&[f32]>)>,
+) -> Vec<f32> {
     let q_in = match pos {
         Some(p) => add_ref(x, p),
         None => x.to_vec(),
@@ -314,7 +341,9 @@ impl HeadHost {
             lin_ref(&z, &ew, Some(&eb), C, Activation::Sigmoid)
         };
         let gates = [gate(0), gate(1), gate(2)];
-        let latent = (0..3).map(|l| LayerHost::load(w, &format!("{h}.latent_decoder.layers.{l}"))).collect::<Result<Vec<_>>>()?;
+        let latent = (0..3)
+            .map(|l| LayerHost::load(w, &format!("{h}.latent_decoder.layers.{l}")))
+            .collect::<Result<Vec<_>>>()?;
         let wp = g("way_point.weight", &[N_WAY, 2 * C])?;
         let way_pos: Vec<f32> = wp.chunks(2 * C).flat_map(|r| r[..C].to_vec()).collect();
         let way_content: Vec<f32> = wp.chunks(2 * C).flat_map(|r| r[C..].to_vec()).collect();
@@ -384,7 +413,10 @@ impl HeadWeights {
             .zip(dims)
             .enumerate()
             .map(|(i, ((wt, b), (n, k)))| {
-                Ok((u(&format!("ego_fut_decoder.{}.weight", 2 * i), &[n, k], wt)?, u(&format!("ego_fut_decoder.{}.bias", 2 * i), &[n], b)?))
+                Ok((
+                    u(&format!("ego_fut_decoder.{}.weight", 2 * i), &[n, k], wt)?,
+                    u(&format!("ego_fut_decoder.{}.bias", 2 * i), &[n], b)?,
+                ))
             })
             .collect::<Result<Vec<_>>>()?;
         Ok(Self {
@@ -447,10 +479,13 @@ pub fn build_planning_head(g: &mut Graph, w: &HeadWeights, bev: TensorId) -> Res
     // §2.5 TokenLearner on X = [B_navi | P].
     g.set_stage("head.tokenlearner");
     let pos = ext(g, &w.pos, "bev_pos (P)");
-    let (gm, bt) = (ext(g, &w.tl_gamma, "tokenlearner.layer_norm.weight"), ext(g, &w.tl_beta, "tokenlearner.layer_norm.bias"));
+    let (gm, bt) =
+        (ext(g, &w.tl_gamma, "tokenlearner.layer_norm.weight"), ext(g, &w.tl_beta, "tokenlearner.layer_norm.bias"));
     let xn = group_norm1_concat(g, "head.tl.norm", navi, pos, Some(gm), Some(bt), GN_EPS)?;
-    let (f1w, f1b) = (ext(g, &w.tl_fc1_w, "tokenlearner.mlp.fc1.weight"), ext(g, &w.tl_fc1_b, "tokenlearner.mlp.fc1.bias"));
-    let (f2w, f2b) = (ext(g, &w.tl_fc2_w, "tokenlearner.mlp.fc2.weight"), ext(g, &w.tl_fc2_b, "tokenlearner.mlp.fc2.bias"));
+    let (f1w, f1b) =
+        (ext(g, &w.tl_fc1_w, "tokenlearner.mlp.fc1.weight"), ext(g, &w.tl_fc1_b, "tokenlearner.mlp.fc1.bias"));
+    let (f2w, f2b) =
+        (ext(g, &w.tl_fc2_w, "tokenlearner.mlp.fc2.weight"), ext(g, &w.tl_fc2_b, "tokenlearner.mlp.fc2.bias"));
     let hid = linear(g, "head.tl.fc1", xn, f1w, Some(f1b), Activation::Gelu)?;
     let m = linear(g, "head.tl.fc2", hid, f2w, Some(f2b), Activation::None)?;
     // Step 3: M [10000, 16] row-major *viewed* as [16, 10000] (same bytes, no transpose).
@@ -466,7 +501,8 @@ pub fn build_planning_head(g: &mut Graph, w: &HeadWeights, bev: TensorId) -> Res
     g.set_stage("head.latent_decoder");
     let mut x = q0;
     for (l, lw) in w.latent.iter().enumerate() {
-        let label = if l + 1 == w.latent.len() { "scene_tokens_decoded".to_string() } else { format!("head.latent.{l}") };
+        let label =
+            if l + 1 == w.latent.len() { "scene_tokens_decoded".to_string() } else { format!("head.latent.{l}") };
         x = transformer_layer(g, &label, lw, x, Some(qpos), None, None)?;
     }
     let s = x;
@@ -481,12 +517,21 @@ pub fn build_planning_head(g: &mut Graph, w: &HeadWeights, bev: TensorId) -> Res
     g.set_stage("head.ego_fut_decoder");
     let mut y = wq;
     for (i, (wt, b)) in w.ego.iter().enumerate() {
-        let (wt, b) = (ext(g, wt, &format!("ego_fut_decoder.{}.weight", 2 * i)), ext(g, b, &format!("ego_fut_decoder.{}.bias", 2 * i)));
+        let (wt, b) = (
+            ext(g, wt, &format!("ego_fut_decoder.{}.weight", 2 * i)),
+            ext(g, b, &format!("ego_fut_decoder.{}.bias", 2 * i)),
+        );
         let last = i == 2;
         let label = if last { "ego_fut_preds".to_string() } else { format!("head.ego.{}", 2 * i) };
         y = linear(g, &label, y, wt, Some(b), if last { Activation::None } else { Activation::Relu })?;
     }
-    Ok(HeadOutputs { ego_fut_preds: y, scene_tokens: q0, scene_pos: qpos, scene_tokens_decoded: s, token_attention: att })
+    Ok(HeadOutputs {
+        ego_fut_preds: y,
+        scene_tokens: q0,
+        scene_pos: qpos,
+        scene_tokens_decoded: s,
+        token_attention: att,
+    })
 }
 
 /// Per-step deltas [3, 6, 2] (flat, as `ego_fut_preds`) → cumulative positions per mode.

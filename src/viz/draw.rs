@@ -38,7 +38,14 @@ pub fn disc(img: &mut RgbImage, cx: f64, cy: f64, r: f64, c: Color) {
 }
 
 /// Clip the segment to the rectangle [xmin, xmax] × [ymin, ymax] (Liang–Barsky).
-pub fn clip_segment(p0: (f64, f64), p1: (f64, f64), xmin: f64, ymin: f64, xmax: f64, ymax: f64) -> Option<((f64, f64), (f64, f64))> {
+pub fn clip_segment(
+    p0: (f64, f64),
+    p1: (f64, f64),
+    xmin: f64,
+    ymin: f64,
+    xmax: f64,
+    ymax: f64,
+) -> Option<((f64, f64), (f64, f64))> {
     let (dx, dy) = (p1.0 - p0.0, p1.1 - p0.1);
     let (mut t0, mut t1) = (0f64, 1f64);
     for (p, q) in [(-dx, p0.0 - xmin), (dx, xmax - p0.0), (-dy, p0.1 - ymin), (dy, ymax - p0.1)] {

@@ -54,7 +54,10 @@ const SELECTED: Rgb<u8> = Rgb([255, 40, 200]);
 pub fn attention_grid(attention: &[f32]) -> Result<RgbImage> {
     let n = NUM_TOKENS * BEV_H * BEV_W;
     if attention.len() != n {
-        return Err(Error::InvalidInput(format!("token_attention has {} values, expected {n} ([16, 10000])", attention.len())));
+        return Err(Error::InvalidInput(format!(
+            "token_attention has {} values, expected {n} ([16, 10000])",
+            attention.len()
+        )));
     }
     let mut img = RgbImage::from_pixel(ATT_W, ATT_H, Rgb([30, 30, 30]));
     for s in 0..NUM_TOKENS {
@@ -87,7 +90,10 @@ fn plot_px(x: f64, y: f64) -> (f64, f64) {
 
 fn check_modes(trajectories: &[f32], selected: usize) -> Result<()> {
     if trajectories.len() != 36 {
-        return Err(Error::InvalidInput(format!("trajectories has {} values, expected 36 ([3, 6, 2])", trajectories.len())));
+        return Err(Error::InvalidInput(format!(
+            "trajectories has {} values, expected 36 ([3, 6, 2])",
+            trajectories.len()
+        )));
     }
     if selected >= 3 {
         return Err(Error::InvalidInput(format!("selected mode {selected} out of range 0..3")));
@@ -116,7 +122,14 @@ pub fn bev_plot(trajectories: &[f32], selected: usize) -> Result<RgbImage> {
     // ego box, forward up, with a nose mark
     let (hw, hl) = (EGO_WIDTH / 2.0, EGO_LENGTH / 2.0);
     let (a, b) = (plot_px(-hw, hl), plot_px(hw, -hl));
-    fill_rect(&mut img, a.0.round() as i64, a.1.round() as i64, b.0.round() as i64, b.1.round() as i64, Rgb([200, 200, 210]));
+    fill_rect(
+        &mut img,
+        a.0.round() as i64,
+        a.1.round() as i64,
+        b.0.round() as i64,
+        b.1.round() as i64,
+        Rgb([200, 200, 210]),
+    );
     let n0 = plot_px(-hw, hl - 0.5);
     let n1 = plot_px(hw, hl - 0.5);
     line(&mut img, n0, n1, 2.0, Rgb([230, 60, 60]));
@@ -141,7 +154,12 @@ pub fn bev_plot(trajectories: &[f32], selected: usize) -> Result<RgbImage> {
         let x0 = 8 + m as i64 * 22;
         fill_rect(&mut img, x0, 8, x0 + 14, 22, MODE_COLORS[m]);
         if m == selected {
-            polygon(&mut img, &[(x0 as f64 - 2.0, 6.0), (x0 as f64 + 16.0, 6.0), (x0 as f64 + 16.0, 24.0), (x0 as f64 - 2.0, 24.0)], 1.0, SELECTED);
+            polygon(
+                &mut img,
+                &[(x0 as f64 - 2.0, 6.0), (x0 as f64 + 16.0, 6.0), (x0 as f64 + 16.0, 24.0), (x0 as f64 - 2.0, 24.0)],
+                1.0,
+                SELECTED,
+            );
         }
     }
     Ok(img)
@@ -157,7 +175,8 @@ pub fn camera_overlay(image: &RgbImage, lidar2img: &Mat4, trajectory: &[f32], gr
     let pts: Vec<[f64; 3]> = std::iter::once([0.0, 0.0, ground_z])
         .chain((0..6).map(|t| [trajectory[t * 2] as f64, trajectory[t * 2 + 1] as f64, ground_z]))
         .collect();
-    let depth = |p: &[f64; 3]| lidar2img[2][0] * p[0] + lidar2img[2][1] * p[1] + lidar2img[2][2] * p[2] + lidar2img[2][3];
+    let depth =
+        |p: &[f64; 3]| lidar2img[2][0] * p[0] + lidar2img[2][1] * p[1] + lidar2img[2][2] * p[2] + lidar2img[2][3];
     let proj = |p: &[f64; 3]| {
         let h = |r: usize| lidar2img[r][0] * p[0] + lidar2img[r][1] * p[1] + lidar2img[r][2] * p[2] + lidar2img[r][3];
         let d = h(2);
