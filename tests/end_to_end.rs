@@ -34,7 +34,13 @@ impl Case {
     }
     fn frame(&self, name: &str) -> Frame {
         let f = generate_frame(self.recipe.frame(name).unwrap(), self.recipe.seed).unwrap();
-        Frame { img: f.img, lidar2img: f.lidar2img, can_bus: f.can_bus, command: f.command, scene_token: Some(f.scene_token) }
+        Frame {
+            img: f.img,
+            lidar2img: f.lidar2img,
+            can_bus: f.can_bus,
+            command: f.command,
+            scene_token: Some(f.scene_token),
+        }
     }
 }
 
@@ -46,7 +52,9 @@ fn case() -> &'static Case {
         let dir = tempfile::tempdir().unwrap();
         let wp = dir.path().join("weights.safetensors");
         write_weights_safetensors(&recipe, &wp).unwrap();
-        let dumps = ["img_feats", "bev_layer0", "bev_layer1", "scene_tokens_decoded", "ego_fut_preds"].map(String::from).to_vec();
+        let dumps = ["img_feats", "bev_layer0", "bev_layer1", "scene_tokens_decoded", "ego_fut_preds"]
+            .map(String::from)
+            .to_vec();
         let engine = Engine::new(&wp, EngineOptions { future_bev: true, dumps, ..Default::default() }).unwrap();
         eprintln!("engine: {engine:?}");
         Case { dir, recipe, engine }
@@ -70,7 +78,8 @@ impl Goldens {
         let key = format!("{frame}.{name}");
         let want = self.w.get_f32(&key).ok()?.into_owned();
         let e = &self.index[&key];
-        let shape: Vec<usize> = e["full_shape"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as usize).collect();
+        let shape: Vec<usize> =
+            e["full_shape"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as usize).collect();
         assert_eq!(full.len(), shape.iter().product::<usize>(), "{key}: full shape {shape:?}");
         let got = match (e.get("axis").and_then(|a| a.as_u64()), e.get("stride").and_then(|s| s.as_u64())) {
             (Some(axis), Some(stride)) => take_strided(full, &shape, axis as usize, stride as usize),
@@ -107,12 +116,25 @@ const FP32_BOUNDS: Bounds = Bounds { rel: 1e-4, trajectory_m: 1e-3 };
 /// The f16 engine (issue 8): 1e-2 relative, trajectories within 5 cm.
 const F16_BOUNDS: Bounds = Bounds { rel: 1e-2, trajectory_m: 0.05 };
 
-fn check_frame(g: &Goldens, session: &mut Session, case: &Case, name: &str, want_history: bool) -> ssr_gpu::engine::Outputs {
+fn check_frame(
+    g: &Goldens,
+    session: &mut Session,
+    case: &Case,
+    name: &str,
+    want_history: bool,
+) -> ssr_gpu::engine::Outputs {
     check_frame_within(g, session, case, name, want_history, FP32_BOUNDS)
 }
 
 /// Run frame `name` and compare every output the goldens have; fails on any bound.
-fn check_frame_within(g: &Goldens, session: &mut Session, case: &Case, name: &str, want_history: bool, bounds: Bounds) -> ssr_gpu::engine::Outputs {
+fn check_frame_within(
+    g: &Goldens,
+    session: &mut Session,
+    case: &Case,
+    name: &str,
+    want_history: bool,
+    bounds: Bounds,
+) -> ssr_gpu::engine::Outputs {
     let t0 = std::time::Instant::now();
     let out = session.run(&case.frame(name)).unwrap();
     let wall = t0.elapsed();
@@ -187,7 +209,8 @@ fn seed7_one_session_matches_goldens_and_sessions_are_independent() {
 fn seed7_f16_engine_within_f16_bounds() {
     let case = case();
     let g = Goldens::load();
-    let dumps = ["img_feats", "bev_layer0", "bev_layer1", "scene_tokens_decoded", "ego_fut_preds"].map(String::from).to_vec();
+    let dumps =
+        ["img_feats", "bev_layer0", "bev_layer1", "scene_tokens_decoded", "ego_fut_preds"].map(String::from).to_vec();
     let opts = EngineOptions { future_bev: true, dumps, precision: Precision::F16, ..Default::default() };
     let engine = Engine::new(&case.weights_path(), opts).unwrap();
     assert_eq!(engine.precision(), Precision::F16);
@@ -294,7 +317,16 @@ fn cli_infer_two_frames() {
     assert!(st.success());
     for name in ["frame1", "frame2"] {
         let w = Weights::open_unchecked(&out_dir.join(format!("{name}.out.safetensors"))).unwrap();
-        for t in ["trajectory", "trajectories", "bev", "scene_tokens", "token_attention", "future_bev", "bev_layer0", "scene_tokens_decoded"] {
+        for t in [
+            "trajectory",
+            "trajectories",
+            "bev",
+            "scene_tokens",
+            "token_attention",
+            "future_bev",
+            "bev_layer0",
+            "scene_tokens_decoded",
+        ] {
             let full = w.get_f32(t).unwrap().into_owned();
             let (got, want) = g.pair(name, t, &full).unwrap();
             let e = rel_error(&got, &want);

@@ -10,7 +10,19 @@ use ssr_gpu::kernels::matmul::{self, matmul_reference, Activation, BLayout, Matm
 use ssr_gpu::tensor::DType;
 
 #[allow(clippy::too_many_arguments)]
-fn check(seed: u64, batch: usize, m: usize, n: usize, k: usize, layout: BLayout, act: Activation, bias: bool, residual: bool, b_batched: bool, tiles: Option<Tiles>) {
+fn check(
+    seed: u64,
+    batch: usize,
+    m: usize,
+    n: usize,
+    k: usize,
+    layout: BLayout,
+    act: Activation,
+    bias: bool,
+    residual: bool,
+    b_batched: bool,
+    tiles: Option<Tiles>,
+) {
     check_typed(seed, batch, m, n, k, layout, act, bias, residual, b_batched, tiles, ALL_F32);
 }
 
@@ -30,7 +42,20 @@ const F16_WEIGHTS: Types = Types { a: DType::F32, b: DType::F16, r: DType::F32, 
 
 /// Bound of the relative error: f32 1e-4, any f16 storage 1e-2. Returns the measured error.
 #[allow(clippy::too_many_arguments)]
-fn check_typed(seed: u64, batch: usize, m: usize, n: usize, k: usize, layout: BLayout, act: Activation, bias: bool, residual: bool, b_batched: bool, tiles: Option<Tiles>, ty: Types) -> f64 {
+fn check_typed(
+    seed: u64,
+    batch: usize,
+    m: usize,
+    n: usize,
+    k: usize,
+    layout: BLayout,
+    act: Activation,
+    bias: bool,
+    residual: bool,
+    b_batched: bool,
+    tiles: Option<Tiles>,
+    ty: Types,
+) -> f64 {
     let gpu = gpu();
     let mut rng = Rng::new(seed);
     let a = rng.vec(batch * m * k, -1.0, 1.0);
@@ -41,7 +66,10 @@ fn check_typed(seed: u64, batch: usize, m: usize, n: usize, k: usize, layout: BL
 
     let mut g = Graph::new(&gpu.ctx);
     let a_shape: Vec<usize> = if batch > 1 { vec![batch, m, k] } else { vec![m, k] };
-    let mut b_shape: Vec<usize> = match layout { BLayout::KN => vec![k, n], BLayout::NK => vec![n, k] };
+    let mut b_shape: Vec<usize> = match layout {
+        BLayout::KN => vec![k, n],
+        BLayout::NK => vec![n, k],
+    };
     if b_batched {
         b_shape.insert(0, batch);
     }
@@ -62,8 +90,20 @@ fn check_typed(seed: u64, batch: usize, m: usize, n: usize, k: usize, layout: BL
     }
     let (_, out) = run(g, &inputs);
     let (a, b, res_v) = (as_stored(&a, ty.a), as_stored(&b, ty.b), as_stored(&res_v, ty.r));
-    let want = matmul_reference(&a, &b, bias.then_some(&bias_v[..]), residual.then_some(&res_v[..]), batch, m, n, k, layout, act);
-    let what = format!("matmul b{batch} {m}x{n}x{k} {layout:?} {act:?} bias={bias} res={residual} tiles={tiles:?} {ty:?}");
+    let want = matmul_reference(
+        &a,
+        &b,
+        bias.then_some(&bias_v[..]),
+        residual.then_some(&res_v[..]),
+        batch,
+        m,
+        n,
+        k,
+        layout,
+        act,
+    );
+    let what =
+        format!("matmul b{batch} {m}x{n}x{k} {layout:?} {act:?} bias={bias} res={residual} tiles={tiles:?} {ty:?}");
     let f16 = [ty.a, ty.b, ty.r, ty.c].contains(&DType::F16);
     assert_close(&what, &out.tensors["c"], &want, if f16 { 1e-2 } else { 1e-4 });
     let e = rel_error(&out.tensors["c"], &want);
@@ -144,7 +184,12 @@ fn f16_storage() {
     let r16 = Types { r: DType::F16, ..ALL_F32 };
     let c16 = Types { c: DType::F16, ..ALL_F32 };
     for ty in [ALL_F16, F16_WEIGHTS, a16, r16, c16] {
-        for &(m, n, k, layout) in &[(1, 7, 3, BLayout::KN), (17, 33, 13, BLayout::NK), (130, 129, 31, BLayout::NK), (200, 70, 257, BLayout::KN)] {
+        for &(m, n, k, layout) in &[
+            (1, 7, 3, BLayout::KN),
+            (17, 33, 13, BLayout::NK),
+            (130, 129, 31, BLayout::NK),
+            (200, 70, 257, BLayout::KN),
+        ] {
             worst = worst.max(check_typed(seed, 1, m, n, k, layout, Activation::Gelu, true, true, false, None, ty));
             seed += 1;
         }
@@ -154,9 +199,35 @@ fn f16_storage() {
         seed += 1;
     }
     worst = worst.max(check_typed(seed, 3, 19, 23, 11, BLayout::NK, Activation::Relu, true, true, true, None, ALL_F16));
-    worst = worst.max(check_typed(seed + 1, 1, 130, 70, 4608, BLayout::NK, Activation::Relu, true, true, false, None, F16_WEIGHTS));
+    worst = worst.max(check_typed(
+        seed + 1,
+        1,
+        130,
+        70,
+        4608,
+        BLayout::NK,
+        Activation::Relu,
+        true,
+        true,
+        false,
+        None,
+        F16_WEIGHTS,
+    ));
     for (i, t) in [CPU_TILES, GPU_TILES, SMALL_TILES].into_iter().enumerate() {
-        worst = worst.max(check_typed(seed + 2 + i as u64, 1, 150, 260, 67, BLayout::NK, Activation::Gelu, true, true, false, Some(t), ALL_F16));
+        worst = worst.max(check_typed(
+            seed + 2 + i as u64,
+            1,
+            150,
+            260,
+            67,
+            BLayout::NK,
+            Activation::Gelu,
+            true,
+            true,
+            false,
+            Some(t),
+            ALL_F16,
+        ));
     }
     eprintln!("matmul f16 storage: worst rel error {worst:.2e}");
 }

@@ -9,7 +9,14 @@ const WG: u32 = 64;
 
 /// `win`×`win` max-pool with `stride` and `pad` (padding acts as −∞, as in PyTorch) of an NHWC
 /// map. ResNet's stem uses 3×3 / 2 / pad 1. The output has the input's element type (f32 or f16).
-pub fn max_pool2d(g: &mut Graph, label: &str, x: FeatureMap, win: usize, stride: usize, pad: usize) -> Result<FeatureMap> {
+pub fn max_pool2d(
+    g: &mut Graph,
+    label: &str,
+    x: FeatureMap,
+    win: usize,
+    stride: usize,
+    pad: usize,
+) -> Result<FeatureMap> {
     if x.layout != Layout::Nhwc {
         return Err(Error::Graph(format!("{label}: max_pool2d takes an NHWC map")));
     }
@@ -47,7 +54,13 @@ pub fn max_pool2d(g: &mut Graph, label: &str, x: FeatureMap, win: usize, stride:
 }
 
 /// CPU reference of [`max_pool2d`] on an NHWC map `[n, h, w, c]`.
-pub fn max_pool_reference(x: &[f32], (n, h, w, c): (usize, usize, usize, usize), win: usize, stride: usize, pad: usize) -> Vec<f32> {
+pub fn max_pool_reference(
+    x: &[f32],
+    (n, h, w, c): (usize, usize, usize, usize),
+    win: usize,
+    stride: usize,
+    pad: usize,
+) -> Vec<f32> {
     let ho = (h + 2 * pad - win) / stride + 1;
     let wo = (w + 2 * pad - win) / stride + 1;
     let mut out = vec![f32::NEG_INFINITY; n * ho * wo * c];
