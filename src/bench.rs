@@ -39,6 +39,11 @@ pub struct BenchReport {
     pub engine_build_ms: f64,
     /// First frame, including the graph compilation of the session (pipelines, bind groups).
     pub first_frame_ms: f64,
+    /// Pipelines compiled during the run, and their total compile time (part of the first frame).
+    pub pipelines_compiled: usize,
+    pub pipeline_compile_ms: f64,
+    /// The slowest pipeline compiles: (kernel label, ms), slowest first.
+    pub slowest_compiles: Vec<(String, f64)>,
     pub frames: usize,
     pub median_ms: f64,
     pub p90_ms: f64,
@@ -117,6 +122,8 @@ pub fn run(engine: &Engine, frames: &[Frame], opts: &BenchOptions, engine_build_
             gbytes_per_s: mb * 1e-3 / (ms * 1e-3),
         });
     }
+    let mut compiles: Vec<(String, f64)> = engine.pipeline_compiles().into_iter().map(|(l, t)| (l, t * 1e3)).collect();
+    compiles.sort_by(|a, b| b.1.total_cmp(&a.1));
     Ok(BenchReport {
         adapter: ctx.adapter_info.name.clone(),
         backend: format!("{:?}", ctx.adapter_info.backend),
@@ -128,6 +135,9 @@ pub fn run(engine: &Engine, frames: &[Frame], opts: &BenchOptions, engine_build_
         },
         engine_build_ms,
         first_frame_ms,
+        pipelines_compiled: compiles.len(),
+        pipeline_compile_ms: compiles.iter().map(|c| c.1).sum(),
+        slowest_compiles: compiles.into_iter().take(3).collect(),
         frames: wall.len(),
         median_ms,
         p90_ms: percentile(&wall, 0.9),
@@ -147,6 +157,13 @@ impl BenchReport {
             s,
             "engine build {:.0} ms, first frame (incl. graph compile) {:.0} ms",
             self.engine_build_ms, self.first_frame_ms
+        );
+        let _ = writeln!(
+            s,
+            "pipelines: {} compiled in {:.0} ms; slowest: {}",
+            self.pipelines_compiled,
+            self.pipeline_compile_ms,
+            self.slowest_compiles.iter().map(|(l, t)| format!("{l} {t:.0} ms")).collect::<Vec<_>>().join(", ")
         );
         let _ = writeln!(
             s,

@@ -171,6 +171,12 @@ impl Engine {
         &self.inner.ctx
     }
 
+    /// Label and seconds of every pipeline this engine has compiled so far (sessions compile their
+    /// graphs on their first frame of each history mode).
+    pub fn pipeline_compiles(&self) -> Vec<(String, f64)> {
+        self.inner.registry.compile_times()
+    }
+
     pub fn precision(&self) -> Precision {
         self.inner.precision
     }

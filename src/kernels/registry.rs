@@ -161,6 +161,8 @@ pub struct KernelRegistry {
     cache: Option<wgpu::PipelineCache>,
     /// Where the pipeline cache is persisted, if anywhere.
     cache_file: Option<std::path::PathBuf>,
+    /// Label and seconds of every pipeline compiled so far, in order (what start-up time goes to).
+    compile_log: Mutex<Vec<(String, f64)>>,
 }
 
 /// Default directory of the on-disk pipeline cache: `$SSR_GPU_CACHE_DIR`, else
@@ -194,7 +196,7 @@ impl KernelRegistry {
         } else {
             None
         };
-        Self { pipelines: Mutex::new(HashMap::new()), cache, cache_file: None }
+        Self { pipelines: Mutex::new(HashMap::new()), cache, cache_file: None, compile_log: Mutex::new(Vec::new()) }
     }
 
     /// A registry whose driver pipeline cache is loaded from, and saved to, a file in `dir` keyed
@@ -233,6 +235,12 @@ impl KernelRegistry {
         self.cache.as_ref().and_then(|c| c.get_data())
     }
 
+    /// Label and compile seconds (shader module + pipeline creation) of each pipeline compiled so
+    /// far, in compile order.
+    pub fn compile_times(&self) -> Vec<(String, f64)> {
+        self.compile_log.lock().map(|l| l.clone()).unwrap_or_default()
+    }
+
     /// Number of distinct pipelines compiled so far.
     pub fn len(&self) -> usize {
         self.pipelines.lock().map(|p| p.len()).unwrap_or(0)
@@ -256,6 +264,7 @@ impl KernelRegistry {
         }
         let src = key.source()?;
         let label = key.label();
+        let t0 = std::time::Instant::now();
         let pipeline = ctx
             .scoped(&label, || {
                 let module = ctx.device.create_shader_module(wgpu::ShaderModuleDescriptor {
@@ -279,6 +288,7 @@ impl KernelRegistry {
                 other => other,
             })?;
         let p = Arc::new(pipeline);
+        self.compile_log.lock().map_err(|_| poisoned())?.push((label, t0.elapsed().as_secs_f64()));
         self.pipelines.lock().map_err(|_| poisoned())?.insert(key.clone(), p.clone());
         Ok(p)
     }
