@@ -455,10 +455,26 @@ struct Entry {
     group: Option<KeyGroup>,
 }
 
-/// A validated, memory-mapped weights file.
+/// The bytes of a weights file: memory-mapped from disk, or owned (for [`Weights::from_bytes`]).
+enum FileBytes {
+    Mapped(Mmap),
+    Owned(Vec<u8>),
+}
+
+impl std::ops::Deref for FileBytes {
+    type Target = [u8];
+    fn deref(&self) -> &[u8] {
+        match self {
+            FileBytes::Mapped(m) => m,
+            FileBytes::Owned(v) => v,
+        }
+    }
+}
+
+/// A validated weights file (memory-mapped when opened from disk).
 pub struct Weights {
     path: PathBuf,
-    mmap: Mmap,
+    bytes: FileBytes,
     /// Tensors in file (offset) order.
     entries: Vec<Entry>,
     index: HashMap<String, usize>,
@@ -492,6 +508,24 @@ impl Weights {
     /// or value checks. For tools that inspect arbitrary safetensors files.
     pub fn open_unchecked(path: &Path) -> Result<Weights, WeightsError> {
         Self::open_container(path)
+    }
+
+    /// [`Weights::open`] on the bytes of a file already in memory; `label` stands for the file
+    /// name in error messages. Same checks, same errors.
+    pub fn from_bytes(
+        label: &Path,
+        bytes: Vec<u8>,
+        key_table: &[KeySpec],
+        opts: &LoadOptions,
+    ) -> Result<Weights, WeightsError> {
+        let mut w = Self::from_container_bytes(label, FileBytes::Owned(bytes))?;
+        w.check_against(key_table, opts)?;
+        Ok(w)
+    }
+
+    /// [`Weights::open_unchecked`] on bytes in memory (container checks only).
+    pub fn from_bytes_unchecked(label: &Path, bytes: Vec<u8>) -> Result<Weights, WeightsError> {
+        Self::from_container_bytes(label, FileBytes::Owned(bytes))
     }
 
     /// The file this was loaded from.
@@ -541,7 +575,7 @@ impl Weights {
             name: &e.name,
             shape: &e.shape,
             dtype: e.dtype,
-            data: self.mmap.get(e.start..e.end).unwrap_or(&[]),
+            data: self.bytes.get(e.start..e.end).unwrap_or(&[]),
         }
     }
 
@@ -566,7 +600,7 @@ impl Weights {
             path: self.path.clone(),
             tensors: self.entries.len(),
             data_bytes,
-            file_bytes: self.mmap.len() as u64,
+            file_bytes: self.bytes.len() as u64,
             elements,
             per_dtype,
             future_predictor: self.ffp_total > 0 && ffp == self.ffp_total,
@@ -595,12 +629,26 @@ impl Weights {
         // SAFETY: the map is read-only; as with any memory map, the file must not be modified
         // by another process while it is open (weights files are written by rename, never in place).
         let mmap = unsafe { Mmap::map(&file) }.map_err(io)?;
-        let buf: &[u8] = &mmap;
+        if mmap.len() < 8 {
+            return Err(WeightsError::Truncated {
+                path: p(),
+                detail: format!("the file shrank to {} bytes while being opened", mmap.len()),
+            });
+        }
+        Self::from_container_bytes(path, FileBytes::Mapped(mmap))
+    }
+
+    /// The container checks of [`Weights::open_unchecked`] on the file's bytes.
+    fn from_container_bytes(path: &Path, bytes: FileBytes) -> Result<Weights, WeightsError> {
+        let p = || path.to_path_buf();
+        let buf: &[u8] = &bytes;
         let file_len = buf.len() as u64;
         if file_len < 8 {
             return Err(WeightsError::Truncated {
                 path: p(),
-                detail: format!("the file shrank to {file_len} bytes while being opened"),
+                detail: format!(
+                    "the file is {file_len} bytes long, shorter than the 8-byte header-length field"
+                ),
             });
         }
 
@@ -810,7 +858,7 @@ impl Weights {
         }
         Ok(Weights {
             path: path.to_path_buf(),
-            mmap,
+            bytes,
             entries,
             index,
             metadata,
@@ -882,7 +930,7 @@ impl Weights {
         for i in to_scan {
             let e = &self.entries[i];
             if let Some((index, value)) =
-                first_non_finite(e.dtype, self.mmap.get(e.start..e.end).unwrap_or(&[]))
+                first_non_finite(e.dtype, self.bytes.get(e.start..e.end).unwrap_or(&[]))
             {
                 problems.push(WeightsError::NonFinite {
                     path: path.clone(),
