@@ -35,15 +35,26 @@ fn floats(path: &Path, v: &WeightView<'_>, shape: &[usize], allow_f64: bool) -> 
 /// the command by [`crate::engine::Session::run`].
 pub fn read_frame_bundle(path: &Path) -> Result<Frame> {
     let w = Weights::open_unchecked(path).map_err(|e| bad(path, e.to_string()))?;
+    frame_from_bundle(path, &w)
+}
+
+/// [`read_frame_bundle`] on the bytes of a bundle already in memory; `label` names it in errors.
+pub fn parse_frame_bundle(label: &Path, bytes: Vec<u8>) -> Result<Frame> {
+    let w = Weights::from_bytes_unchecked(label, bytes).map_err(|e| bad(label, e.to_string()))?;
+    frame_from_bundle(label, &w)
+}
+
+fn frame_from_bundle(path: &Path, w: &Weights) -> Result<Frame> {
     let get = |name: &str| w.get(name).map_err(|_| bad(path, format!("tensor '{name}' is missing")));
+    // The small tensors first: a damaged bundle is reported without touching the 17.7 MB image.
+    let l2i = floats(path, &get("lidar2img")?, &[6, 4, 4], true)?;
+    let cb = floats(path, &get("can_bus")?, &[18], true)?;
+    let cmd = floats(path, &get("command")?, &[3], false)?;
     let img_v = get("img")?;
     if img_v.shape != IMG_SHAPE || img_v.dtype != Dtype::F32 {
         return Err(bad(path, format!("tensor 'img' is {} {:?}, expected F32 {IMG_SHAPE:?}", img_v.dtype, img_v.shape)));
     }
     let img = img_v.to_f32().into_owned();
-    let l2i = floats(path, &get("lidar2img")?, &[6, 4, 4], true)?;
-    let cb = floats(path, &get("can_bus")?, &[18], true)?;
-    let cmd = floats(path, &get("command")?, &[3], false)?;
     let mut lidar2img = [[0f64; 16]; 6];
     for (c, m) in lidar2img.iter_mut().enumerate() {
         m.copy_from_slice(&l2i[c * 16..(c + 1) * 16]);
