@@ -813,7 +813,8 @@ impl Weights {
                     "the header describes {data_len} bytes of tensor data but the file holds only \
                      {data_available} after the header (file size {file_len}, expected {}); \
                      the data of tensor `{key}` is cut off",
-                    8 + n as u64 + data_len
+                    // u128: the offsets may add up to nearly 2^64 (several huge tensors).
+                    8 + n as u128 + data_len as u128
                 ),
             });
         }
