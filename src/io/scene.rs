@@ -113,7 +113,16 @@ impl Camera {
     /// S·K4·lidar2cam with S = diag(sx, sy, 1, 1).
     pub fn lidar2img_scaled(&self, sx: f64, sy: f64) -> Result<Mat4> {
         let l2c = self.lidar2cam()?;
-        Ok(compose_lidar2img(&self.intrinsic, &l2c, sx, sy))
+        let m = compose_lidar2img(&self.intrinsic, &l2c, sx, sy);
+        // Finite calibration can still overflow (values near 1e308): say so here, where the camera
+        // is known, instead of handing out inf/NaN.
+        if m.iter().flatten().any(|v| !v.is_finite()) {
+            return Err(Error::InvalidInput(format!(
+                "camera {}: lidar2img (image scale {sx} × {sy}) is not finite: the intrinsic or sensor2lidar values are too large",
+                self.name
+            )));
+        }
+        Ok(m)
     }
 
     /// lidar2img for the model input, for an original image of `width × height` pixels:
