@@ -63,6 +63,17 @@ fn replay(target: &str, file: &Path) -> Result<Vec<harness::Step>, String> {
     if let Some(Err(_)) = steps.iter().find(|s| matches!(s, Err(m) if m.trim().is_empty())) {
         return Err(format!("{}: an error with an empty message", file.display()));
     }
+    // The first step reads the input itself: its error must say which input.
+    let label = match target {
+        "weights" => harness::WEIGHTS_LABEL,
+        "frame_bundle" => harness::FRAME_BUNDLE_LABEL,
+        _ => harness::SCENE_LABEL,
+    };
+    if let Some(Err(m)) = steps.first() {
+        if !m.contains(label) {
+            return Err(format!("{}: the error does not name the input ({label}): {m}", file.display()));
+        }
+    }
     Ok(steps)
 }
 
@@ -98,6 +109,16 @@ const PINNED: &[(&str, &str, &str)] = &[
     // Eight U8 tensors of 2^61 − 1 bytes each: their offsets add up to 2^64 − 8, and the size the
     // truncation message quoted (8 + header + data) overflowed u64 (a panic in debug builds).
     ("weights", "review_data_len_overflow.safetensors", "expected 18446744073709552462)"),
+    // Finite calibration near 1e308: lidar2img overflowed to inf/NaN and was returned as Ok.
+    ("scene_json", "review_huge_calibration.json", "camera CAM_FRONT: lidar2img (image scale 0.4 × 0.4) is not finite"),
+    // Hand-made inputs for checks the fuzzer did not reach in its run.
+    (
+        "scene_json",
+        "review_singular_rotation.json",
+        "camera CAM_BACK: field 'sensor2lidar_rotation': matrix is singular",
+    ),
+    ("scene_json", "review_zero_focal_length.json", "camera CAM_FRONT: field 'intrinsic': focal length is zero"),
+    ("scene_json", "review_fractional_timestamp.json", "1.5 is not an integer number of microseconds"),
 ];
 
 #[test]

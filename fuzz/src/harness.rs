@@ -93,7 +93,8 @@ pub fn frame_bundle(data: &[u8]) -> Vec<Step> {
 
 /// Text → the scene.json parser (strict, and with `require_cameras = false`; image files are not
 /// checked) and, for each camera of a scene that parses, lidar2img for the nuScenes image size,
-/// a 1×1 and a 2³²−1-pixel image and the original pixels, then one projection.
+/// a 1×1 and a 2³²−1-pixel image and the original pixels, then one projection. A lidar2img
+/// returned as `Ok` must be finite.
 /// Bytes that are not UTF-8 never reach the parser (scene.json is read with `read_to_string`).
 pub fn scene_json(data: &[u8]) -> Vec<Step> {
     let Ok(text) = std::str::from_utf8(data) else {
@@ -115,6 +116,10 @@ pub fn scene_json(data: &[u8]) -> Vec<Step> {
                 let _ = scene.image_path(cam);
                 for (w, h) in [(1600, 900), (1, 1), (u32::MAX, u32::MAX)] {
                     let projected = cam.lidar2img(w, h).map(|m| {
+                        // A matrix handed out as Ok must be usable: finite in every entry.
+                        if m.iter().flatten().any(|v| !v.is_finite()) {
+                            panic!("camera {}: lidar2img for {w}×{h} is not finite: {m:?}", cam.name);
+                        }
                         let _ = project(&m, [1.0, 2.0, 0.5]);
                     });
                     steps.push(projected.map_err(|e| e.to_string()));
