@@ -286,9 +286,8 @@ fn bench(
     let report = ssr_gpu::bench::run(&engine, &inputs, &ssr_gpu::bench::BenchOptions { warmup, frames }, build_ms)?;
     print!("{}", report.table());
     if let Some(path) = json {
-        let tmp = path.with_extension("json.tmp");
-        std::fs::write(&tmp, serde_json::to_string_pretty(&report)?)?;
-        std::fs::rename(&tmp, &path)?;
+        ssr_gpu::io::atomic::write_atomic(&path, serde_json::to_string_pretty(&report)?.as_bytes())
+            .map_err(|e| anyhow::anyhow!("writing {}: {e}", path.display()))?;
     }
     Ok(())
 }

@@ -427,8 +427,11 @@ pub fn write_weights_safetensors(recipe: &Recipe, path: &Path) -> Result<(), Str
         "synthetic".to_string(),
         format!("{}; seed {}", recipe.generator, recipe.seed),
     );
-    safetensors::tensor::serialize_to_file(views, Some(meta), path)
-        .map_err(|e| format!("{}: {e}", path.display()))
+    crate::io::atomic::write_atomic_with(
+        path,
+        |tmp| safetensors::tensor::serialize_to_file(views, Some(meta), tmp).map_err(|e| format!("{}: {e}", path.display())),
+        |e| format!("{}: {e}", path.display()),
+    )
 }
 
 /// Write a frame bundle (io.md §2): img F32, lidar2img F64, can_bus F64, command F32,
@@ -462,8 +465,11 @@ pub fn write_frame_safetensors(frame: &FrameData, path: &Path) -> Result<(), Str
     ];
     let mut meta = HashMap::new();
     meta.insert("scene_token".to_string(), frame.scene_token.clone());
-    safetensors::tensor::serialize_to_file(views, Some(meta), path)
-        .map_err(|e| format!("{}: {e}", path.display()))
+    crate::io::atomic::write_atomic_with(
+        path,
+        |tmp| safetensors::tensor::serialize_to_file(views, Some(meta), tmp).map_err(|e| format!("{}: {e}", path.display())),
+        |e| format!("{}: {e}", path.display()),
+    )
 }
 
 #[cfg(test)]

@@ -1140,28 +1140,11 @@ pub fn write_safetensors(
             })?;
         views.push((name, view));
     }
-    let file_name = path
-        .file_name()
-        .ok_or_else(|| werr("the path has no file name".into()))?
-        .to_string_lossy()
-        .into_owned();
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
-    static COUNTER: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
-    let n = COUNTER.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-    let tmp = dir.join(format!(".{file_name}.{}.{n}.tmp", std::process::id()));
-    let result = safetensors::serialize_to_file(views, metadata, &tmp)
-        .map_err(|e| werr(format!("{e}")))
-        .and_then(|()| {
-            std::fs::rename(&tmp, path)
-                .map_err(|e| werr(format!("rename from {}: {e}", tmp.display())))
-        });
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    result
+    crate::io::atomic::write_atomic_with(
+        path,
+        |tmp| safetensors::serialize_to_file(views, metadata, tmp).map_err(|e| werr(format!("{e}"))),
+        |e| werr(format!("{e}")),
+    )
 }
 
 /// f32 values as little-endian F32 bytes.

@@ -2,7 +2,6 @@
 //! PNG. Files are written to a temporary name beside the target and renamed, so a failed run
 //! leaves no partial file.
 
-use std::io::Write;
 use std::path::Path;
 
 use serde_json::{json, Map, Value};
@@ -372,32 +371,5 @@ pub fn render_png(r: &EvalReport) -> Result<Vec<u8>, EvalError> {
 /// Writes `bytes` to `path` through a temporary file in the same directory and a rename, so the
 /// target is either the complete new file or untouched.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), EvalError> {
-    let io = |e: std::io::Error| EvalError::Io {
-        file: path.to_path_buf(),
-        source: e,
-    };
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
-        _ => std::path::PathBuf::from("."),
-    };
-    let name = path
-        .file_name()
-        .ok_or_else(|| EvalError::Other(format!("{}: not a file name", path.display())))?;
-    let tmp = dir.join(format!(
-        ".{}.tmp-{}",
-        name.to_string_lossy(),
-        std::process::id()
-    ));
-    let res = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        drop(f);
-        std::fs::rename(&tmp, path)
-    })();
-    if let Err(e) = res {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(io(e));
-    }
-    Ok(())
+    crate::io::atomic::write_atomic(path, bytes).map_err(|e| EvalError::Io { file: path.to_path_buf(), source: e })
 }

@@ -1,5 +1,6 @@
 //! File formats of io.md: frame bundles, output bundles, scene directories, image pre-processing.
 
+pub mod atomic;
 pub mod frame_bundle;
 pub mod json_non_finite;
 pub mod preprocess;

@@ -14,6 +14,7 @@ use std::time::Instant;
 
 use serde_json::{json, Value};
 
+use super::atomic::{write_atomic, AtomicFile};
 use super::frame_bundle::write_output_bundle;
 use super::preprocess::load_frame;
 use super::scene::{Command, Scene};
@@ -86,7 +87,8 @@ pub fn run_scene(
 ) -> Result<Vec<FrameReport>> {
     std::fs::create_dir_all(out).map_err(|e| Error::io(format!("creating {}", out.display()), e))?;
     let jsonl_path = out.join("results.jsonl");
-    let mut jsonl = std::fs::File::create(&jsonl_path).map_err(|e| Error::io(format!("creating {}", jsonl_path.display()), e))?;
+    // Committed (renamed into place) only after the last frame: a failed run leaves no results.jsonl.
+    let mut jsonl = AtomicFile::create(&jsonl_path).map_err(|e| Error::io(format!("creating {}", jsonl_path.display()), e))?;
     let mut reports = Vec::with_capacity(scene.frames.len());
     let mut predictions = serde_json::Map::new();
     for (i, sf) in scene.frames.iter().enumerate() {
@@ -127,6 +129,7 @@ pub fn run_scene(
     }
     let pred_path = out.join("predictions.json");
     let text = serde_json::to_string_pretty(&json!({ "predictions": predictions })).expect("JSON of plain values");
-    std::fs::write(&pred_path, text).map_err(|e| Error::io(format!("writing {}", pred_path.display()), e))?;
+    write_atomic(&pred_path, text.as_bytes()).map_err(|e| Error::io(format!("writing {}", pred_path.display()), e))?;
+    jsonl.commit().map_err(|e| Error::io(format!("writing {}", jsonl_path.display()), e))?;
     Ok(reports)
 }

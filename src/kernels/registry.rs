@@ -214,9 +214,7 @@ impl KernelRegistry {
         if let Some(dir) = file.parent() {
             std::fs::create_dir_all(dir)?;
         }
-        let tmp = file.with_extension(format!("tmp{}", std::process::id()));
-        std::fs::write(&tmp, &data)?;
-        std::fs::rename(&tmp, file)?;
+        crate::io::atomic::write_atomic(file, &data)?;
         Ok(data.len())
     }
 
