@@ -12,6 +12,9 @@ use crate::error::{Error, Result};
 pub enum DType {
     F32,
     F16,
+    /// Counts and flags written by kernels (e.g. the non-finite output check); on the host they
+    /// are converted to and from f32 like the float types (exact up to 2^24).
+    U32,
 }
 
 impl DType {
@@ -19,6 +22,7 @@ impl DType {
         match self {
             DType::F32 => 4,
             DType::F16 => 2,
+            DType::U32 => 4,
         }
     }
 }
@@ -64,13 +68,7 @@ impl GpuTensor {
                 numel(shape)
             )));
         }
-        let bytes: Vec<u8> = match dtype {
-            DType::F32 => bytemuck::cast_slice(data).to_vec(),
-            DType::F16 => {
-                let h: Vec<half::f16> = data.iter().map(|&v| half::f16::from_f32(v)).collect();
-                bytemuck::cast_slice(&h).to_vec()
-            }
-        };
+        let bytes = encode(data, dtype);
         Self::from_bytes(ctx, label, shape, dtype, &bytes)
     }
 
@@ -118,7 +116,7 @@ impl GpuTensor {
                 self.shape
             )));
         }
-        ctx.queue.write_buffer(&self.buffer, 0, &encode(data, self.dtype));
+        ctx.queue.write_buffer(&self.buffer, 0, &encode_padded(data, self.dtype));
         Ok(())
     }
 }
@@ -131,7 +129,16 @@ pub fn encode(data: &[f32], dtype: DType) -> Vec<u8> {
             let h: Vec<half::f16> = data.iter().map(|&v| half::f16::from_f32(v)).collect();
             bytemuck::cast_slice(&h).to_vec()
         }
+        DType::U32 => data.iter().flat_map(|&v| (v as u32).to_le_bytes()).collect(),
     }
+}
+
+/// [`encode`] padded with zeros to a multiple of 4 bytes, the granularity of `write_buffer` (an odd
+/// number of f16 values is 2 bytes short; the buffer itself is padded to 16 bytes).
+pub fn encode_padded(data: &[f32], dtype: DType) -> Vec<u8> {
+    let mut b = encode(data, dtype);
+    b.resize(b.len().div_ceil(4) * 4, 0);
+    b
 }
 
 /// Little-endian bytes of `dtype` to f32 values.
@@ -142,6 +149,7 @@ pub fn decode(bytes: &[u8], dtype: DType, n: usize) -> Vec<f32> {
             .into_iter()
             .map(f32::from)
             .collect(),
+        DType::U32 => bytemuck::pod_collect_to_vec::<u8, u32>(&bytes[..n * 4]).into_iter().map(|v| v as f32).collect(),
     }
 }
 

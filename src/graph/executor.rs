@@ -10,7 +10,7 @@ use super::{Graph, OpKind, Storage, TensorId, TensorInfo};
 use crate::device::GpuContext;
 use crate::error::{Error, Result};
 use crate::kernels::registry::KernelRegistry;
-use crate::tensor::{self, create_storage_buffer, decode, encode, padded_bytes};
+use crate::tensor::{self, create_storage_buffer, decode, encode, padded_bytes, DType};
 
 /// Memory and work figures of a compiled plan.
 #[derive(Clone, Debug)]
@@ -295,7 +295,13 @@ impl Plan {
                 let b = &self.buffers[i];
                 if done.insert(Arc::as_ptr(b)) {
                     let n = (b.size() / t.dtype.size() as u64) as usize;
-                    ctx.queue.write_buffer(b, 0, &encode(&vec![value; n], t.dtype));
+                    // NaN converts to 0 as an integer, which is a plausible count: poison integer
+                    // tensors with all ones instead.
+                    let bytes = match t.dtype {
+                        DType::U32 => vec![0xff; n * 4],
+                        d => encode(&vec![value; n], d),
+                    };
+                    ctx.queue.write_buffer(b, 0, &bytes);
                 }
             }
         }
@@ -322,7 +328,7 @@ impl Plan {
                     tensor::numel(&t.shape)
                 )));
             }
-            ctx.queue.write_buffer(&self.buffers[id.0], 0, &encode(data, t.dtype));
+            ctx.queue.write_buffer(&self.buffers[id.0], 0, &tensor::encode_padded(data, t.dtype));
         }
 
         let mut enc = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("frame") });

@@ -11,5 +11,6 @@ pub mod conv2d;
 pub mod pool;
 pub mod deformable;
 pub mod attention;
+pub mod non_finite;
 
 pub use matmul::Activation;

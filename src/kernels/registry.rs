@@ -22,6 +22,7 @@ fn shader_source(name: &str) -> Option<&'static str> {
         "max_pool" => include_str!("../../shaders/max_pool.wgsl"),
         "deformable_sampling" => include_str!("../../shaders/deformable_sampling.wgsl"),
         "attention" => include_str!("../../shaders/attention.wgsl"),
+        "non_finite" => include_str!("../../shaders/non_finite.wgsl"),
         _ => return None,
     })
 }
