@@ -23,6 +23,11 @@ pub struct DeviceOptions {
     /// Backend to use; `None` reads [`BACKEND_ENV`] / `WGPU_BACKEND`, else the primary backends
     /// (Vulkan, Metal, DX12) and GL only when none of those has an adapter.
     pub backend: Option<BackendChoice>,
+    /// Request exactly these device limits instead of the engine's own choice (which is the
+    /// engine's needs, raised where the adapter allows). Limits beyond the adapter's, or below
+    /// what the engine needs, are an [`Error::AdapterLimit`]; tests use this to force faults and
+    /// to stand in for a smaller adapter.
+    pub limits: Option<wgpu::Limits>,
 }
 
 /// A backend the user can force.
@@ -98,6 +103,34 @@ impl RequiredLimits {
     pub const STORAGE_BUFFERS_PER_STAGE: u32 = 8;
     pub const WORKGROUP_STORAGE: u32 = 16384;
     pub const INVOCATIONS_PER_WORKGROUP: u32 = 256;
+}
+
+/// The limits in `l` below [`RequiredLimits`], one line each (`have` says whose limits they are).
+fn unmet_needs(l: &wgpu::Limits, have: &str) -> Vec<String> {
+    let mut missing = Vec::new();
+    let mut need = |name: &str, got: u64, want: u64| {
+        if got < want {
+            missing.push(format!("{name}: need {want}, {have} {got}"));
+        }
+    };
+    need("max_storage_buffer_binding_size", l.max_storage_buffer_binding_size, RequiredLimits::STORAGE_BINDING);
+    need("max_buffer_size", l.max_buffer_size, RequiredLimits::BUFFER_SIZE);
+    need(
+        "max_storage_buffers_per_shader_stage",
+        l.max_storage_buffers_per_shader_stage as u64,
+        RequiredLimits::STORAGE_BUFFERS_PER_STAGE as u64,
+    );
+    need(
+        "max_compute_workgroup_storage_size",
+        l.max_compute_workgroup_storage_size as u64,
+        RequiredLimits::WORKGROUP_STORAGE as u64,
+    );
+    need(
+        "max_compute_invocations_per_workgroup",
+        l.max_compute_invocations_per_workgroup as u64,
+        RequiredLimits::INVOCATIONS_PER_WORKGROUP as u64,
+    );
+    missing
 }
 
 /// One wgpu device and queue, with what we learned about the adapter and the error sinks that turn
@@ -217,7 +250,7 @@ impl GpuContext {
                         adapter.get_info().name
                     );
                 }
-                return Self::open(instance, adapter);
+                return Self::open(instance, adapter, opts.limits.as_ref());
             }
         }
         let list = if seen.is_empty() {
@@ -239,35 +272,13 @@ impl GpuContext {
         }))
     }
 
-    fn open(instance: wgpu::Instance, adapter: wgpu::Adapter) -> Result<Self> {
+    fn open(instance: wgpu::Instance, adapter: wgpu::Adapter, requested: Option<&wgpu::Limits>) -> Result<Self> {
         let info = adapter.get_info();
         let al = adapter.limits();
         let af = adapter.features();
 
         // Check the limits we rely on, naming each one that is missing.
-        let mut missing = Vec::new();
-        let mut need = |name: &str, have: u64, want: u64| {
-            if have < want {
-                missing.push(format!("{name}: need {want}, adapter offers {have}"));
-            }
-        };
-        need("max_storage_buffer_binding_size", al.max_storage_buffer_binding_size, RequiredLimits::STORAGE_BINDING);
-        need("max_buffer_size", al.max_buffer_size, RequiredLimits::BUFFER_SIZE);
-        need(
-            "max_storage_buffers_per_shader_stage",
-            al.max_storage_buffers_per_shader_stage as u64,
-            RequiredLimits::STORAGE_BUFFERS_PER_STAGE as u64,
-        );
-        need(
-            "max_compute_workgroup_storage_size",
-            al.max_compute_workgroup_storage_size as u64,
-            RequiredLimits::WORKGROUP_STORAGE as u64,
-        );
-        need(
-            "max_compute_invocations_per_workgroup",
-            al.max_compute_invocations_per_workgroup as u64,
-            RequiredLimits::INVOCATIONS_PER_WORKGROUP as u64,
-        );
+        let missing = unmet_needs(&al, "adapter offers");
         if !missing.is_empty() {
             return Err(Error::AdapterLimit { adapter: info.name.clone(), details: missing.join("; ") });
         }
@@ -288,6 +299,24 @@ impl GpuContext {
             ..wgpu::Limits::downlevel_defaults()
         }
         .using_alignment(al.clone());
+        let limits = match requested {
+            None => limits,
+            Some(l) => {
+                let mut over = Vec::new();
+                l.check_limits_with_fail_fn(&al, false, |name, want, have| {
+                    over.push(format!("{name}: requested {want}, adapter allows {have}"))
+                });
+                if !over.is_empty() {
+                    let details = format!("requested limits beyond the adapter's: {}", over.join("; "));
+                    return Err(Error::AdapterLimit { adapter: info.name.clone(), details });
+                }
+                let missing = unmet_needs(l, "requested");
+                if !missing.is_empty() {
+                    return Err(Error::AdapterLimit { adapter: info.name.clone(), details: missing.join("; ") });
+                }
+                l.clone()
+            }
+        };
 
         let wanted = wgpu::Features::SHADER_F16
             | wgpu::Features::SUBGROUP
@@ -397,10 +426,10 @@ impl GpuContext {
         let v = pollster::block_on(val.pop());
         let o = pollster::block_on(oom.pop());
         if let Some(e) = o {
-            return Err(Error::OutOfMemory(format!("{what}: {e}")));
+            return Err(self.lost_or(Error::OutOfMemory(format!("{what}: {e}"))));
         }
         if let Some(e) = v {
-            return Err(Error::Device(format!("{what}: {e}")));
+            return Err(self.lost_or(Error::Device(format!("{what}: {e}"))));
         }
         self.check_errors()?;
         Ok(out)
@@ -408,10 +437,24 @@ impl GpuContext {
 
     /// Wait for all submitted work; device loss and errors become [`Error`]s.
     pub fn wait(&self, idx: Option<wgpu::SubmissionIndex>) -> Result<()> {
-        self.device
-            .poll(wgpu::PollType::Wait { submission_index: idx, timeout: None })
-            .map_err(|e| Error::Device(format!("waiting for the GPU failed: {e}")))?;
+        let polled = self.device.poll(wgpu::PollType::Wait { submission_index: idx, timeout: None });
+        if let Err(e) = polled {
+            return Err(self.lost_or(Error::Device(format!("waiting for the GPU failed: {e}"))));
+        }
         self.check_errors()
+    }
+
+    /// `e`, unless the device is lost: then [`Error::DeviceLost`] (the error that tells the caller
+    /// to rebuild), because every later operation fails as a consequence.
+    pub fn lost_or(&self, e: Error) -> Error {
+        // After `destroy()` (or a driver loss) operations fail before wgpu has run the device-lost
+        // callback; a non-blocking poll delivers it.
+        let _ = self.device.poll(wgpu::PollType::Poll);
+        if self.lost_flag.load(Ordering::SeqCst) {
+            let why = self.lost.lock().ok().and_then(|l| l.clone()).unwrap_or_default();
+            return Error::DeviceLost(format!("{why} (then: {e})"));
+        }
+        e
     }
 
     /// Whether this adapter is the software rasteriser (lavapipe/llvmpipe/SwiftShader/WARP).

@@ -28,6 +28,7 @@ use crate::model::bev_encoder::{build_bev_encoder, EncoderFrameInputs, EncoderWe
 use crate::model::future_predictor::{build_future_predictor, command_onehot, FfpWeights, COMMAND_ONEHOT_INPUT};
 use crate::model::keys::model_keys;
 use crate::model::planning_head::{self as head, build_planning_head, command_index, cumulative_trajectories, HeadWeights, NAVI_GATE_INPUT};
+use crate::kernels::non_finite::count_non_finite;
 use crate::model::scene_state::SceneState;
 use crate::tensor::{DType, GpuTensor};
 use crate::weights::{LoadOptions, Weights};
@@ -180,6 +181,10 @@ struct OutputNames {
     scene_tokens: String,
     token_attention: String,
     future_bev: Option<String>,
+    /// U32 [checked.len()]: NaN/±Inf count of each returned output (kernels::non_finite).
+    non_finite: String,
+    /// (name, element count) of the tensors the non-finite check covers, in its order.
+    checked: Vec<(String, usize)>,
 }
 
 /// One temporal stream of frames (one scene after another).
@@ -206,6 +211,12 @@ impl Session {
     /// Forget the temporal state (the next frame starts without history).
     pub fn reset(&mut self) {
         self.state.reset();
+    }
+
+    /// Whether a stored BEV is valid, i.e. the next frame of the same scene would use history.
+    /// False at the start, after [`Session::reset`] and after any failed frame.
+    pub fn has_history(&self) -> bool {
+        self.state.has_prev_bev
     }
 
     /// Number of queue submits made by this session's plans (one per frame).
@@ -247,6 +258,12 @@ impl Session {
             }
             Ok(g.name(t).to_string())
         };
+        // Every returned output is checked on the GPU; the host reads a few counts, not the tensors.
+        let mut checked_ids = vec![h.ego_fut_preds, enc.bev, h.scene_tokens, h.token_attention];
+        checked_ids.extend(fb);
+        g.set_stage("output_check");
+        let non_finite = count_non_finite(&mut g, "output_check.non_finite", &checked_ids)?;
+        let checked = checked_ids.iter().map(|&t| (g.name(t).to_string(), g.shape(t).iter().product())).collect();
         let names = OutputNames {
             bev: mark(&mut g, enc.bev)?,
             ego: mark(&mut g, h.ego_fut_preds)?,
@@ -256,6 +273,8 @@ impl Session {
                 Some(t) => Some(mark(&mut g, t)?),
                 None => None,
             },
+            non_finite: mark(&mut g, non_finite)?,
+            checked,
         };
         let mut dumps = Vec::new();
         for d in &e.dumps {
@@ -295,7 +314,10 @@ impl Session {
                 Ok(out)
             }
             Err(e) => {
+                // The failed submit may already have overwritten prev_bev (with NaN, or partly),
+                // so this session's next frame must not use it: drop the history.
                 self.state = saved;
+                self.state.reset();
                 Err(e)
             }
         }
@@ -324,6 +346,17 @@ impl Session {
             dumps.insert(dump.clone(), (shape.clone(), v));
         }
         let t = &mut run.tensors;
+        let counts = take(t, &n.non_finite)?;
+        let bad: Vec<String> = n
+            .checked
+            .iter()
+            .zip(&counts)
+            .filter(|(_, &c)| c != 0.0)
+            .map(|((name, len), c)| format!("{c} of {len} values of '{name}' are NaN or infinite"))
+            .collect();
+        if !bad.is_empty() {
+            return Err(Error::NonFiniteOutput(bad.join("; ")));
+        }
         let ego = take(t, &n.ego)?;
         let trajectories = cumulative_trajectories(&ego);
         let trajectory = trajectories[k_cmd * head::FUT_TS * 2..(k_cmd + 1) * head::FUT_TS * 2].to_vec();

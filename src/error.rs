@@ -28,6 +28,9 @@ pub enum Error {
     InvalidArgument(String),
     #[error("invalid input: {0}")]
     InvalidInput(String),
+    /// The GPU produced NaN or infinite values in an output (the frame is rejected, never returned).
+    #[error("non-finite model output: {0}; the frame was rejected and the session's history dropped")]
+    NonFiniteOutput(String),
     #[error(transparent)]
     Weights(#[from] crate::weights::WeightsError),
     #[error("{context}: {source}")]

@@ -34,6 +34,7 @@ impl DeviceArgs {
         Ok(DeviceOptions {
             adapter: self.adapter.clone(),
             backend: self.backend.as_deref().map(BackendChoice::parse).transpose()?,
+            ..Default::default()
         })
     }
 }

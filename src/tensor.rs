@@ -219,13 +219,13 @@ pub(crate) fn map_read(ctx: &GpuContext, staging: &wgpu::Buffer, len: u64) -> Re
     ctx.wait(None)?;
     match rx.recv() {
         Ok(Ok(())) => {}
-        Ok(Err(e)) => return Err(Error::Device(format!("mapping the readback buffer failed: {e}"))),
-        Err(_) => return Err(Error::Device("readback mapping callback never ran".into())),
+        Ok(Err(e)) => return Err(ctx.lost_or(Error::Device(format!("mapping the readback buffer failed: {e}")))),
+        Err(_) => return Err(ctx.lost_or(Error::Device("readback mapping callback never ran".into()))),
     }
     let bytes = {
         let view = slice
             .get_mapped_range()
-            .map_err(|e| Error::Device(format!("reading the mapped readback buffer failed: {e}")))?;
+            .map_err(|e| ctx.lost_or(Error::Device(format!("reading the mapped readback buffer failed: {e}"))))?;
         view.to_vec()
     };
     staging.unmap();

@@ -7,7 +7,7 @@ use ssr_gpu::{Error, GpuContext};
 
 #[test]
 fn unknown_adapter_name_is_a_clear_error() {
-    let opts = DeviceOptions { adapter: Some("no-such-gpu-xyz".into()), backend: None };
+    let opts = DeviceOptions { adapter: Some("no-such-gpu-xyz".into()), backend: None, ..Default::default() };
     match GpuContext::new(&opts) {
         Err(Error::NoAdapter(msg)) => {
             assert!(msg.contains("no-such-gpu-xyz") && msg.contains("adapters seen"), "{msg}")
