@@ -383,7 +383,7 @@ fn take(t: &mut HashMap<String, Vec<f32>>, name: &str) -> Result<Vec<f32>> {
     t.remove(name).ok_or_else(|| Error::Graph(format!("output '{name}' missing from the run")))
 }
 
-/// Check a frame (io.md §2): lengths, finiteness, a valid one-hot command. Returns k_cmd.
+/// Check a frame (io.md §2): lengths, finiteness, a one-hot command. Returns k_cmd.
 pub fn validate(frame: &Frame) -> Result<usize> {
     let n: usize = IMG_SHAPE.iter().product();
     if frame.img.len() != n {
@@ -400,5 +400,16 @@ pub fn validate(frame: &Frame) -> Result<usize> {
     if let Some(i) = frame.can_bus.iter().position(|v| !v.is_finite()) {
         return Err(Error::InvalidInput(format!("can_bus[{i}] is {} (must be finite)", frame.can_bus[i])));
     }
-    command_index(&frame.command)
+    let k = command_index(&frame.command)?;
+    // Stricter than the model's "first nonzero entry" (ssr-head.md §2.3): anything but exactly one
+    // 1 and two 0s is a caller bug, and guessing a command for it could plan the wrong manoeuvre.
+    let ones = frame.command.iter().filter(|&&v| v == 1.0).count();
+    let zeros = frame.command.iter().filter(|&&v| v == 0.0).count();
+    if ones != 1 || zeros != 2 {
+        return Err(Error::InvalidInput(format!(
+            "command {:?} is not one-hot: expected exactly one 1 and two 0s in [right, left, straight]",
+            frame.command
+        )));
+    }
+    Ok(k)
 }

@@ -15,6 +15,7 @@ pub mod graph;
 pub mod io;
 pub mod kernels;
 pub mod model;
+pub mod soak;
 pub mod synthetic;
 pub mod tensor;
 pub mod viz;

@@ -111,6 +111,31 @@ enum Command {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+    /// Long run that must stay flat: N frames over S scenes through one session, host and GPU
+    /// memory sampled, scene-start frames checked bit for bit against the first; exits non-zero on
+    /// growth beyond the tolerances or on any mismatch. Without --weights: synthetic seed-7 weights
+    /// and frames (tests/golden/seed7).
+    Soak {
+        #[arg(long, env = "SSR_GPU_WEIGHTS")]
+        weights: Option<PathBuf>,
+        #[arg(long, default_value_t = 1000)]
+        frames: usize,
+        /// Scene changes: a new scene token (and no history) every frames/scenes frames.
+        #[arg(long, default_value_t = 10)]
+        scenes: usize,
+        /// Memory sample every this many frames.
+        #[arg(long, default_value_t = 50)]
+        every: usize,
+        /// Allowed host RSS growth after warm-up, MiB.
+        #[arg(long, default_value_t = 64)]
+        host_tolerance_mib: u64,
+        /// Allowed growth of the GPU allocations after warm-up, MiB.
+        #[arg(long, default_value_t = 1)]
+        gpu_tolerance_mib: u64,
+        /// Write the report as JSON to this file.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Open-loop planning metrics (L2, collision rate; ssr-head.md §6): score given plans with
     /// --predictions, or run the model with --weights first.
     Eval {
@@ -158,6 +183,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Demo { weights, scene, out, quiet } => demo(&cli.device, weights, scene, &out, quiet),
         Command::Bench { weights, tensors, frames, warmup, future_bev, json } => {
             bench(&cli.device, weights, &tensors, frames, warmup, future_bev, json)
+        }
+        Command::Soak { weights, frames, scenes, every, host_tolerance_mib, gpu_tolerance_mib, json } => {
+            let opts = ssr_gpu::soak::SoakOptions {
+                frames,
+                scenes,
+                every,
+                host_tolerance: host_tolerance_mib << 20,
+                gpu_tolerance: gpu_tolerance_mib << 20,
+            };
+            soak(&cli.device, weights, &opts, json)
         }
         Command::Eval { weights, predictions, scene, out, png } => eval(&cli.device, weights, predictions, &scene, out, png),
     }
@@ -268,16 +303,7 @@ fn bench(
     use ssr_gpu::engine::{Engine, EngineOptions, Frame};
     let (weights, _tmp) = weights_or_synthetic(weights, false)?;
     let inputs: Vec<Frame> = if tensors.is_empty() {
-        let recipe = synthetic_recipe()?;
-        recipe
-            .frames
-            .iter()
-            .filter(|f| f.name == "frame1" || f.name == "frame2")
-            .map(|f| {
-                let d = ssr_gpu::synthetic::generate_frame(f, recipe.seed).map_err(|e| anyhow::anyhow!(e))?;
-                Ok(Frame { img: d.img, lidar2img: d.lidar2img, can_bus: d.can_bus, command: d.command, scene_token: Some(d.scene_token) })
-            })
-            .collect::<anyhow::Result<_>>()?
+        synthetic_frames(&["frame1", "frame2"])?
     } else {
         tensors.iter().map(|p| Ok(ssr_gpu::io::frame_bundle::read_frame_bundle(p)?)).collect::<anyhow::Result<_>>()?
     };
@@ -286,6 +312,52 @@ fn bench(
     let build_ms = t.elapsed().as_secs_f64() * 1e3;
     let report = ssr_gpu::bench::run(&engine, &inputs, &ssr_gpu::bench::BenchOptions { warmup, frames }, build_ms)?;
     print!("{}", report.table());
+    if let Some(path) = json {
+        ssr_gpu::io::atomic::write_atomic(&path, serde_json::to_string_pretty(&report)?.as_bytes())
+            .map_err(|e| anyhow::anyhow!("writing {}: {e}", path.display()))?;
+    }
+    Ok(())
+}
+
+/// The synthetic seed-7 frames of these names (tests/golden/seed7/recipe.json), in recipe order.
+fn synthetic_frames(names: &[&str]) -> anyhow::Result<Vec<ssr_gpu::engine::Frame>> {
+    let recipe = synthetic_recipe()?;
+    recipe
+        .frames
+        .iter()
+        .filter(|f| names.contains(&f.name.as_str()))
+        .map(|f| {
+            let d = ssr_gpu::synthetic::generate_frame(f, recipe.seed).map_err(|e| anyhow::anyhow!(e))?;
+            Ok(ssr_gpu::engine::Frame {
+                img: d.img,
+                lidar2img: d.lidar2img,
+                can_bus: d.can_bus,
+                command: d.command,
+                scene_token: Some(d.scene_token),
+            })
+        })
+        .collect()
+}
+
+/// `soak`: one engine, one session, synthetic frames 1-3 cycled within each scene.
+fn soak(dev: &DeviceArgs, weights: Option<PathBuf>, opts: &ssr_gpu::soak::SoakOptions, json: Option<PathBuf>) -> anyhow::Result<()> {
+    use ssr_gpu::engine::{Engine, EngineOptions};
+    let (weights, _tmp) = weights_or_synthetic(weights, false)?;
+    let base = synthetic_frames(&["frame1", "frame2", "frame3"])?;
+    let engine = Engine::new(&weights, EngineOptions { device: dev.options()?, ..Default::default() })?;
+    eprintln!("soak: {} frames, {} scenes on {}", opts.frames, opts.scenes, engine.context().describe());
+    let report = ssr_gpu::soak::run(&engine, &base, opts, |s| eprintln!("{}", s.line()))?;
+    println!(
+        "soak passed: {} frames ({} scene changes) in {:.0} s, median {:.0} ms/frame; {} bit-identity checks; \
+         host RSS growth after warm-up {:+.1} MiB, GPU allocation growth {}",
+        report.frames,
+        report.scene_changes,
+        report.wall_s,
+        report.median_frame_ms,
+        report.identical_checks,
+        report.host_growth_bytes as f64 / (1 << 20) as f64,
+        report.gpu_growth_bytes.map_or("n/a (no allocator report on this backend)".into(), |g| format!("{:+.1} MiB", g as f64 / (1 << 20) as f64)),
+    );
     if let Some(path) = json {
         ssr_gpu::io::atomic::write_atomic(&path, serde_json::to_string_pretty(&report)?.as_bytes())
             .map_err(|e| anyhow::anyhow!("writing {}: {e}", path.display()))?;

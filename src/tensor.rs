@@ -2,8 +2,6 @@
 
 use std::sync::Arc;
 
-use wgpu::util::DeviceExt;
-
 use crate::device::GpuContext;
 use crate::error::{Error, Result};
 
@@ -82,15 +80,7 @@ impl GpuTensor {
             )));
         }
         check_binding_size(ctx, label, want as u64)?;
-        let mut padded = bytes.to_vec();
-        padded.resize(padded_bytes(bytes.len()) as usize, 0);
-        let buffer = ctx.scoped(&format!("allocating tensor '{label}'"), || {
-            ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                label: Some(label),
-                contents: &padded,
-                usage: STORAGE_USAGE,
-            })
-        })?;
+        let buffer = create_buffer_with_data(ctx, label, bytes, STORAGE_USAGE)?;
         Ok(Self { buffer: Arc::new(buffer), shape: shape.to_vec(), dtype })
     }
 
@@ -176,6 +166,29 @@ pub(crate) fn create_storage_buffer(ctx: &GpuContext, label: &str, bytes: u64) -
             usage: STORAGE_USAGE,
             mapped_at_creation: false,
         })
+    })
+}
+
+/// A buffer holding `contents` (zero-padded to [`padded_bytes`]). Not wgpu's `create_buffer_init`:
+/// that maps the new buffer and panics inside wgpu when the device is lost, while a plain create
+/// and a queue write report a lost device as an error.
+pub(crate) fn create_buffer_with_data(
+    ctx: &GpuContext,
+    label: &str,
+    contents: &[u8],
+    usage: wgpu::BufferUsages,
+) -> Result<wgpu::Buffer> {
+    let mut padded = contents.to_vec();
+    padded.resize(padded_bytes(contents.len()) as usize, 0);
+    ctx.scoped(&format!("allocating buffer '{label}' ({} bytes)", padded.len()), || {
+        let buffer = ctx.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(label),
+            size: padded.len() as u64,
+            usage: usage | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        ctx.queue.write_buffer(&buffer, 0, &padded);
+        buffer
     })
 }
 

@@ -136,14 +136,7 @@ impl Plan {
             }
         }
         param_bytes.resize(param_bytes.len().max(16).div_ceil(16) * 16, 0);
-        let params = ctx.scoped("uniform parameters", || {
-            use wgpu::util::DeviceExt;
-            ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                label: Some("op params"),
-                contents: &param_bytes,
-                usage: wgpu::BufferUsages::UNIFORM,
-            })
-        })?;
+        let params = tensor::create_buffer_with_data(ctx, "op params", &param_bytes, wgpu::BufferUsages::UNIFORM)?;
 
         // Pipelines and bind groups; consecutive dispatches of one stage share a compute pass.
         let mut steps: Vec<Step> = Vec::new();

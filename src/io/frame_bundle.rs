@@ -31,8 +31,8 @@ fn floats(path: &Path, v: &WeightView<'_>, shape: &[usize], allow_f64: bool) -> 
     }
 }
 
-/// Read one frame bundle. The values are checked for shape and dtype here, for finiteness and
-/// the command by [`crate::engine::Session::run`].
+/// Read one frame bundle: shapes and dtypes, then the checks of [`crate::engine::validate`]
+/// (finite values, a one-hot command); every error names the file.
 pub fn read_frame_bundle(path: &Path) -> Result<Frame> {
     let w = Weights::open_unchecked(path).map_err(|e| bad(path, e.to_string()))?;
     let get = |name: &str| w.get(name).map_err(|_| bad(path, format!("tensor '{name}' is missing")));
@@ -52,7 +52,13 @@ pub fn read_frame_bundle(path: &Path) -> Result<Frame> {
     can_bus.copy_from_slice(&cb);
     let command = [cmd[0] as f32, cmd[1] as f32, cmd[2] as f32];
     let scene_token = w.metadata().get("scene_token").cloned();
-    Ok(Frame { img, lidar2img, can_bus, command, scene_token })
+    let frame = Frame { img, lidar2img, can_bus, command, scene_token };
+    // The same checks as Session::run, here so that the error names the file.
+    match crate::engine::validate(&frame) {
+        Ok(_) => Ok(frame),
+        Err(Error::InvalidInput(m)) => Err(bad(path, m)),
+        Err(e) => Err(e),
+    }
 }
 
 /// Write a frame bundle (F64 lidar2img and can_bus), e.g. for tests and tools.

@@ -1,0 +1,183 @@
+//! Issue 9 on the whole engine (full-size seed-7 frames, tests/README.md):
+//! * device loss: a first engine's device is destroyed, its session reports `Error::DeviceLost`, it
+//!   is dropped, and a second engine built in the same process runs frame 1 correctly;
+//! * concurrency: two sessions of one shared engine on two threads give bit-identical results to
+//!   the single-threaded run;
+//! * determinism: the same frame in new sessions of the same engine is bit-identical (the threads);
+//! * output check: a NaN weight (loaded through the unchecked path, since the strict loader names
+//!   it) makes the frame `Error::NonFiniteOutput`, never `Outputs`;
+//! * limits too small for the engine: a typed error at engine build.
+//!
+//! Cost: 4 full frames (about 30 s each on lavapipe, the two threaded ones side by side) and 3
+//! engine builds with their pipeline compiles (two of them run frames).
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+use std::time::Instant;
+
+use ssr_gpu::engine::{Engine, EngineOptions, Frame, Outputs};
+use ssr_gpu::synthetic::{generate_frame, write_weights_safetensors, Recipe};
+use ssr_gpu::weights::Weights;
+use ssr_gpu::{DeviceOptions, Error};
+
+fn case_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/golden/seed7")
+}
+
+struct Shared {
+    _dir: tempfile::TempDir,
+    weights: PathBuf,
+    recipe: Recipe,
+    /// Built after the first engine's device was lost and the first engine dropped.
+    engine: Engine,
+    /// What the first engine's session returned after `device.destroy()`.
+    lost: Result<Outputs, Error>,
+    /// Frame 1 through `engine`, single-threaded.
+    reference: Outputs,
+}
+
+impl Shared {
+    fn frame(&self, name: &str) -> Frame {
+        let f = generate_frame(self.recipe.frame(name).unwrap(), self.recipe.seed).unwrap();
+        Frame {
+            img: f.img,
+            lidar2img: f.lidar2img,
+            can_bus: f.can_bus,
+            command: f.command,
+            scene_token: Some(f.scene_token),
+        }
+    }
+}
+
+fn shared() -> &'static Shared {
+    static SHARED: OnceLock<Shared> = OnceLock::new();
+    SHARED.get_or_init(|| {
+        let recipe = Recipe::load(case_dir().join("recipe.json")).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let weights = dir.path().join("weights.safetensors");
+        write_weights_safetensors(&recipe, &weights).unwrap();
+        let f = generate_frame(recipe.frame("frame1").unwrap(), recipe.seed).unwrap();
+        let frame1 = Frame {
+            img: f.img,
+            lidar2img: f.lidar2img,
+            can_bus: f.can_bus,
+            command: f.command,
+            scene_token: Some(f.scene_token),
+        };
+
+        let t = Instant::now();
+        let first = Engine::new(&weights, EngineOptions::default()).unwrap();
+        let mut session = first.session().unwrap();
+        first.context().device.destroy();
+        let lost = session.run(&frame1);
+        drop(session);
+        drop(first);
+        eprintln!("first engine built and lost in {:.1} s", t.elapsed().as_secs_f64());
+
+        let t = Instant::now();
+        let engine = Engine::new(&weights, EngineOptions::default()).unwrap();
+        let reference = engine.session().unwrap().run(&frame1).unwrap();
+        eprintln!("second engine built and frame 1 run in {:.1} s", t.elapsed().as_secs_f64());
+        Shared { _dir: dir, weights, recipe, engine, lost, reference }
+    })
+}
+
+/// Every returned tensor, bit for bit (all outputs are finite, so `==` on f32 is bit equality).
+#[track_caller]
+fn assert_bit_identical(what: &str, got: &Outputs, want: &Outputs) {
+    assert_eq!(got.trajectories, want.trajectories, "{what}: trajectories differ");
+    assert_eq!(got.ego_fut_preds, want.ego_fut_preds, "{what}: ego_fut_preds differ");
+    assert_eq!(got.scene_tokens, want.scene_tokens, "{what}: scene_tokens differ");
+    assert_eq!(got.token_attention, want.token_attention, "{what}: token_attention differ");
+    assert!(got.bev == want.bev, "{what}: bev differs");
+}
+
+#[test]
+fn engine_rebuilds_after_device_loss() {
+    let s = shared();
+    match &s.lost {
+        Err(Error::DeviceLost(why)) => eprintln!("lost: {why}"),
+        Err(other) => panic!("expected DeviceLost from the destroyed engine, got {other:?}"),
+        Ok(_) => panic!("a destroyed device returned outputs"),
+    }
+    // The rebuilt engine's frame 1 matches the float64 reference plan.
+    let g = Weights::open_unchecked(&case_dir().join("golden.safetensors")).unwrap();
+    let want = g.get_f32("frame1.trajectory").unwrap();
+    let err = s.reference.trajectory.iter().zip(want.iter()).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+    assert!(err < 1e-3, "rebuilt engine: frame1 trajectory off by {err} m");
+}
+
+#[test]
+fn two_sessions_on_two_threads_match_single_threaded_bit_for_bit() {
+    let s = shared();
+    let frame1 = s.frame("frame1");
+    let t = Instant::now();
+    let outs: Vec<Outputs> = std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..2)
+            .map(|_| {
+                let engine = s.engine.clone();
+                let frame = &frame1;
+                scope.spawn(move || engine.session().unwrap().run(frame).unwrap())
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    eprintln!("two threaded frames in {:.1} s", t.elapsed().as_secs_f64());
+    for (i, o) in outs.iter().enumerate() {
+        assert_bit_identical(&format!("thread {i}"), o, &s.reference);
+    }
+}
+
+/// The last encoder LayerNorm's bias: a NaN there reaches one channel of every BEV cell directly
+/// (a NaN earlier in the backbone can be flushed to 0 by ReLU's `max`, whose NaN handling WGSL
+/// leaves to the implementation).
+const NAN_KEY: &str = "pts_bbox_head.transformer.encoder.layers.2.norms.2.bias";
+
+/// A copy of the weights file with `weights[key][index] = NaN` (patched in place in the data).
+fn weights_with_nan(src: &Path, dst: &Path, key: &str, index: usize) {
+    let mut bytes = std::fs::read(src).unwrap();
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+    assert_eq!(header[key]["dtype"], "F32");
+    let at = 8 + n + header[key]["data_offsets"][0].as_u64().unwrap() as usize + 4 * index;
+    bytes[at..at + 4].copy_from_slice(&f32::NAN.to_le_bytes());
+    std::fs::write(dst, bytes).unwrap();
+}
+
+#[test]
+fn non_finite_output_is_an_error_never_outputs() {
+    let s = shared();
+    let path = s._dir.path().join("nan.safetensors");
+    weights_with_nan(&s.weights, &path, NAN_KEY, 100);
+    // The strict loader names the tensor...
+    let e = Engine::new(&path, EngineOptions::default()).unwrap_err().to_string();
+    assert!(e.contains(NAN_KEY) && e.contains("NaN"), "{e}");
+    // ...so bypass it (the unchecked path) to get NaN onto the GPU.
+    let engine = Engine::from_weights(&Weights::open_unchecked(&path).unwrap(), EngineOptions::default()).unwrap();
+    let mut session = engine.session().unwrap();
+    match session.run(&s.frame("frame1")) {
+        Err(Error::NonFiniteOutput(m)) => {
+            eprintln!("{m}");
+            assert!(m.contains("10000 of 2560000 values of") && m.contains("bev"), "{m}");
+        }
+        Err(other) => panic!("expected NonFiniteOutput, got {other:?}"),
+        Ok(o) => panic!("non-finite outputs were returned (trajectory {:?})", o.trajectory),
+    }
+    // A failed frame leaves no history behind (prev_bev may hold its BEV now).
+    assert!(!session.has_history(), "history kept after a failed frame");
+}
+
+#[test]
+fn engine_build_with_limits_too_small_is_a_typed_error() {
+    let s = shared();
+    let limits = wgpu::Limits { max_storage_buffer_binding_size: 64 << 20, ..s.engine.context().device.limits() };
+    let opts =
+        EngineOptions { device: DeviceOptions { limits: Some(limits), ..Default::default() }, ..Default::default() };
+    match Engine::new(&s.weights, opts) {
+        Err(Error::AdapterLimit { details, .. }) => {
+            assert!(details.contains("max_storage_buffer_binding_size"), "{details}")
+        }
+        Err(other) => panic!("expected AdapterLimit, got {other:?}"),
+        Ok(_) => panic!("an engine was built on a device with a 64 MiB binding limit"),
+    }
+}
