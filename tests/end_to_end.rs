@@ -215,8 +215,10 @@ fn cli_infer_rejects_bad_bundle() {
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
-    assert!(err.contains("all zeros"), "{err}");
+    assert!(err.contains("all zeros") && err.contains("bad.safetensors"), "{err}");
     assert!(!err.contains("panicked"), "{err}");
+    let left: Vec<_> = std::fs::read_dir(dir.path().join("out")).map(|d| d.flatten().map(|e| e.file_name()).collect()).unwrap_or_default();
+    assert!(left.is_empty(), "files left in --out: {left:?}");
 }
 
 /// `ssr-gpu infer --weights W --tensors f1 f2 --out DIR` as a subprocess; the bundles must match
