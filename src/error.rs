@@ -43,4 +43,27 @@ impl Error {
     pub fn io(context: impl Into<String>, source: std::io::Error) -> Self {
         Error::Io { context: context.into(), source }
     }
+
+    /// The same error (same variant, so callers can still match on it) with `context` — e.g.
+    /// which frame of a scene — in front of its message.
+    pub fn context(self, context: impl std::fmt::Display) -> Self {
+        let c = |m: String| format!("{context}: {m}");
+        match self {
+            Error::NoAdapter(m) => Error::NoAdapter(c(m)),
+            Error::AdapterLimit { adapter, details } => Error::AdapterLimit { adapter, details: c(details) },
+            Error::MissingFeature(m) => Error::MissingFeature(c(m)),
+            Error::Device(m) => Error::Device(c(m)),
+            Error::DeviceLost(m) => Error::DeviceLost(c(m)),
+            Error::OutOfMemory(m) => Error::OutOfMemory(c(m)),
+            Error::Shader { kernel, message } => Error::Shader { kernel, message: c(message) },
+            Error::Graph(m) => Error::Graph(c(m)),
+            Error::InvalidArgument(m) => Error::InvalidArgument(c(m)),
+            Error::InvalidInput(m) => Error::InvalidInput(c(m)),
+            Error::NonFiniteOutput(m) => Error::NonFiniteOutput(c(m)),
+            Error::Io { context: inner, source } => Error::Io { context: c(inner), source },
+            Error::NotImplemented(m) => Error::NotImplemented(c(m)),
+            // Weights errors carry their own path and key; they never come from a frame.
+            e @ Error::Weights(_) => e,
+        }
+    }
 }

@@ -141,7 +141,7 @@ pub fn run(engine: &Engine, base: &[Frame], opts: &SoakOptions, mut on_sample: i
         let mut frame = base[j % base.len()].clone();
         frame.scene_token = Some(format!("soak-scene-{scene}"));
         let t = Instant::now();
-        let out = session.run(&frame).map_err(|e| Error::InvalidInput(format!("soak frame {i} (scene {scene}): {e}")))?;
+        let out = session.run(&frame).map_err(|e| e.context(format!("soak frame {i} (scene {scene})")))?;
         times.push(t.elapsed().as_secs_f64() * 1e3);
         if j == 0 {
             if i > 0 {

@@ -8,6 +8,7 @@
 //!   temporary; a replaced file is whole;
 //! * the command line (subprocesses): bad weights, a bad bundle, a bad scene directory and bad
 //!   predictions exit non-zero with a clear message on stderr, no panic, no files in --out.
+//!
 //! No GPU work except where a subprocess opens a device.
 
 use std::io::Write;

@@ -139,3 +139,14 @@ fn device_lost_in_steady_state_is_device_lost_then_a_new_context_works() {
     let registry = KernelRegistry::new(&ctx);
     check_context_works(&ctx, &registry, 5);
 }
+
+/// Context added on the way up (e.g. the frame of a scene) keeps the variant, so a caller can still
+/// tell a lost device (rebuild) from bad input (skip the frame).
+#[test]
+fn context_keeps_the_error_variant() {
+    match Error::DeviceLost("Destroyed".into()).context("frame 3 (token 'a')") {
+        Error::DeviceLost(m) => assert_eq!(m, "frame 3 (token 'a'): Destroyed"),
+        other => panic!("{other:?}"),
+    }
+    assert!(matches!(Error::NonFiniteOutput("bev".into()).context("f"), Error::NonFiniteOutput(m) if m == "f: bev"));
+}

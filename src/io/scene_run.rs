@@ -95,7 +95,7 @@ pub fn run_scene(
         let t0 = Instant::now();
         let lf = load_frame(scene, i, png)?;
         let t1 = Instant::now();
-        let o = session.run(&lf.frame).map_err(|e| Error::InvalidInput(format!("frame {i} (token '{}'): {e}", sf.token)))?;
+        let o = session.run(&lf.frame).map_err(|e| e.context(format!("frame {i} (token '{}')", sf.token)))?;
         let t2 = Instant::now();
         let stem = file_stem_for(&sf.token);
         let output = out.join(format!("{stem}.out.safetensors"));
