@@ -327,3 +327,98 @@ fn cli_bad_scene_and_predictions_exit_non_zero_and_write_nothing() {
         &["bad.safetensors", "not one-hot"],
     );
 }
+
+// ------------------------------------------------------------------------------------------------
+// Weights: every error names the file (and the tensor where there is one)
+// ------------------------------------------------------------------------------------------------
+
+/// One table of every weights problem of issue 9 on a two-key file; tests/weights_loading.rs has
+/// the details of each (offsets, capping, dtypes), this checks the "what and where" of the message.
+#[test]
+fn weights_errors_name_the_file_and_the_tensor() {
+    use ssr_gpu::model::keys::{KeyGroup, KeySpec};
+    use ssr_gpu::weights::{encode_f16, LoadOptions, Weights, WeightsError};
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("w.safetensors");
+    let table = vec![KeySpec::new("enc.w", &[2, 3], KeyGroup::Encoder), KeySpec::new("head.b", &[4], KeyGroup::Head)];
+    let w: Vec<f32> = (0..6).map(|i| i as f32 * 0.5).collect();
+    let b = [0.25f32, -1.0, 2.0, 3.5];
+    let file = |w_dtype: Dtype, w_shape: &[usize], w_bytes: &[u8], b_vals: &[f32]| {
+        let bb = encode_f32(b_vals);
+        let views: Vec<(&str, &[usize], Dtype, &[u8])> =
+            vec![("enc.w", w_shape, w_dtype, w_bytes), ("head.b", &[4], Dtype::F32, &bb)];
+        write_safetensors(&p, &views, None).unwrap();
+    };
+    let open = || Weights::open(&p, &table, &LoadOptions::default());
+    file(Dtype::F32, &[2, 3], &encode_f32(&w), &b);
+    open().expect("the good file loads");
+    let good = std::fs::read(&p).unwrap();
+
+    let mut cases: Vec<(&str, Box<dyn Fn()>, Vec<&str>)> = Vec::new();
+    let g = good.clone();
+    let q = p.clone();
+    cases.push(("truncated", Box::new(move || std::fs::write(&q, &g[..g.len() - 3]).unwrap()), vec!["truncated"]));
+    let (g, q) = (good.clone(), p.clone());
+    cases.push((
+        "header length > file",
+        Box::new(move || {
+            let mut v = g.clone();
+            v[..8].copy_from_slice(&(g.len() as u64 * 4).to_le_bytes());
+            std::fs::write(&q, v).unwrap()
+        }),
+        vec!["header-length field"],
+    ));
+    let (g, q) = (good.clone(), p.clone());
+    cases.push((
+        "corrupt header",
+        Box::new(move || {
+            let mut v = g.clone();
+            v[8] = b'#';
+            std::fs::write(&q, v).unwrap()
+        }),
+        vec!["corrupt safetensors header"],
+    ));
+    let q = p.clone();
+    cases.push((
+        "duplicate key",
+        Box::new(move || {
+            let h = r#"{"enc.w":{"dtype":"F32","shape":[2,3],"data_offsets":[0,24]},"enc.w":{"dtype":"F32","shape":[4],"data_offsets":[24,40]}}"#;
+            let mut v = (h.len() as u64).to_le_bytes().to_vec();
+            v.extend_from_slice(h.as_bytes());
+            v.extend_from_slice(&[0u8; 40]);
+            std::fs::write(&q, v).unwrap()
+        }),
+        vec!["enc.w", "more than once"],
+    ));
+    for (what, make, parts) in &cases {
+        make();
+        let msg = match open() {
+            Err(e) => e.to_string(),
+            Ok(_) => panic!("{what}: loaded"),
+        };
+        assert!(msg.contains(&p.display().to_string()), "{what}: no file in: {msg}");
+        for part in parts {
+            assert!(msg.contains(part), "{what}: lacks '{part}': {msg}");
+        }
+    }
+    // Content problems: the variant, the file and the tensor.
+    let check = |what: &str, ok: fn(&WeightsError) -> bool, parts: &[&str]| {
+        let e = open().err().unwrap_or_else(|| panic!("{what}: loaded"));
+        assert!(ok(&e), "{what}: {e:?}");
+        let msg = e.to_string();
+        assert!(msg.contains(&p.display().to_string()), "{what}: no file in: {msg}");
+        for part in parts {
+            assert!(msg.contains(part), "{what}: lacks '{part}': {msg}");
+        }
+    };
+    file(Dtype::I32, &[2, 3], &[0u8; 24], &b);
+    check("wrong dtype", |e| matches!(e, WeightsError::BadDtype { .. }), &["enc.w", "I32"]);
+    file(Dtype::F32, &[3, 2], &encode_f32(&w), &b);
+    check("wrong shape", |e| matches!(e, WeightsError::ShapeMismatch { .. }), &["enc.w", "[3, 2]", "[2, 3]"]);
+    file(Dtype::F32, &[2, 3], &encode_f32(&w), &[0.0, 1.0, f32::NAN, 2.0]);
+    check("NaN", |e| matches!(e, WeightsError::NonFinite { .. }), &["head.b", "NaN"]);
+    let mut wi = w.clone();
+    wi[4] = f32::INFINITY;
+    file(Dtype::F16, &[2, 3], &encode_f16(&wi), &b);
+    check("Inf in F16", |e| matches!(e, WeightsError::NonFinite { .. }), &["enc.w", "inf"]);
+}
