@@ -114,7 +114,12 @@ fn same_bits(a: &Outputs, b: &Outputs) -> bool {
 
 /// Run the soak. `base` frames are cycled within each scene (their scene tokens are replaced);
 /// `on_sample` sees every memory sample as it is taken.
-pub fn run(engine: &Engine, base: &[Frame], opts: &SoakOptions, mut on_sample: impl FnMut(&MemorySample)) -> Result<SoakReport> {
+pub fn run(
+    engine: &Engine,
+    base: &[Frame],
+    opts: &SoakOptions,
+    mut on_sample: impl FnMut(&MemorySample),
+) -> Result<SoakReport> {
     if base.is_empty() || opts.frames == 0 || opts.scenes == 0 || opts.scenes > opts.frames {
         return Err(Error::InvalidArgument(format!(
             "soak needs base frames and 1 <= scenes <= frames (got {} base frames, {} frames, {} scenes)",
