@@ -120,8 +120,9 @@ enum Command {
         weights: Option<PathBuf>,
         #[arg(long, default_value_t = 1000)]
         frames: usize,
-        /// Scene changes: a new scene token (and no history) every frames/scenes frames.
-        #[arg(long, default_value_t = 10)]
+        /// Scenes: a new scene token (and no history) every frames/scenes frames, so scenes − 1
+        /// scene changes (plus a reset at the end).
+        #[arg(long, default_value_t = 11)]
         scenes: usize,
         /// Memory sample every this many frames.
         #[arg(long, default_value_t = 50)]
