@@ -6,7 +6,7 @@ use crate::device::GpuContext;
 use crate::error::{Error, Result};
 
 /// Element type of a tensor in GPU memory.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub enum DType {
     F32,
     F16,
@@ -23,6 +23,15 @@ impl DType {
             DType::U32 => 4,
         }
     }
+
+    /// The WGSL scalar type of one element.
+    pub fn wgsl(self) -> &'static str {
+        match self {
+            DType::F32 => "f32",
+            DType::F16 => "f16",
+            DType::U32 => "u32",
+        }
+    }
 }
 
 /// Number of elements of a shape (1 for a scalar).
@@ -36,9 +45,8 @@ pub fn padded_bytes(n_bytes: usize) -> u64 {
     (n_bytes.max(16) as u64).div_ceil(16) * 16
 }
 
-pub(crate) const STORAGE_USAGE: wgpu::BufferUsages = wgpu::BufferUsages::STORAGE
-    .union(wgpu::BufferUsages::COPY_DST)
-    .union(wgpu::BufferUsages::COPY_SRC);
+pub(crate) const STORAGE_USAGE: wgpu::BufferUsages =
+    wgpu::BufferUsages::STORAGE.union(wgpu::BufferUsages::COPY_DST).union(wgpu::BufferUsages::COPY_SRC);
 
 /// A tensor resident on the GPU. Cloning shares the buffer.
 #[derive(Clone, Debug)]
@@ -106,7 +114,7 @@ impl GpuTensor {
                 self.shape
             )));
         }
-        ctx.queue.write_buffer(&self.buffer, 0, &encode_padded(data, self.dtype));
+        ctx.queue.write_buffer(&self.buffer, 0, &encode_for_write(data, self.dtype));
         Ok(())
     }
 }
@@ -123,11 +131,11 @@ pub fn encode(data: &[f32], dtype: DType) -> Vec<u8> {
     }
 }
 
-/// [`encode`] padded with zeros to a multiple of 4 bytes, the granularity of `write_buffer` (an odd
-/// number of f16 values is 2 bytes short; the buffer itself is padded to 16 bytes).
-pub fn encode_padded(data: &[f32], dtype: DType) -> Vec<u8> {
+/// [`encode`] zero-padded to a multiple of 4 bytes, the copy alignment of `Queue::write_buffer`
+/// (an odd-length f16 tensor is 2 bytes short; its buffer is padded, so the write fits).
+pub fn encode_for_write(data: &[f32], dtype: DType) -> Vec<u8> {
     let mut b = encode(data, dtype);
-    b.resize(b.len().div_ceil(4) * 4, 0);
+    b.resize(b.len().next_multiple_of(wgpu::COPY_BUFFER_ALIGNMENT as usize), 0);
     b
 }
 
@@ -135,10 +143,9 @@ pub fn encode_padded(data: &[f32], dtype: DType) -> Vec<u8> {
 pub fn decode(bytes: &[u8], dtype: DType, n: usize) -> Vec<f32> {
     match dtype {
         DType::F32 => bytemuck::pod_collect_to_vec::<u8, f32>(&bytes[..n * 4]),
-        DType::F16 => bytemuck::pod_collect_to_vec::<u8, half::f16>(&bytes[..n * 2])
-            .into_iter()
-            .map(f32::from)
-            .collect(),
+        DType::F16 => {
+            bytemuck::pod_collect_to_vec::<u8, half::f16>(&bytes[..n * 2]).into_iter().map(f32::from).collect()
+        }
         DType::U32 => bytemuck::pod_collect_to_vec::<u8, u32>(&bytes[..n * 4]).into_iter().map(|v| v as f32).collect(),
     }
 }

@@ -48,10 +48,7 @@ fn check(sizes: &[usize], bad: &[usize], dtype: DType, other_class: bool, seed: 
     let got = &out.tensors["check"];
     for (i, v) in values.iter().enumerate() {
         // The reference counts what the GPU holds: f16 conversion turns |x| > 65504 into ±Inf.
-        let held: Vec<f32> = match dtype {
-            DType::F16 => v.iter().map(|&x| half::f16::from_f32(x).to_f32()).collect(),
-            _ => v.clone(),
-        };
+        let held = as_stored(v, dtype);
         let want = count_non_finite_reference(&held);
         assert_eq!(
             got[i],

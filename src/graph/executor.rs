@@ -10,7 +10,7 @@ use super::{Graph, OpKind, Storage, TensorId, TensorInfo};
 use crate::device::GpuContext;
 use crate::error::{Error, Result};
 use crate::kernels::registry::KernelRegistry;
-use crate::tensor::{self, create_storage_buffer, decode, encode, padded_bytes, DType};
+use crate::tensor::{self, create_storage_buffer, decode, encode, encode_for_write, padded_bytes, DType};
 
 /// Memory and work figures of a compiled plan.
 #[derive(Clone, Debug)]
@@ -169,8 +169,8 @@ impl Plan {
                             }),
                         });
                     }
-                    let bind_group = ctx
-                        .scoped(&format!("bind group of '{}' ({})", op.label, d.key.label()), || {
+                    let bind_group =
+                        ctx.scoped(&format!("bind group of '{}' ({})", op.label, d.key.label()), || {
                             ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
                                 label: Some(&op.label),
                                 layout: &layout,
@@ -304,8 +304,7 @@ impl Plan {
     /// input must be given.
     pub fn run(&self, ctx: &GpuContext, inputs: &[(&str, &[f32])]) -> Result<RunOutputs> {
         if inputs.len() != self.inputs.len() {
-            let missing: Vec<&String> =
-                self.inputs.keys().filter(|k| !inputs.iter().any(|(n, _)| n == k)).collect();
+            let missing: Vec<&String> = self.inputs.keys().filter(|k| !inputs.iter().any(|(n, _)| n == k)).collect();
             if !missing.is_empty() {
                 return Err(Error::InvalidInput(format!("missing graph inputs: {missing:?}")));
             }
@@ -321,7 +320,7 @@ impl Plan {
                     tensor::numel(&t.shape)
                 )));
             }
-            ctx.queue.write_buffer(&self.buffers[id.0], 0, &tensor::encode_padded(data, t.dtype));
+            ctx.queue.write_buffer(&self.buffers[id.0], 0, &encode_for_write(data, t.dtype));
         }
 
         let mut enc = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("frame") });
@@ -339,10 +338,8 @@ impl Plan {
                         stage_names.push(stage.clone());
                         q += 2;
                     }
-                    let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                        label: Some(stage),
-                        timestamp_writes: ts,
-                    });
+                    let mut pass = enc
+                        .begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some(stage), timestamp_writes: ts });
                     for d in ops {
                         pass.set_pipeline(&d.pipeline);
                         pass.set_bind_group(0, &d.bind_group, &[]);

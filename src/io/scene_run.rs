@@ -68,7 +68,8 @@ impl FrameReport {
 
 /// A token made safe as a file name.
 pub fn file_stem_for(token: &str) -> String {
-    let s: String = token.chars().map(|c| if c.is_ascii_alphanumeric() || "-_.".contains(c) { c } else { '_' }).collect();
+    let s: String =
+        token.chars().map(|c| if c.is_ascii_alphanumeric() || "-_.".contains(c) { c } else { '_' }).collect();
     if s.is_empty() || s.starts_with('.') {
         format!("frame{s}")
     } else {
@@ -122,7 +123,8 @@ pub fn run_scene(
             output,
             pngs,
         };
-        writeln!(jsonl, "{}", report.to_json()).map_err(|e| Error::io(format!("writing {}", jsonl_path.display()), e))?;
+        writeln!(jsonl, "{}", report.to_json())
+            .map_err(|e| Error::io(format!("writing {}", jsonl_path.display()), e))?;
         predictions.insert(sf.token.clone(), json!(pairs(&o.trajectory)));
         on_frame(&report);
         reports.push(report);

@@ -7,6 +7,7 @@ use std::sync::{Arc, Mutex};
 
 use crate::device::GpuContext;
 use crate::error::{Error, Result};
+use crate::tensor::DType;
 
 /// The shader files, one concern each. Adding a kernel family means adding its file here.
 fn shader_source(name: &str) -> Option<&'static str> {
@@ -35,6 +36,9 @@ pub enum Define {
     Bool(&'static str, bool),
     /// An f32 constant, stored by its bits so that keys hash exactly.
     F32(&'static str, u32),
+    /// A storage element type: `alias NAME = f32;` (or f16), so one shader file serves both
+    /// precisions. An f16 alias makes the variant need `enable f16;`.
+    Type(&'static str, DType),
 }
 
 impl Define {
@@ -44,7 +48,7 @@ impl Define {
 
     fn name(&self) -> &'static str {
         match self {
-            Define::U32(n, _) | Define::I32(n, _) | Define::Bool(n, _) | Define::F32(n, _) => n,
+            Define::U32(n, _) | Define::I32(n, _) | Define::Bool(n, _) | Define::F32(n, _) | Define::Type(n, _) => n,
         }
     }
 
@@ -57,6 +61,7 @@ impl Define {
                 let v = f32::from_bits(*bits);
                 format!("const {n}: f32 = bitcast<f32>({bits}u); // {v:e}")
             }
+            Define::Type(n, t) => format!("alias {n} = {};", t.wgsl()),
         }
     }
 
@@ -66,6 +71,7 @@ impl Define {
             Define::I32(n, v) => format!("{n}={v}"),
             Define::Bool(n, v) => format!("{n}={}", *v as u8),
             Define::F32(n, b) => format!("{n}={}", f32::from_bits(*b)),
+            Define::Type(n, t) => format!("{n}={}", t.wgsl()),
         }
     }
 }
@@ -85,9 +91,11 @@ pub struct KernelKey {
 }
 
 impl KernelKey {
+    /// A variant with an f16 element type ([`Define::Type`]) gets `f16` set.
     pub fn new(shader: &'static str, entry: &'static str, mut defines: Vec<Define>) -> Self {
         defines.sort();
-        Self { shader, entry, defines, f16: false, generated: Vec::new() }
+        let f16 = defines.iter().any(|d| matches!(d, Define::Type(_, DType::F16)));
+        Self { shader, entry, defines, f16, generated: Vec::new() }
     }
 
     pub fn with_generated(mut self, name: &'static str, code: String) -> Self {
@@ -108,8 +116,8 @@ impl KernelKey {
 
     /// The full WGSL text of this variant: header then the file.
     pub fn source(&self) -> Result<String> {
-        let body = shader_source(self.shader)
-            .ok_or_else(|| Error::Graph(format!("unknown shader '{}'", self.shader)))?;
+        let body =
+            shader_source(self.shader).ok_or_else(|| Error::Graph(format!("unknown shader '{}'", self.shader)))?;
         let mut s = String::new();
         if self.f16 {
             s.push_str("enable f16;\n");
@@ -125,9 +133,10 @@ impl KernelKey {
         for line in body.lines() {
             if let Some(name) = line.trim().strip_prefix("//!gen ") {
                 let name = name.trim();
-                let code = self.generated.iter().find(|(n, _)| *n == name).ok_or_else(|| {
-                    Error::Graph(format!("{}: no generated code for '//!gen {name}'", self.label()))
-                })?;
+                let code =
+                    self.generated.iter().find(|(n, _)| *n == name).ok_or_else(|| {
+                        Error::Graph(format!("{}: no generated code for '//!gen {name}'", self.label()))
+                    })?;
                 s.push_str(&code.1);
                 s.push('\n');
                 continue;
@@ -135,9 +144,8 @@ impl KernelKey {
             match line.trim().strip_prefix("//!include ") {
                 Some(inc) => {
                     let inc = inc.trim();
-                    let src = shader_source(inc).ok_or_else(|| {
-                        Error::Graph(format!("{}: unknown include '{inc}'", self.label()))
-                    })?;
+                    let src = shader_source(inc)
+                        .ok_or_else(|| Error::Graph(format!("{}: unknown include '{inc}'", self.label())))?;
                     s.push_str(src);
                 }
                 None => s.push_str(line),
