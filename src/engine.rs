@@ -22,6 +22,7 @@ use std::sync::Arc;
 use crate::device::{DeviceOptions, GpuContext};
 use crate::error::{Error, Result};
 use crate::graph::{Graph, Plan, TensorId};
+use crate::kernels::non_finite::count_non_finite;
 use crate::kernels::registry::KernelRegistry;
 use crate::model::backbone::{build_backbone, BackboneWeights};
 use crate::model::bev_encoder::{build_bev_encoder, EncoderFrameInputs, EncoderWeights};
@@ -30,7 +31,6 @@ use crate::model::keys::model_keys;
 use crate::model::planning_head::{
     self as head, build_planning_head, command_index, cumulative_trajectories, HeadWeights, NAVI_GATE_INPUT,
 };
-use crate::kernels::non_finite::count_non_finite;
 use crate::model::scene_state::SceneState;
 pub use crate::model::Precision;
 use crate::tensor::{DType, GpuTensor};

@@ -381,7 +381,12 @@ fn synthetic_frames(names: &[&str]) -> anyhow::Result<Vec<ssr_gpu::engine::Frame
 }
 
 /// `soak`: one engine, one session, synthetic frames 1-3 cycled within each scene.
-fn soak(dev: &DeviceArgs, weights: Option<PathBuf>, opts: &ssr_gpu::soak::SoakOptions, json: Option<PathBuf>) -> anyhow::Result<()> {
+fn soak(
+    dev: &DeviceArgs,
+    weights: Option<PathBuf>,
+    opts: &ssr_gpu::soak::SoakOptions,
+    json: Option<PathBuf>,
+) -> anyhow::Result<()> {
     use ssr_gpu::engine::{Engine, EngineOptions};
     let (weights, _tmp) = weights_or_synthetic(weights, false)?;
     let base = synthetic_frames(&["frame1", "frame2", "frame3"])?;
@@ -397,7 +402,10 @@ fn soak(dev: &DeviceArgs, weights: Option<PathBuf>, opts: &ssr_gpu::soak::SoakOp
         report.median_frame_ms,
         report.identical_checks,
         report.host_growth_bytes as f64 / (1 << 20) as f64,
-        report.gpu_growth_bytes.map_or("n/a (no allocator report on this backend)".into(), |g| format!("{:+.1} MiB", g as f64 / (1 << 20) as f64)),
+        report.gpu_growth_bytes.map_or("n/a (no allocator report on this backend)".into(), |g| format!(
+            "{:+.1} MiB",
+            g as f64 / (1 << 20) as f64
+        )),
     );
     if let Some(path) = json {
         ssr_gpu::io::atomic::write_atomic(&path, serde_json::to_string_pretty(&report)?.as_bytes())

@@ -388,7 +388,10 @@ pub fn write_weights_safetensors(recipe: &Recipe, path: &Path) -> Result<(), Str
     meta.insert("synthetic".to_string(), format!("{}; seed {}", recipe.generator, recipe.seed));
     crate::io::atomic::write_atomic_with(
         path,
-        |tmp| safetensors::tensor::serialize_to_file(views, Some(meta), tmp).map_err(|e| format!("{}: {e}", path.display())),
+        |tmp| {
+            safetensors::tensor::serialize_to_file(views, Some(meta), tmp)
+                .map_err(|e| format!("{}: {e}", path.display()))
+        },
         |e| format!("{}: {e}", path.display()),
     )
 }
@@ -414,7 +417,10 @@ pub fn write_frame_safetensors(frame: &FrameData, path: &Path) -> Result<(), Str
     meta.insert("scene_token".to_string(), frame.scene_token.clone());
     crate::io::atomic::write_atomic_with(
         path,
-        |tmp| safetensors::tensor::serialize_to_file(views, Some(meta), tmp).map_err(|e| format!("{}: {e}", path.display())),
+        |tmp| {
+            safetensors::tensor::serialize_to_file(views, Some(meta), tmp)
+                .map_err(|e| format!("{}: {e}", path.display()))
+        },
         |e| format!("{}: {e}", path.display()),
     )
 }

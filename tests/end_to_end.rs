@@ -287,7 +287,9 @@ fn cli_infer_rejects_bad_bundle() {
     assert!(!out.status.success());
     assert!(err.contains("all zeros") && err.contains("bad.safetensors"), "{err}");
     assert!(!err.contains("panicked"), "{err}");
-    let left: Vec<_> = std::fs::read_dir(dir.path().join("out")).map(|d| d.flatten().map(|e| e.file_name()).collect()).unwrap_or_default();
+    let left: Vec<_> = std::fs::read_dir(dir.path().join("out"))
+        .map(|d| d.flatten().map(|e| e.file_name()).collect())
+        .unwrap_or_default();
     assert!(left.is_empty(), "files left in --out: {left:?}");
 }
 

@@ -89,7 +89,8 @@ pub fn run_scene(
     std::fs::create_dir_all(out).map_err(|e| Error::io(format!("creating {}", out.display()), e))?;
     let jsonl_path = out.join("results.jsonl");
     // Committed (renamed into place) only after the last frame: a failed run leaves no results.jsonl.
-    let mut jsonl = AtomicFile::create(&jsonl_path).map_err(|e| Error::io(format!("creating {}", jsonl_path.display()), e))?;
+    let mut jsonl =
+        AtomicFile::create(&jsonl_path).map_err(|e| Error::io(format!("creating {}", jsonl_path.display()), e))?;
     let mut reports = Vec::with_capacity(scene.frames.len());
     let mut predictions = serde_json::Map::new();
     for (i, sf) in scene.frames.iter().enumerate() {

@@ -224,7 +224,8 @@ fn save(img: &RgbImage, path: &Path) -> Result<()> {
     let mut png = std::io::Cursor::new(Vec::new());
     img.write_to(&mut png, image::ImageFormat::Png)
         .map_err(|e| Error::InvalidInput(format!("encoding {}: {e}", path.display())))?;
-    crate::io::atomic::write_atomic(path, png.get_ref()).map_err(|e| Error::io(format!("writing {}", path.display()), e))
+    crate::io::atomic::write_atomic(path, png.get_ref())
+        .map_err(|e| Error::io(format!("writing {}", path.display()), e))
 }
 
 /// Write `<stem>.attention.png`, `<stem>.bev.png` and, with a front image, `<stem>.front.png`.
