@@ -354,7 +354,9 @@ fn weights_errors_name_the_file_and_the_tensor() {
     open().expect("the good file loads");
     let good = std::fs::read(&p).unwrap();
 
-    let mut cases: Vec<(&str, Box<dyn Fn()>, Vec<&str>)> = Vec::new();
+    // (what, how to damage the file, what the message must contain)
+    type Corruption = (&'static str, Box<dyn Fn()>, Vec<&'static str>);
+    let mut cases: Vec<Corruption> = Vec::new();
     let g = good.clone();
     let q = p.clone();
     cases.push(("truncated", Box::new(move || std::fs::write(&q, &g[..g.len() - 3]).unwrap()), vec!["truncated"]));
