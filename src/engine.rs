@@ -22,6 +22,7 @@ use std::sync::Arc;
 use crate::device::{DeviceOptions, GpuContext};
 use crate::error::{Error, Result};
 use crate::graph::{Graph, Plan, TensorId};
+use crate::kernels::non_finite::count_non_finite;
 use crate::kernels::registry::KernelRegistry;
 use crate::model::backbone::{build_backbone, BackboneWeights};
 use crate::model::bev_encoder::{build_bev_encoder, EncoderFrameInputs, EncoderWeights};
@@ -212,6 +213,10 @@ struct OutputNames {
     scene_tokens: String,
     token_attention: String,
     future_bev: Option<String>,
+    /// U32 [checked.len()]: NaN/±Inf count of each returned output (kernels::non_finite).
+    non_finite: String,
+    /// (name, element count) of the tensors the non-finite check covers, in its order.
+    checked: Vec<(String, usize)>,
 }
 
 /// One temporal stream of frames (one scene after another).
@@ -238,6 +243,12 @@ impl Session {
     /// Forget the temporal state (the next frame starts without history).
     pub fn reset(&mut self) {
         self.state.reset();
+    }
+
+    /// Whether a stored BEV is valid, i.e. the next frame of the same scene would use history.
+    /// False at the start, after [`Session::reset`] and after any failed frame.
+    pub fn has_history(&self) -> bool {
+        self.state.has_prev_bev
     }
 
     /// Number of queue submits made by this session's plans (one per frame).
@@ -279,6 +290,12 @@ impl Session {
             }
             Ok(g.name(t).to_string())
         };
+        // Every returned output is checked on the GPU; the host reads a few counts, not the tensors.
+        let mut checked_ids = vec![h.ego_fut_preds, enc.bev, h.scene_tokens, h.token_attention];
+        checked_ids.extend(fb);
+        g.set_stage("output_check");
+        let non_finite = count_non_finite(&mut g, "output_check.non_finite", &checked_ids)?;
+        let checked = checked_ids.iter().map(|&t| (g.name(t).to_string(), g.shape(t).iter().product())).collect();
         let names = OutputNames {
             bev: mark(&mut g, enc.bev)?,
             ego: mark(&mut g, h.ego_fut_preds)?,
@@ -288,6 +305,8 @@ impl Session {
                 Some(t) => Some(mark(&mut g, t)?),
                 None => None,
             },
+            non_finite: mark(&mut g, non_finite)?,
+            checked,
         };
         let mut dumps = Vec::new();
         for d in &e.dumps {
@@ -327,7 +346,10 @@ impl Session {
                 Ok(out)
             }
             Err(e) => {
+                // The failed submit may already have overwritten prev_bev (with NaN, or partly),
+                // so this session's next frame must not use it: drop the history.
                 self.state = saved;
+                self.state.reset();
                 Err(e)
             }
         }
@@ -356,6 +378,17 @@ impl Session {
             dumps.insert(dump.clone(), (shape.clone(), v));
         }
         let t = &mut run.tensors;
+        let counts = take(t, &n.non_finite)?;
+        let bad: Vec<String> = n
+            .checked
+            .iter()
+            .zip(&counts)
+            .filter(|(_, &c)| c != 0.0)
+            .map(|((name, len), c)| format!("{c} of {len} values of '{name}' are NaN or infinite"))
+            .collect();
+        if !bad.is_empty() {
+            return Err(Error::NonFiniteOutput(bad.join("; ")));
+        }
         let ego = take(t, &n.ego)?;
         let trajectories = cumulative_trajectories(&ego);
         let trajectory = trajectories[k_cmd * head::FUT_TS * 2..(k_cmd + 1) * head::FUT_TS * 2].to_vec();
@@ -382,7 +415,7 @@ fn take(t: &mut HashMap<String, Vec<f32>>, name: &str) -> Result<Vec<f32>> {
     t.remove(name).ok_or_else(|| Error::Graph(format!("output '{name}' missing from the run")))
 }
 
-/// Check a frame (io.md §2): lengths, finiteness, a valid one-hot command. Returns k_cmd.
+/// Check a frame (io.md §2): lengths, finiteness, a one-hot command. Returns k_cmd.
 pub fn validate(frame: &Frame) -> Result<usize> {
     let n: usize = IMG_SHAPE.iter().product();
     if frame.img.len() != n {
@@ -405,5 +438,16 @@ pub fn validate(frame: &Frame) -> Result<usize> {
     if let Some(i) = frame.can_bus.iter().position(|v| !v.is_finite()) {
         return Err(Error::InvalidInput(format!("can_bus[{i}] is {} (must be finite)", frame.can_bus[i])));
     }
-    command_index(&frame.command)
+    let k = command_index(&frame.command)?;
+    // Stricter than the model's "first nonzero entry" (ssr-head.md §2.3): anything but exactly one
+    // 1 and two 0s is a caller bug, and guessing a command for it could plan the wrong manoeuvre.
+    let ones = frame.command.iter().filter(|&&v| v == 1.0).count();
+    let zeros = frame.command.iter().filter(|&&v| v == 0.0).count();
+    if ones != 1 || zeros != 2 {
+        return Err(Error::InvalidInput(format!(
+            "command {:?} is not one-hot: expected exactly one 1 and two 0s in [right, left, straight]",
+            frame.command
+        )));
+    }
+    Ok(k)
 }

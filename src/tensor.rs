@@ -2,8 +2,6 @@
 
 use std::sync::Arc;
 
-use wgpu::util::DeviceExt;
-
 use crate::device::GpuContext;
 use crate::error::{Error, Result};
 
@@ -12,6 +10,9 @@ use crate::error::{Error, Result};
 pub enum DType {
     F32,
     F16,
+    /// Counts and flags written by kernels (e.g. the non-finite output check); on the host they
+    /// are converted to and from f32 like the float types (exact up to 2^24).
+    U32,
 }
 
 impl DType {
@@ -19,6 +20,7 @@ impl DType {
         match self {
             DType::F32 => 4,
             DType::F16 => 2,
+            DType::U32 => 4,
         }
     }
 
@@ -27,6 +29,7 @@ impl DType {
         match self {
             DType::F32 => "f32",
             DType::F16 => "f16",
+            DType::U32 => "u32",
         }
     }
 }
@@ -71,13 +74,7 @@ impl GpuTensor {
                 numel(shape)
             )));
         }
-        let bytes: Vec<u8> = match dtype {
-            DType::F32 => bytemuck::cast_slice(data).to_vec(),
-            DType::F16 => {
-                let h: Vec<half::f16> = data.iter().map(|&v| half::f16::from_f32(v)).collect();
-                bytemuck::cast_slice(&h).to_vec()
-            }
-        };
+        let bytes = encode(data, dtype);
         Self::from_bytes(ctx, label, shape, dtype, &bytes)
     }
 
@@ -91,15 +88,7 @@ impl GpuTensor {
             )));
         }
         check_binding_size(ctx, label, want as u64)?;
-        let mut padded = bytes.to_vec();
-        padded.resize(padded_bytes(bytes.len()) as usize, 0);
-        let buffer = ctx.scoped(&format!("allocating tensor '{label}'"), || {
-            ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                label: Some(label),
-                contents: &padded,
-                usage: STORAGE_USAGE,
-            })
-        })?;
+        let buffer = create_buffer_with_data(ctx, label, bytes, STORAGE_USAGE)?;
         Ok(Self { buffer: Arc::new(buffer), shape: shape.to_vec(), dtype })
     }
 
@@ -138,6 +127,7 @@ pub fn encode(data: &[f32], dtype: DType) -> Vec<u8> {
             let h: Vec<half::f16> = data.iter().map(|&v| half::f16::from_f32(v)).collect();
             bytemuck::cast_slice(&h).to_vec()
         }
+        DType::U32 => data.iter().flat_map(|&v| (v as u32).to_le_bytes()).collect(),
     }
 }
 
@@ -156,6 +146,7 @@ pub fn decode(bytes: &[u8], dtype: DType, n: usize) -> Vec<f32> {
         DType::F16 => {
             bytemuck::pod_collect_to_vec::<u8, half::f16>(&bytes[..n * 2]).into_iter().map(f32::from).collect()
         }
+        DType::U32 => bytemuck::pod_collect_to_vec::<u8, u32>(&bytes[..n * 4]).into_iter().map(|v| v as f32).collect(),
     }
 }
 
@@ -182,6 +173,29 @@ pub(crate) fn create_storage_buffer(ctx: &GpuContext, label: &str, bytes: u64) -
             usage: STORAGE_USAGE,
             mapped_at_creation: false,
         })
+    })
+}
+
+/// A buffer holding `contents` (zero-padded to [`padded_bytes`]). Not wgpu's `create_buffer_init`:
+/// that maps the new buffer and panics inside wgpu when the device is lost, while a plain create
+/// and a queue write report a lost device as an error.
+pub(crate) fn create_buffer_with_data(
+    ctx: &GpuContext,
+    label: &str,
+    contents: &[u8],
+    usage: wgpu::BufferUsages,
+) -> Result<wgpu::Buffer> {
+    let mut padded = contents.to_vec();
+    padded.resize(padded_bytes(contents.len()) as usize, 0);
+    ctx.scoped(&format!("allocating buffer '{label}' ({} bytes)", padded.len()), || {
+        let buffer = ctx.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(label),
+            size: padded.len() as u64,
+            usage: usage | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        ctx.queue.write_buffer(&buffer, 0, &padded);
+        buffer
     })
 }
 
@@ -225,13 +239,13 @@ pub(crate) fn map_read(ctx: &GpuContext, staging: &wgpu::Buffer, len: u64) -> Re
     ctx.wait(None)?;
     match rx.recv() {
         Ok(Ok(())) => {}
-        Ok(Err(e)) => return Err(Error::Device(format!("mapping the readback buffer failed: {e}"))),
-        Err(_) => return Err(Error::Device("readback mapping callback never ran".into())),
+        Ok(Err(e)) => return Err(ctx.lost_or(Error::Device(format!("mapping the readback buffer failed: {e}")))),
+        Err(_) => return Err(ctx.lost_or(Error::Device("readback mapping callback never ran".into()))),
     }
     let bytes = {
         let view = slice
             .get_mapped_range()
-            .map_err(|e| Error::Device(format!("reading the mapped readback buffer failed: {e}")))?;
+            .map_err(|e| ctx.lost_or(Error::Device(format!("reading the mapped readback buffer failed: {e}"))))?;
         view.to_vec()
     };
     staging.unmap();

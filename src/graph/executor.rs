@@ -10,7 +10,7 @@ use super::{Graph, OpKind, Storage, TensorId, TensorInfo};
 use crate::device::GpuContext;
 use crate::error::{Error, Result};
 use crate::kernels::registry::KernelRegistry;
-use crate::tensor::{self, create_storage_buffer, decode, encode, encode_for_write, padded_bytes};
+use crate::tensor::{self, create_storage_buffer, decode, encode, encode_for_write, padded_bytes, DType};
 
 /// Memory and work figures of a compiled plan.
 #[derive(Clone, Debug)]
@@ -136,14 +136,7 @@ impl Plan {
             }
         }
         param_bytes.resize(param_bytes.len().max(16).div_ceil(16) * 16, 0);
-        let params = ctx.scoped("uniform parameters", || {
-            use wgpu::util::DeviceExt;
-            ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                label: Some("op params"),
-                contents: &param_bytes,
-                usage: wgpu::BufferUsages::UNIFORM,
-            })
-        })?;
+        let params = tensor::create_buffer_with_data(ctx, "op params", &param_bytes, wgpu::BufferUsages::UNIFORM)?;
 
         // Pipelines and bind groups; consecutive dispatches of one stage share a compute pass.
         let mut steps: Vec<Step> = Vec::new();
@@ -295,7 +288,13 @@ impl Plan {
                 let b = &self.buffers[i];
                 if done.insert(Arc::as_ptr(b)) {
                     let n = (b.size() / t.dtype.size() as u64) as usize;
-                    ctx.queue.write_buffer(b, 0, &encode(&vec![value; n], t.dtype));
+                    // NaN converts to 0 as an integer, which is a plausible count: poison integer
+                    // tensors with all ones instead.
+                    let bytes = match t.dtype {
+                        DType::U32 => vec![0xff; n * 4],
+                        d => encode(&vec![value; n], d),
+                    };
+                    ctx.queue.write_buffer(b, 0, &bytes);
                 }
             }
         }

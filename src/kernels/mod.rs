@@ -6,6 +6,7 @@ pub mod conv2d;
 pub mod deformable;
 pub mod elementwise;
 pub mod matmul;
+pub mod non_finite;
 pub mod norm;
 pub mod permute;
 pub mod pool;

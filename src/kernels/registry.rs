@@ -23,6 +23,7 @@ fn shader_source(name: &str) -> Option<&'static str> {
         "max_pool" => include_str!("../../shaders/max_pool.wgsl"),
         "deformable_sampling" => include_str!("../../shaders/deformable_sampling.wgsl"),
         "attention" => include_str!("../../shaders/attention.wgsl"),
+        "non_finite" => include_str!("../../shaders/non_finite.wgsl"),
         _ => return None,
     })
 }
@@ -224,9 +225,7 @@ impl KernelRegistry {
         if let Some(dir) = file.parent() {
             std::fs::create_dir_all(dir)?;
         }
-        let tmp = file.with_extension(format!("tmp{}", std::process::id()));
-        std::fs::write(&tmp, &data)?;
-        std::fs::rename(&tmp, file)?;
+        crate::io::atomic::write_atomic(file, &data)?;
         Ok(data.len())
     }
 
