@@ -5,7 +5,7 @@
 # FUZZ_TOOLCHAIN=stable and it runs the stable compiler with RUSTC_BOOTSTRAP=1.
 # New corpus inputs go to fuzz/corpus/TARGET (not committed); the committed seeds in
 # fuzz/seeds/TARGET are read too. A crash is written to fuzz/artifacts/TARGET/; replay it with
-# `cargo +nightly fuzz run TARGET FILE`, then add it to tests/fuzz_cases/TARGET/ (docs/fuzzing-results.md).
+# `cargo +nightly fuzz run TARGET FILE`, then add it to tests/fuzz_cases/TARGET/ (docs/fuzzing.md).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 target="${1:?usage: scripts/fuzz.sh TARGET SECONDS [libFuzzer flags]}"

@@ -28,6 +28,20 @@ pub use safetensors::Dtype;
 /// What the user should do about a bad weights file.
 pub const CONVERT_HINT: &str = "convert the released .pth checkpoint with tools/convert_checkpoint.py";
 
+impl WeightsError {
+    /// The message without the advice on converting the checkpoint, for safetensors files that
+    /// are not weights (frame bundles share the container, and the caller gives its own advice).
+    pub fn container_message(&self) -> String {
+        let m = self.to_string();
+        for tail in [format!("; re-copy the file or {CONVERT_HINT}"), format!("; {CONVERT_HINT}")] {
+            if let Some(head) = m.strip_suffix(&tail) {
+                return head.to_string();
+            }
+        }
+        m
+    }
+}
+
 /// Largest header the safetensors format allows (same limit as the `safetensors` crate).
 pub const MAX_HEADER_SIZE: u64 = 100_000_000;
 

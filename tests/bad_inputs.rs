@@ -160,9 +160,13 @@ fn frame_bundle_errors_name_the_file_and_the_tensor() {
     write_frame_bundle(&p, &good).unwrap();
     let bytes = std::fs::read(&p).unwrap();
     std::fs::write(&p, &bytes[..bytes.len() / 2]).unwrap();
-    expect_bad(&p, &["truncated"]);
-    std::fs::write(&p, b"{\"img\": 1}").unwrap();
-    expect_bad(&p, &[]);
+    // Container errors give bundle advice, not the weights loader's checkpoint advice.
+    for msg in [expect_bad(&p, &["truncated", "re-export the bundle"]), {
+        std::fs::write(&p, b"{\"img\": 1}").unwrap();
+        expect_bad(&p, &["re-export the bundle"])
+    }] {
+        assert!(!msg.contains("convert_checkpoint"), "weights advice in a bundle error: {msg}");
+    }
     tried += 2;
     eprintln!("{tried} bad frame bundles rejected");
 }

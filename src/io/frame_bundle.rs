@@ -16,6 +16,11 @@ fn bad(path: &Path, msg: String) -> Error {
     Error::InvalidInput(format!("frame bundle {}: {msg}", path.display()))
 }
 
+/// A container error of a bundle: the loader's message, with bundle advice instead of weights advice.
+fn bad_container(path: &Path, e: crate::weights::WeightsError) -> Error {
+    bad(path, format!("{}; re-export the bundle (format: io.md §2)", e.container_message()))
+}
+
 fn floats(path: &Path, v: &WeightView<'_>, shape: &[usize], allow_f64: bool) -> Result<Vec<f64>> {
     if v.shape != shape {
         return Err(bad(path, format!("tensor '{}' has shape {:?}, expected {shape:?}", v.name, v.shape)));
@@ -37,13 +42,13 @@ fn floats(path: &Path, v: &WeightView<'_>, shape: &[usize], allow_f64: bool) -> 
 /// Read one frame bundle: shapes and dtypes, then the checks of [`crate::engine::validate`]
 /// (finite values, a one-hot command); every error names the file.
 pub fn read_frame_bundle(path: &Path) -> Result<Frame> {
-    let w = Weights::open_unchecked(path).map_err(|e| bad(path, e.to_string()))?;
+    let w = Weights::open_unchecked(path).map_err(|e| bad_container(path, e))?;
     frame_from_bundle(path, &w)
 }
 
 /// [`read_frame_bundle`] on the bytes of a bundle already in memory; `label` names it in errors.
 pub fn parse_frame_bundle(label: &Path, bytes: Vec<u8>) -> Result<Frame> {
-    let w = Weights::from_bytes_unchecked(label, bytes).map_err(|e| bad(label, e.to_string()))?;
+    let w = Weights::from_bytes_unchecked(label, bytes).map_err(|e| bad_container(label, e))?;
     frame_from_bundle(label, &w)
 }
 
