@@ -369,13 +369,7 @@ fn synthetic_frames(names: &[&str]) -> anyhow::Result<Vec<ssr_gpu::engine::Frame
         .filter(|f| names.contains(&f.name.as_str()))
         .map(|f| {
             let d = ssr_gpu::synthetic::generate_frame(f, recipe.seed).map_err(|e| anyhow::anyhow!(e))?;
-            Ok(ssr_gpu::engine::Frame {
-                img: d.img,
-                lidar2img: d.lidar2img,
-                can_bus: d.can_bus,
-                command: d.command,
-                scene_token: Some(d.scene_token),
-            })
+            Ok(ssr_gpu::engine::Frame::from(d))
         })
         .collect()
 }

@@ -324,6 +324,19 @@ pub struct FrameData {
     pub img: Vec<f32>,
 }
 
+/// A generated frame as model input, in its own scene (its `scene_token`).
+impl From<FrameData> for crate::engine::Frame {
+    fn from(d: FrameData) -> Self {
+        crate::engine::Frame {
+            img: d.img,
+            lidar2img: d.lidar2img,
+            can_bus: d.can_bus,
+            command: d.command,
+            scene_token: Some(d.scene_token),
+        }
+    }
+}
+
 pub fn generate_frame(frame: &FrameRecipe, seed: u64) -> Result<FrameData, String> {
     let err = |m: &str| format!("frame {}: {m}", frame.name);
     if frame.lidar2img.len() != 6 {

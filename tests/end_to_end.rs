@@ -34,13 +34,7 @@ impl Case {
     }
     fn frame(&self, name: &str) -> Frame {
         let f = generate_frame(self.recipe.frame(name).unwrap(), self.recipe.seed).unwrap();
-        Frame {
-            img: f.img,
-            lidar2img: f.lidar2img,
-            can_bus: f.can_bus,
-            command: f.command,
-            scene_token: Some(f.scene_token),
-        }
+        Frame::from(f)
     }
 }
 

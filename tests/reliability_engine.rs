@@ -39,13 +39,7 @@ struct Shared {
 impl Shared {
     fn frame(&self, name: &str) -> Frame {
         let f = generate_frame(self.recipe.frame(name).unwrap(), self.recipe.seed).unwrap();
-        Frame {
-            img: f.img,
-            lidar2img: f.lidar2img,
-            can_bus: f.can_bus,
-            command: f.command,
-            scene_token: Some(f.scene_token),
-        }
+        Frame::from(f)
     }
 }
 
@@ -57,13 +51,7 @@ fn shared() -> &'static Shared {
         let weights = dir.path().join("weights.safetensors");
         write_weights_safetensors(&recipe, &weights).unwrap();
         let f = generate_frame(recipe.frame("frame1").unwrap(), recipe.seed).unwrap();
-        let frame1 = Frame {
-            img: f.img,
-            lidar2img: f.lidar2img,
-            can_bus: f.can_bus,
-            command: f.command,
-            scene_token: Some(f.scene_token),
-        };
+        let frame1 = Frame::from(f);
 
         let t = Instant::now();
         let first = Engine::new(&weights, EngineOptions::default()).unwrap();
