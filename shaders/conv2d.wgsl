@@ -119,12 +119,8 @@ fn main(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wg:
         }
         workgroupBarrier();
 
-        for (var kk = 0u; kk < BK; kk++) {
-            let a_row = (kk * BM + lid.y * TM) / 4u;
-            let b_row = (kk * BN + lid.x * TN) / 4u;
-            // acc_i_j += a_i * b_j over the block (generated).
-            //!gen acc_step
-        }
+        // acc_i_j += Σ_k a_tile[k][i] · b_tile[k][j] over the BK values of k, unrolled (generated).
+        //!gen acc_step
         workgroupBarrier();
     }
 

@@ -67,6 +67,9 @@ impl BackendChoice {
 pub struct Capabilities {
     pub shader_f16: bool,
     pub subgroups: bool,
+    /// The subgroup size where the adapter has subgroups of one fixed size (lavapipe: 8, the
+    /// width of its SIMD vectors); None where it has none or where the size may vary.
+    pub fixed_subgroup_size: Option<u32>,
     pub timestamps: bool,
     /// Timestamp writes between dispatches of one pass (per-op/per-stage timing).
     pub timestamps_inside_passes: bool,
@@ -359,6 +362,10 @@ impl GpuContext {
         let caps = Capabilities {
             shader_f16: features.contains(wgpu::Features::SHADER_F16),
             subgroups: features.contains(wgpu::Features::SUBGROUP),
+            fixed_subgroup_size: (features.contains(wgpu::Features::SUBGROUP)
+                && info.subgroup_min_size == info.subgroup_max_size
+                && info.subgroup_min_size > 0)
+                .then_some(info.subgroup_min_size),
             timestamps: features.contains(wgpu::Features::TIMESTAMP_QUERY),
             timestamps_inside_passes: features
                 .contains(wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES),

@@ -118,6 +118,9 @@ pub struct Graph {
     /// Whether f16 kernels may be used.
     pub shader_f16: bool,
     pub max_workgroups_per_dim: u32,
+    /// [`crate::device::Capabilities::fixed_subgroup_size`], on CPU adapters only (see
+    /// [`Graph::uniform_rows`]).
+    pub cpu_subgroup_size: Option<u32>,
 }
 
 impl Graph {
@@ -129,7 +132,16 @@ impl Graph {
             class: ctx.class,
             shader_f16: ctx.caps.shader_f16,
             max_workgroups_per_dim: ctx.caps.max_compute_workgroups_per_dimension,
+            cpu_subgroup_size: ctx.caps.fixed_subgroup_size.filter(|_| ctx.class == AdapterClass::Cpu),
         }
+    }
+
+    /// Whether a register-tiled kernel (matmul, conv2d) with these tiles may treat its A-tile row
+    /// offset as uniform per subgroup: true where each row of the workgroup (BN / TN invocations)
+    /// is a whole number of subgroups. Only CPU adapters qualify: there a subgroup is a SIMD vector
+    /// of consecutive invocations (lavapipe: 8), which Vulkan does not promise in general.
+    pub fn uniform_rows(&self, t: &crate::kernels::matmul::Tiles) -> bool {
+        self.cpu_subgroup_size.is_some_and(|s| (t.bn / t.tn) % s == 0)
     }
 
     fn add(&mut self, name: &str, shape: &[usize], dtype: DType, storage: Storage) -> TensorId {

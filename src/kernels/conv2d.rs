@@ -245,7 +245,7 @@ pub fn conv2d(
         // Partial sums of a K split stay f32 whatever the output type.
         let out = if last { y } else { g.tensor(&format!("{label} (K {kb}..{ke})"), &out_shape, DType::F32) };
         let res_dtype = prev.map_or(DType::F32, |r| g.dtype(r));
-        let (row_decl, acc_decl, a_load, acc_step, acc_store) = generated_code(&tiles);
+        let (row_decl, acc_decl, a_load, acc_step, acc_store) = generated_code(&tiles, g.uniform_rows(&tiles));
         let mut defines = tiles.defines();
         defines.extend([
             Define::U32("KH", opts.kh as u32),
@@ -301,17 +301,17 @@ pub fn conv2d(
 }
 
 /// Straight-line code for the `//!gen` markers of `shaders/conv2d.wgsl`: per-row state
-/// (`row_decl`), accumulators (`acc_decl`), the im2col loads of one K step (`a_load`), the FMA
-/// block of one k (`acc_step`) and the epilogue stores (`acc_store`). Named variables instead of
+/// (`row_decl`), accumulators (`acc_decl`), the im2col loads of one K step (`a_load`), the unrolled
+/// FMA block of one K step (`acc_step`, shared with the matmul) and the epilogue stores (`acc_store`). Named variables instead of
 /// loop-indexed private arrays, which lavapipe lowers to per-lane gathers/scatters.
-fn generated_code(t: &Tiles) -> (String, String, String, String, String) {
+fn generated_code(t: &Tiles, uniform_rows: bool) -> (String, String, String, String, String) {
     use std::fmt::Write as _;
     let threads = (t.bm / t.tm) * (t.bn / t.tn);
     let a_loads = t.bm * t.bk / threads;
     let row_step = threads / t.bk;
     let tn4 = t.tn / 4;
-    let (mut rows, mut decl, mut load, mut step, mut store) =
-        (String::new(), String::new(), String::new(), String::new(), String::new());
+    let (mut rows, mut decl, mut load, mut store) =
+        (String::new(), crate::kernels::matmul::tile_bases_code(t, uniform_rows), String::new(), String::new());
     for l in 0..a_loads {
         let off = l * row_step;
         let _ = writeln!(rows, "    let gr_{l} = row0 + r_a + {off}u;");
@@ -328,19 +328,7 @@ fn generated_code(t: &Tiles) -> (String, String, String, String, String) {
             let _ = writeln!(store, "    store4(r0 + {i}u, c0 + {}u, acc_{i}_{j});", 4 * j);
         }
     }
-    for j in 0..tn4 {
-        let _ = writeln!(step, "            let b_{j} = b_tile[b_row + {j}u];");
-    }
-    for q in 0..t.tm / 4 {
-        let _ = writeln!(step, "            let a4_{q} = a_tile[a_row + {q}u];");
-    }
-    const LANE: [&str; 4] = ["x", "y", "z", "w"];
-    for i in 0..t.tm {
-        let _ = writeln!(step, "            let a_{i} = vec4<f32>(a4_{}.{});", i / 4, LANE[(i % 4) as usize]);
-        for j in 0..tn4 {
-            let _ = writeln!(step, "            acc_{i}_{j} = fma(a_{i}, b_{j}, acc_{i}_{j});");
-        }
-    }
+    let step = crate::kernels::matmul::k_step_code(t);
     (rows, decl, load, step, store)
 }
 

@@ -293,8 +293,9 @@ fn matmul_into(
         Define::Type("C_T", g.dtype(c)),
     ]);
     let key = KernelKey::new("matmul", "main", defines);
-    let (decl, step, store) = register_tile_code(tiles.tm, tiles.tn);
+    let (decl, step, store) = register_tile_code(&tiles, g.uniform_rows(&tiles));
     let key = key.with_generated("acc_decl", decl).with_generated("acc_step", step).with_generated("acc_store", store);
+
     let params = Params::new()
         .usize(m)
         .usize(n)
@@ -320,32 +321,63 @@ fn matmul_into(
 }
 
 /// Straight-line code for a TM x TN register block held in named vec4 accumulators
-/// (`acc_<i>_<j>` covers row i, columns 4j..4j+3): declarations, one k-step, and the stores.
-/// Shared with the convolution kernel, which uses the same register tile.
-pub fn register_tile_code(tm: u32, tn: u32) -> (String, String, String) {
+/// (`acc_<i>_<j>` covers row i, columns 4j..4j+3): declarations (with [`tile_bases_code`]), the
+/// FMA block of one whole K step (all BK values of k), and the stores. Shared with the convolution
+/// kernel, which uses the same register tile and workgroup-memory layout.
+pub fn register_tile_code(t: &Tiles, uniform_rows: bool) -> (String, String, String) {
     use std::fmt::Write as _;
-    let tn4 = tn / 4;
-    let (mut decl, mut step, mut store) = (String::new(), String::new(), String::new());
-    for i in 0..tm {
-        for j in 0..tn4 {
+    let (mut decl, mut store) = (tile_bases_code(t, uniform_rows), String::new());
+    for i in 0..t.tm {
+        for j in 0..t.tn / 4 {
             let _ = writeln!(decl, "    var acc_{i}_{j} = vec4<f32>(0.0);");
             let _ = writeln!(store, "    store4(c_base, r0 + {i}u, c0 + {}u, acc_{i}_{j});", 4 * j);
         }
     }
-    for j in 0..tn4 {
-        let _ = writeln!(step, "            let b_{j} = b_tile[b_row + {j}u];");
-    }
-    for i4 in 0..tm / 4 {
-        let _ = writeln!(step, "            let a4_{i4} = a_tile[a_row + {i4}u];");
-    }
+    (decl, k_step_code(t), store)
+}
+
+/// `a_r` / `b_r`: the invocation's first vec4 of an `a_tile` / `b_tile` row. With `uniform_rows`
+/// (see [`crate::graph::Graph::uniform_rows`]: a row of the workgroup is exactly one subgroup) `a_r`
+/// is taken through `subgroupBroadcastFirst`, which tells the compiler it is the same for every
+/// lane: lavapipe then reads each A value once for all 8 lanes of its SIMD vector (a scalar load and
+/// a broadcast) instead of one lane at a time (docs/perf.md).
+pub fn tile_bases_code(t: &Tiles, uniform_rows: bool) -> String {
+    let a_r = format!("lid.y * {}u", t.tm / 4);
+    let a_r = if uniform_rows { format!("subgroupBroadcastFirst({a_r})") } else { a_r };
+    format!("    let a_r = {a_r};\n    let b_r = lid.x * {}u;\n", t.tn / 4)
+}
+
+/// The FMA block of one K step over the BK k values of the tiles in workgroup memory
+/// (`a_tile[k][m / 4]`, `b_tile[k][n / 4]`; `a_r` / `b_r` are the invocation's first vec4 of a
+/// row). The k loop is unrolled and each accumulator takes its BK products as one nested `fma`
+/// chain, in k order (the same operations, in the same order, as a loop of `acc = fma(a, b, acc)`,
+/// so results are unchanged): lavapipe keeps loop-carried variables in memory and blends every
+/// write with the execution mask, so one write per accumulator per K step instead of BK writes
+/// removes most of the inner loop's loads, blends and stores (docs/perf.md).
+pub fn k_step_code(t: &Tiles) -> String {
+    use std::fmt::Write as _;
     const LANE: [&str; 4] = ["x", "y", "z", "w"];
-    for i in 0..tm {
-        let _ = writeln!(step, "            let a_{i} = vec4<f32>(a4_{}.{});", i / 4, LANE[(i % 4) as usize]);
+    let (tm4, tn4) = (t.tm / 4, t.tn / 4);
+    let mut step = String::new();
+    for kk in 0..t.bk {
         for j in 0..tn4 {
-            let _ = writeln!(step, "            acc_{i}_{j} = fma(a_{i}, b_{j}, acc_{i}_{j});");
+            let _ = writeln!(step, "        let b_{j}_{kk} = b_tile[b_r + {}u];", kk * t.bn / 4 + j);
+        }
+        for q in 0..tm4 {
+            let _ = writeln!(step, "        let a4_{q}_{kk} = a_tile[a_r + {}u];", kk * t.bm / 4 + q);
         }
     }
-    (decl, step, store)
+    for i in 0..t.tm {
+        let (q, lane) = (i / 4, LANE[(i % 4) as usize]);
+        for j in 0..tn4 {
+            let mut e = format!("acc_{i}_{j}");
+            for kk in 0..t.bk {
+                e = format!("fma(vec4<f32>(a4_{q}_{kk}.{lane}), b_{j}_{kk}, {e})");
+            }
+            let _ = writeln!(step, "        acc_{i}_{j} = {e};");
+        }
+    }
+    step
 }
 
 /// CPU reference: the same function in f64 accumulation. `a` is [batch, m, k], `b` per layout
