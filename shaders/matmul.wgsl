@@ -105,11 +105,11 @@ fn main(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wg:
 }
 
 // Epilogue of one output element: bias, activation, residual, bounds.
-fn store1(base: u32, r: u32, col: u32, x: f32) {
+fn store1(base: u32, r: u32, col: u32, x: f32, b: f32) {
     if (r < p.m && col < p.n) {
         var v = x;
         if (HAS_BIAS) {
-            v += bias[col];
+            v += b;
         }
         v = activate(v, ACT);
         let o = base + r * p.n + col;
@@ -120,9 +120,26 @@ fn store1(base: u32, r: u32, col: u32, x: f32) {
     }
 }
 
-fn store4(base: u32, r: u32, col: u32, v: vec4<f32>) {
-    store1(base, r, col, v.x);
-    store1(base, r, col + 1u, v.y);
-    store1(base, r, col + 2u, v.z);
-    store1(base, r, col + 3u, v.w);
+fn store4(base: u32, r: u32, col: u32, v: vec4<f32>, b: vec4<f32>) {
+    store1(base, r, col, v.x, b.x);
+    store1(base, r, col + 1u, v.y, b.y);
+    store1(base, r, col + 2u, v.z, b.z);
+    store1(base, r, col + 3u, v.w, b.w);
+}
+
+// Bias of columns col..col+3 (0 past N, or without a bias). The generated epilogue loads it once
+// per column of the block, not once per element: on a CPU rasteriser every per-lane load is a
+// loop over the SIMD lanes.
+fn bias4(col: u32) -> vec4<f32> {
+    if (!HAS_BIAS) {
+        return vec4<f32>(0.0);
+    }
+    return vec4<f32>(bias_at(col), bias_at(col + 1u), bias_at(col + 2u), bias_at(col + 3u));
+}
+
+fn bias_at(col: u32) -> f32 {
+    if (col < p.n) {
+        return bias[col];
+    }
+    return 0.0;
 }

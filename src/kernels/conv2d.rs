@@ -310,8 +310,9 @@ fn generated_code(t: &Tiles, uniform_rows: bool) -> (String, String, String, Str
     let a_loads = t.bm * t.bk / threads;
     let row_step = threads / t.bk;
     let tn4 = t.tn / 4;
+    use crate::kernels::matmul::{bias_loads_code, tile_bases_code};
     let (mut rows, mut decl, mut load, mut store) =
-        (String::new(), crate::kernels::matmul::tile_bases_code(t, uniform_rows), String::new(), String::new());
+        (String::new(), tile_bases_code(t, uniform_rows), String::new(), bias_loads_code(t));
     for l in 0..a_loads {
         let off = l * row_step;
         let _ = writeln!(rows, "    let gr_{l} = row0 + r_a + {off}u;");
@@ -325,7 +326,7 @@ fn generated_code(t: &Tiles, uniform_rows: bool) -> (String, String, String, Str
     for i in 0..t.tm {
         for j in 0..tn4 {
             let _ = writeln!(decl, "    var acc_{i}_{j} = vec4<f32>(0.0);");
-            let _ = writeln!(store, "    store4(r0 + {i}u, c0 + {}u, acc_{i}_{j});", 4 * j);
+            let _ = writeln!(store, "    store4(r0 + {i}u, c0 + {}u, acc_{i}_{j}, bias_{j});", 4 * j);
         }
     }
     let step = crate::kernels::matmul::k_step_code(t);

@@ -326,14 +326,19 @@ fn matmul_into(
 /// kernel, which uses the same register tile and workgroup-memory layout.
 pub fn register_tile_code(t: &Tiles, uniform_rows: bool) -> (String, String, String) {
     use std::fmt::Write as _;
-    let (mut decl, mut store) = (tile_bases_code(t, uniform_rows), String::new());
+    let (mut decl, mut store) = (tile_bases_code(t, uniform_rows), bias_loads_code(t));
     for i in 0..t.tm {
         for j in 0..t.tn / 4 {
             let _ = writeln!(decl, "    var acc_{i}_{j} = vec4<f32>(0.0);");
-            let _ = writeln!(store, "    store4(c_base, r0 + {i}u, c0 + {}u, acc_{i}_{j});", 4 * j);
+            let _ = writeln!(store, "    store4(c_base, r0 + {i}u, c0 + {}u, acc_{i}_{j}, bias_{j});", 4 * j);
         }
     }
     (decl, k_step_code(t), store)
+}
+
+/// `bias_<j>`: the bias of the block's columns 4j..4j+3, loaded once for all TM rows.
+pub fn bias_loads_code(t: &Tiles) -> String {
+    (0..t.tn / 4).map(|j| format!("    let bias_{j} = bias4(c0 + {}u);\n", 4 * j)).collect()
 }
 
 /// `a_r` / `b_r`: the invocation's first vec4 of an `a_tile` / `b_tile` row. With `uniform_rows`
