@@ -42,6 +42,16 @@ pub struct BenchReport {
     /// Pipelines compiled during the run, and their total compile time (part of the first frame).
     pub pipelines_compiled: usize,
     pub pipeline_compile_ms: f64,
+    /// Bytes of driver pipeline cache loaded from disk at engine start (0: cold start).
+    pub pipeline_cache_loaded_bytes: usize,
+    /// The pipeline cache file (None: disk cache off, or a backend without one).
+    pub pipeline_cache_file: Option<String>,
+    /// Tiles per shape class in use: (class, tiles).
+    pub tiles: Vec<(String, String)>,
+    /// Where the tile table came from: defaults, cache (file) or fresh tune (seconds).
+    pub tile_source: String,
+    /// Time of a fresh tune inside engine_build_ms (0 unless tuned in this run).
+    pub tune_ms: f64,
     /// The slowest pipeline compiles: (kernel label, ms), slowest first.
     pub slowest_compiles: Vec<(String, f64)>,
     pub frames: usize,
@@ -138,6 +148,14 @@ pub fn run(engine: &Engine, frames: &[Frame], opts: &BenchOptions, engine_build_
         pipelines_compiled: compiles.len(),
         pipeline_compile_ms: compiles.iter().map(|c| c.1).sum(),
         slowest_compiles: compiles.into_iter().take(3).collect(),
+        pipeline_cache_loaded_bytes: engine.pipeline_cache_loaded_bytes(),
+        pipeline_cache_file: engine.pipeline_cache_file().map(|p| p.display().to_string()),
+        tiles: engine.tile_table().rows(),
+        tile_source: engine.tile_source().to_string(),
+        tune_ms: match engine.tile_source() {
+            crate::engine::TileSource::Tuned { seconds } => seconds * 1e3,
+            _ => 0.0,
+        },
         frames: wall.len(),
         median_ms,
         p90_ms: percentile(&wall, 0.9),
@@ -165,6 +183,14 @@ impl BenchReport {
             self.pipeline_compile_ms,
             self.slowest_compiles.iter().map(|(l, t)| format!("{l} {t:.0} ms")).collect::<Vec<_>>().join(", ")
         );
+        let cache = match (&self.pipeline_cache_file, self.pipeline_cache_loaded_bytes) {
+            (None, _) => "off".to_string(),
+            (Some(f), 0) => format!("cold start (nothing loaded; saving to {f})"),
+            (Some(f), n) => format!("warm start ({n} bytes loaded from {f})"),
+        };
+        let _ = writeln!(s, "pipeline cache: {cache}");
+        let tiles: Vec<String> = self.tiles.iter().map(|(c, t)| format!("{c}: {t}")).collect();
+        let _ = writeln!(s, "tiles ({}): {}", self.tile_source, tiles.join("; "));
         let _ = writeln!(
             s,
             "{} frames: median {:.2} ms, p90 {:.2} ms, {:.2} FPS, {:.1} GFLOP/frame ({:.2} GFLOP/s)",

@@ -16,14 +16,16 @@
 //! ```
 
 use std::collections::HashMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use crate::device::{DeviceOptions, GpuContext};
 use crate::error::{Error, Result};
 use crate::graph::{Graph, Plan, TensorId};
 use crate::kernels::non_finite::count_non_finite;
-use crate::kernels::registry::KernelRegistry;
+use crate::kernels::registry::{default_cache_dir, KernelRegistry};
+use crate::kernels::tuning::{load_or_tune, TileTable, TuneOptions, TuneReport};
+pub use crate::kernels::tuning::{Autotune, TileSource};
 use crate::model::backbone::{build_backbone, BackboneWeights};
 use crate::model::bev_encoder::{build_bev_encoder, EncoderFrameInputs, EncoderWeights};
 use crate::model::future_predictor::{build_future_predictor, command_onehot, FfpWeights, COMMAND_ONEHOT_INPUT};
@@ -66,6 +68,32 @@ pub struct EngineOptions {
     /// f32 (default) or f16 weights and backbone activations ([`Precision`]); f16 needs an
     /// adapter with SHADER_F16 (else [`Error::MissingFeature`] at build).
     pub precision: Precision,
+    /// Where the driver pipeline cache and the tile tuning result are kept between runs.
+    pub cache: CacheDir,
+    /// Tile table: hand-picked defaults (default), cached tuning result, or a fresh tune.
+    pub autotune: Autotune,
+}
+
+/// Location of the engine's on-disk caches.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub enum CacheDir {
+    /// [`default_cache_dir`]: `$SSR_GPU_CACHE_DIR`, else `$XDG_CACHE_HOME/ssr-gpu`, else
+    /// `~/.cache/ssr-gpu` (none of them set: no disk cache).
+    #[default]
+    Default,
+    Dir(PathBuf),
+    /// Nothing read or written: every start compiles cold (and a tune is not kept).
+    Off,
+}
+
+impl CacheDir {
+    pub fn resolve(&self) -> Option<PathBuf> {
+        match self {
+            CacheDir::Default => default_cache_dir(),
+            CacheDir::Dir(d) => Some(d.clone()),
+            CacheDir::Off => None,
+        }
+    }
 }
 
 /// One frame of model input (io.md §2).
@@ -119,6 +147,9 @@ struct Inner {
     ffp: Option<FfpWeights>,
     dumps: Vec<String>,
     precision: Precision,
+    tiles: Arc<TileTable>,
+    tile_source: TileSource,
+    tune_report: Option<TuneReport>,
 }
 
 /// Device, pipelines and weights, shared by all sessions.
@@ -156,7 +187,13 @@ impl Engine {
         }
         let ctx = GpuContext::new(&opts.device)?;
         opts.precision.check_supported(&ctx.caps, &ctx.adapter_info.name)?;
-        let registry = KernelRegistry::new(&ctx);
+        let cache_dir = opts.cache.resolve();
+        let registry = match &cache_dir {
+            Some(d) => KernelRegistry::with_disk_cache(&ctx, d),
+            None => KernelRegistry::new(&ctx),
+        };
+        let (tiles, tile_source, tune_report) =
+            load_or_tune(&ctx, &registry, opts.autotune, cache_dir.as_deref(), &TuneOptions::for_class(ctx.class))?;
         let backbone = BackboneWeights::load_as(&ctx, w, opts.precision)?;
         let encoder = EncoderWeights::load_as(&ctx, w, opts.precision)?;
         let head = HeadWeights::load(&ctx, w)?;
@@ -165,7 +202,51 @@ impl Engine {
         let mut dumps = opts.dumps.clone();
         dumps.dedup();
         let precision = opts.precision;
-        Ok(Engine { inner: Arc::new(Inner { ctx, registry, backbone, encoder, head, ffp, dumps, precision }) })
+        let inner = Inner {
+            ctx,
+            registry,
+            backbone,
+            encoder,
+            head,
+            ffp,
+            dumps,
+            precision,
+            tiles: Arc::new(tiles),
+            tile_source,
+            tune_report,
+        };
+        Ok(Engine { inner: Arc::new(inner) })
+    }
+
+    /// Bytes of driver pipeline cache loaded from disk at start (0: a cold start).
+    pub fn pipeline_cache_loaded_bytes(&self) -> usize {
+        self.inner.registry.loaded_cache_bytes()
+    }
+
+    /// The pipeline cache file (None when the disk cache is off or the backend has none).
+    pub fn pipeline_cache_file(&self) -> Option<&Path> {
+        self.inner.registry.cache_file()
+    }
+
+    /// Persist the driver pipeline cache now (sessions do this after compiling a plan). Returns
+    /// the bytes written (0: nothing to persist).
+    pub fn save_pipeline_cache(&self) -> std::io::Result<usize> {
+        self.inner.registry.save_cache()
+    }
+
+    /// The tiles per shape class this engine's graphs use.
+    pub fn tile_table(&self) -> &TileTable {
+        &self.inner.tiles
+    }
+
+    /// Where the tile table came from.
+    pub fn tile_source(&self) -> &TileSource {
+        &self.inner.tile_source
+    }
+
+    /// The tuning measurements behind the table (None with defaults).
+    pub fn tune_report(&self) -> Option<&TuneReport> {
+        self.inner.tune_report.as_ref()
     }
 
     pub fn context(&self) -> &GpuContext {
@@ -270,6 +351,7 @@ impl Session {
     fn build(&self, history: bool) -> Result<FramePlan> {
         let e = &*self.engine;
         let mut g = Graph::new(&e.ctx);
+        g.set_tile_table(e.tiles.clone());
         g.set_stage("backbone");
         let img = g.input(IMG_INPUT, &IMG_SHAPE, DType::F32);
         let feats = build_backbone(&mut g, &e.backbone, img)?;
@@ -327,6 +409,11 @@ impl Session {
             dumps.push((mark(&mut g, t)?, d.clone(), shape));
         }
         let mut plan = g.compile(&e.ctx, &e.registry)?;
+        // The next start can skip these compiles; a cache that cannot be written costs only that.
+        if let Err(err) = e.registry.save_cache() {
+            let file = e.registry.cache_file().map_or_else(String::new, |f| format!(" to {}", f.display()));
+            eprintln!("warning: could not save the pipeline cache{file}: {err}");
+        }
         if self.profiling {
             plan.enable_profiling(&e.ctx);
         }

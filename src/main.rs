@@ -7,7 +7,7 @@ use std::process::ExitCode;
 use clap::{Args, Parser, Subcommand};
 
 use ssr_gpu::device::{self, BackendChoice, DeviceOptions, GpuContext};
-use ssr_gpu::engine::Precision;
+use ssr_gpu::engine::{Autotune, CacheDir, EngineOptions, Precision};
 use ssr_gpu::model::keys::model_keys;
 use ssr_gpu::weights::{LoadOptions, Weights};
 
@@ -28,6 +28,14 @@ struct DeviceArgs {
     /// Force a backend: vulkan, metal, dx12 or gl.
     #[arg(long, global = true, env = "SSR_GPU_BACKEND")]
     backend: Option<String>,
+    /// Neither read nor write the on-disk caches (driver pipeline cache, tile tuning result).
+    /// They live in $SSR_GPU_CACHE_DIR, else $XDG_CACHE_HOME/ssr-gpu, else ~/.cache/ssr-gpu.
+    #[arg(long, global = true)]
+    no_cache: bool,
+    /// Kernel tiles: off (hand-picked defaults), cached (tune once per adapter and driver, then
+    /// reuse the cached result; ~10-15 s on lavapipe the first time) or force (tune again).
+    #[arg(long, global = true, env = "SSR_GPU_AUTOTUNE", default_value = "off")]
+    autotune: Autotune,
 }
 
 impl DeviceArgs {
@@ -37,6 +45,12 @@ impl DeviceArgs {
             backend: self.backend.as_deref().map(BackendChoice::parse).transpose()?,
             ..Default::default()
         })
+    }
+
+    /// Engine options with this device, cache and autotune choice (the rest default).
+    fn engine_options(&self) -> anyhow::Result<EngineOptions> {
+        let cache = if self.no_cache { CacheDir::Off } else { CacheDir::Default };
+        Ok(EngineOptions { device: self.options()?, cache, autotune: self.autotune, ..Default::default() })
     }
 }
 
@@ -124,6 +138,13 @@ enum Command {
         #[arg(long, default_value = "f32")]
         precision: Precision,
     },
+    /// Time the candidate kernel tiles of each shape class on this adapter, print each one's
+    /// GFLOP/s and the winner, and cache the table for `--autotune cached` (unless --no-cache).
+    Tune {
+        /// Also write the measurements as JSON to this file.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Long run that must stay flat: N frames over S scenes through one session, host and GPU
     /// memory sampled, scene-start frames checked bit for bit against the first; exits non-zero on
     /// growth beyond the tolerances or on any mismatch. Without --weights: synthetic seed-7 weights
@@ -210,6 +231,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Eval { weights, predictions, scene, out, png, precision } => {
             eval(&cli.device, weights, predictions, &scene, out, png, precision)
         }
+        Command::Tune { json } => tune(&cli.device, json),
         Command::Soak { weights, frames, scenes, every, host_tolerance_mib, gpu_tolerance_mib, json } => {
             let opts = ssr_gpu::soak::SoakOptions {
                 frames,
@@ -236,7 +258,7 @@ fn infer(
     dump: Vec<String>,
     precision: Precision,
 ) -> anyhow::Result<()> {
-    use ssr_gpu::engine::{Engine, EngineOptions};
+    use ssr_gpu::engine::Engine;
     use ssr_gpu::io::frame_bundle::{output_path, read_frame_bundle, write_output_bundle};
     if scene.is_some() {
         anyhow::bail!("`infer --scene` is not implemented yet; convert the scene to frame bundles and use --tensors");
@@ -247,7 +269,7 @@ fn infer(
     std::fs::create_dir_all(out)
         .map_err(|e| anyhow::anyhow!("cannot create output directory {}: {e}", out.display()))?;
     let dump: Vec<String> = dump.into_iter().map(|d| d.trim().to_string()).filter(|d| !d.is_empty()).collect();
-    let opts = EngineOptions { device: dev.options()?, future_bev, dumps: dump, precision };
+    let opts = EngineOptions { future_bev, dumps: dump, precision, ..dev.engine_options()? };
     let t0 = std::time::Instant::now();
     let engine = Engine::new(weights, opts)?;
     let ready = t0.elapsed().as_secs_f64();
@@ -340,7 +362,7 @@ fn bench(
     json: Option<PathBuf>,
     precision: Precision,
 ) -> anyhow::Result<()> {
-    use ssr_gpu::engine::{Engine, EngineOptions, Frame};
+    use ssr_gpu::engine::{Engine, Frame};
     let (weights, _tmp) = weights_or_synthetic(weights, false)?;
     let inputs: Vec<Frame> = if tensors.is_empty() {
         synthetic_frames(&["frame1", "frame2"])?
@@ -348,11 +370,40 @@ fn bench(
         tensors.iter().map(|p| Ok(ssr_gpu::io::frame_bundle::read_frame_bundle(p)?)).collect::<anyhow::Result<_>>()?
     };
     let t = std::time::Instant::now();
-    let opts = EngineOptions { device: dev.options()?, future_bev, dumps: Vec::new(), precision };
+    let opts = EngineOptions { future_bev, precision, ..dev.engine_options()? };
     let engine = Engine::new(&weights, opts)?;
     let build_ms = t.elapsed().as_secs_f64() * 1e3;
     let report = ssr_gpu::bench::run(&engine, &inputs, &ssr_gpu::bench::BenchOptions { warmup, frames }, build_ms)?;
     print!("{}", report.table());
+    if let Some(path) = json {
+        ssr_gpu::io::atomic::write_atomic(&path, serde_json::to_string_pretty(&report)?.as_bytes())
+            .map_err(|e| anyhow::anyhow!("writing {}: {e}", path.display()))?;
+    }
+    Ok(())
+}
+
+/// `tune`: run the tile autotuner, print its table, cache the result (and the pipelines).
+fn tune(dev: &DeviceArgs, json: Option<PathBuf>) -> anyhow::Result<()> {
+    use ssr_gpu::kernels::registry::KernelRegistry;
+    use ssr_gpu::kernels::tuning::{load_or_tune, TuneOptions};
+    let ctx = GpuContext::new(&dev.options()?)?;
+    eprintln!("tuning on {}", ctx.describe());
+    let dir = if dev.no_cache { None } else { ssr_gpu::kernels::registry::default_cache_dir() };
+    let registry = match &dir {
+        Some(d) => KernelRegistry::with_disk_cache(&ctx, d),
+        None => KernelRegistry::new(&ctx),
+    };
+    let (_, _, report) =
+        load_or_tune(&ctx, &registry, Autotune::Force, dir.as_deref(), &TuneOptions::for_class(ctx.class))?;
+    let report = report.ok_or_else(|| anyhow::anyhow!("the tuner returned no measurements"))?;
+    print!("{}", report.table_text());
+    match &dir {
+        Some(d) => println!("cached in {} (used by --autotune cached)", d.display()),
+        None => println!("not cached (--no-cache)"),
+    }
+    if let Err(e) = registry.save_cache() {
+        eprintln!("warning: could not save the pipeline cache: {e}");
+    }
     if let Some(path) = json {
         ssr_gpu::io::atomic::write_atomic(&path, serde_json::to_string_pretty(&report)?.as_bytes())
             .map_err(|e| anyhow::anyhow!("writing {}: {e}", path.display()))?;
@@ -381,10 +432,10 @@ fn soak(
     opts: &ssr_gpu::soak::SoakOptions,
     json: Option<PathBuf>,
 ) -> anyhow::Result<()> {
-    use ssr_gpu::engine::{Engine, EngineOptions};
+    use ssr_gpu::engine::Engine;
     let (weights, _tmp) = weights_or_synthetic(weights, false)?;
     let base = synthetic_frames(&["frame1", "frame2", "frame3"])?;
-    let engine = Engine::new(&weights, EngineOptions { device: dev.options()?, ..Default::default() })?;
+    let engine = Engine::new(&weights, dev.engine_options()?)?;
     eprintln!("soak: {} frames, {} scenes on {}", opts.frames, opts.scenes, engine.context().describe());
     let report = ssr_gpu::soak::run(&engine, &base, opts, |s| eprintln!("{}", s.line()))?;
     println!(
@@ -429,12 +480,12 @@ fn infer_scene(
     quiet: bool,
     precision: Precision,
 ) -> anyhow::Result<()> {
-    use ssr_gpu::engine::{Engine, EngineOptions};
+    use ssr_gpu::engine::Engine;
     use ssr_gpu::io::{scene::Scene, scene_run::run_scene};
     use std::io::IsTerminal;
     let scene = Scene::load(dir)?;
     let dump: Vec<String> = dump.into_iter().map(|d| d.trim().to_string()).filter(|d| !d.is_empty()).collect();
-    let opts = EngineOptions { device: dev.options()?, future_bev, dumps: dump, precision };
+    let opts = EngineOptions { future_bev, dumps: dump, precision, ..dev.engine_options()? };
     let t0 = std::time::Instant::now();
     let engine = Engine::new(weights, opts)?;
     if !quiet {
@@ -580,9 +631,9 @@ fn predict_scenes(
     scenes: &[PathBuf],
     precision: Precision,
 ) -> anyhow::Result<ssr_gpu::eval::Predictions> {
-    use ssr_gpu::engine::{Engine, EngineOptions};
+    use ssr_gpu::engine::Engine;
     use ssr_gpu::io::{preprocess::load_frame, scene::Scene};
-    let engine = Engine::new(weights, EngineOptions { device: dev.options()?, precision, ..Default::default() })?;
+    let engine = Engine::new(weights, EngineOptions { precision, ..dev.engine_options()? })?;
     let mut preds = ssr_gpu::eval::Predictions { path: weights.to_path_buf(), ..Default::default() };
     for dir in scenes {
         let scene = Scene::load(dir)?;

@@ -13,7 +13,7 @@ use common::rel_error;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
-use ssr_gpu::engine::{Engine, EngineOptions, Frame, Precision, Session};
+use ssr_gpu::engine::{CacheDir, Engine, EngineOptions, Frame, Precision, Session};
 use ssr_gpu::synthetic::{generate_frame, write_frame_safetensors, write_weights_safetensors, Recipe};
 use ssr_gpu::weights::Weights;
 use ssr_gpu::Error;
@@ -38,6 +38,8 @@ impl Case {
     }
 }
 
+const CASE_DUMPS: [&str; 5] = ["img_feats", "bev_layer0", "bev_layer1", "scene_tokens_decoded", "ego_fut_preds"];
+
 /// Weights written once per test binary from the recipe; one engine with the FFP and the dumps.
 fn case() -> &'static Case {
     static CASE: OnceLock<Case> = OnceLock::new();
@@ -46,13 +48,16 @@ fn case() -> &'static Case {
         let dir = tempfile::tempdir().unwrap();
         let wp = dir.path().join("weights.safetensors");
         write_weights_safetensors(&recipe, &wp).unwrap();
-        let dumps = ["img_feats", "bev_layer0", "bev_layer1", "scene_tokens_decoded", "ego_fut_preds"]
-            .map(String::from)
-            .to_vec();
-        let engine = Engine::new(&wp, EngineOptions { future_bev: true, dumps, ..Default::default() }).unwrap();
+        let dumps = CASE_DUMPS.map(String::from).to_vec();
+        let engine = Engine::new(&wp, case_options(dir.path(), dumps)).unwrap();
         eprintln!("engine: {engine:?}");
         Case { dir, recipe, engine }
     })
+}
+
+/// The case engine's options: FFP, `dumps`, and its own pipeline cache in `dir`/cache.
+fn case_options(dir: &Path, dumps: Vec<String>) -> EngineOptions {
+    EngineOptions { future_bev: true, dumps, cache: CacheDir::Dir(dir.join("cache")), ..Default::default() }
 }
 
 /// The golden file: (subsampled tensor, full shape, axis/stride of the subsample).
@@ -194,6 +199,27 @@ fn seed7_one_session_matches_goldens_and_sessions_are_independent() {
     // One submit per frame.
     assert_eq!(a.submits(), 3);
     assert_eq!(b.submits(), 1);
+
+    // The sessions saved the engine's pipeline cache; a second engine start loads it. A corrupt
+    // file gives a working engine with the cold engine's outputs.
+    let Some(file) = case.engine.pipeline_cache_file().map(|f| f.to_path_buf()) else {
+        eprintln!("adapter without a pipeline cache: disk cache not checked");
+        return;
+    };
+    let saved = std::fs::read(&file).expect("the session saved the pipeline cache");
+    assert!(!saved.is_empty());
+    assert_eq!(case.engine.pipeline_cache_loaded_bytes(), 0, "the case engine started cold");
+    let dumps = CASE_DUMPS.map(String::from).to_vec();
+    let warm = Engine::new(&case.weights_path(), case_options(case.dir.path(), dumps.clone())).unwrap();
+    assert_eq!(warm.pipeline_cache_loaded_bytes(), saved.len());
+    drop(warm);
+    std::fs::write(&file, b"not a pipeline cache").unwrap();
+    let corrupt = Engine::new(&case.weights_path(), case_options(case.dir.path(), dumps)).unwrap();
+    let c3 = corrupt.session().unwrap().run(&case.frame("frame3")).unwrap();
+    assert_eq!(c3.bev, a3.bev, "corrupt-cache engine: bev differs from the cold engine's");
+    assert_eq!(c3.trajectories, a3.trajectories);
+    assert_eq!(c3.future_bev, a3.future_bev);
+    assert_ne!(std::fs::read(&file).unwrap(), b"not a pipeline cache", "the session replaced the corrupt file");
 }
 
 /// The f16 path: frame 1 (no history) and frame 2 (history: frame 1's f16-path BEV) through one

@@ -167,5 +167,45 @@ fn pipeline_cache_persists_to_disk() {
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
     }
     let r2 = KernelRegistry::with_disk_cache(&gpu.ctx, dir.path());
+    assert_eq!(r2.loaded_cache_bytes(), written, "the second registry starts from the saved file");
     assert_eq!(build(&r2), out1);
+}
+
+/// A corrupt (or truncated, or foreign) pipeline-cache file is a cold start: same outputs, and
+/// saving replaces it.
+#[test]
+fn corrupt_pipeline_cache_is_a_cold_start() {
+    use ssr_gpu::kernels::registry::KernelRegistry;
+    let gpu = gpu();
+    let dir = tempfile::tempdir().unwrap();
+    let build = |reg: &KernelRegistry| {
+        let mut g = Graph::new(&gpu.ctx);
+        let a = g.input("a", &[7, 9], DType::F32);
+        let b = g.input("b", &[6, 9], DType::F32);
+        let c = matmul::linear(&mut g, "c", a, b, None, Activation::Sigmoid).unwrap();
+        g.mark_output(c).unwrap();
+        let plan = g.compile(&gpu.ctx, reg).unwrap();
+        plan.poison(&gpu.ctx, f32::NAN);
+        let a: Vec<f32> = (0..63).map(|i| (i as f32 * 0.37).sin()).collect();
+        let b: Vec<f32> = (0..54).map(|i| (i as f32 * 0.11).cos()).collect();
+        plan.run(&gpu.ctx, &[("a", &a), ("b", &b)]).unwrap().tensors["c"].clone()
+    };
+    let cold = build(&KernelRegistry::new(&gpu.ctx));
+    let r1 = KernelRegistry::with_disk_cache(&gpu.ctx, dir.path());
+    let Some(file) = r1.cache_file().map(|f| f.to_path_buf()) else {
+        eprintln!("adapter without a pipeline cache: nothing to corrupt");
+        return;
+    };
+    build(&r1);
+    let written = r1.save_cache().unwrap();
+    let valid = std::fs::read(&file).unwrap();
+    let mut flipped = valid.clone();
+    flipped.iter_mut().skip(valid.len() / 2).for_each(|b| *b ^= 0x5a);
+    for bad in [b"garbage".to_vec(), valid[..valid.len() / 2].to_vec(), flipped, vec![0u8; 4096]] {
+        std::fs::write(&file, &bad).unwrap();
+        let r = KernelRegistry::with_disk_cache(&gpu.ctx, dir.path());
+        assert_eq!(r.loaded_cache_bytes(), bad.len());
+        assert_eq!(build(&r), cold, "a corrupt cache must not change the outputs");
+        assert_eq!(r.save_cache().unwrap(), written);
+    }
 }

@@ -115,6 +115,9 @@ pub struct Graph {
     stage: String,
     /// Adapter class, so that kernels pick the tile shapes of the hardware they will run on.
     pub class: AdapterClass,
+    /// Tiles per shape class of the matmul and conv kernels (the class defaults unless the engine
+    /// sets a tuned table with [`Graph::set_tile_table`]).
+    pub tiles: std::sync::Arc<crate::kernels::tuning::TileTable>,
     /// Whether f16 kernels may be used.
     pub shader_f16: bool,
     pub max_workgroups_per_dim: u32,
@@ -127,9 +130,15 @@ impl Graph {
             ops: Vec::new(),
             stage: "main".into(),
             class: ctx.class,
+            tiles: std::sync::Arc::new(crate::kernels::tuning::TileTable::defaults(ctx.class)),
             shader_f16: ctx.caps.shader_f16,
             max_workgroups_per_dim: ctx.caps.max_compute_workgroups_per_dimension,
         }
+    }
+
+    /// Use `table` for every later matmul / conv without explicit tiles.
+    pub fn set_tile_table(&mut self, table: std::sync::Arc<crate::kernels::tuning::TileTable>) {
+        self.tiles = table;
     }
 
     fn add(&mut self, name: &str, shape: &[usize], dtype: DType, storage: Storage) -> TensorId {

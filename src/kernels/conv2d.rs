@@ -91,7 +91,7 @@ pub struct Conv2dOptions {
     pub act: Activation,
     /// Layout of the output (and of the residual).
     pub output: Layout,
-    /// Override the tile choice of [`conv_tiles`].
+    /// Override the graph's tile table (whose default is [`conv_tiles`]).
     pub tiles: Option<Tiles>,
     /// Most K summed by one dispatch (default [`MAX_K_PER_DISPATCH`]); a longer K is split.
     pub max_k_per_dispatch: usize,
@@ -230,7 +230,7 @@ pub fn conv2d(
             return Err(Error::Graph(format!("{label}: {what} = {v} exceeds the u32 indexing of the kernel")));
         }
     }
-    let tiles = opts.tiles.unwrap_or_else(|| conv_tiles(g.class, cout));
+    let tiles = opts.tiles.unwrap_or_else(|| g.tiles.conv(cout, opts.kh, opts.kw));
     validate_tiles(&tiles).map_err(|e| Error::Graph(format!("{label}: {e}")))?;
 
     // K split (see MAX_K_PER_DISPATCH): chunk boundaries on multiples of BK.

@@ -93,13 +93,24 @@ pub enum BLayout {
 }
 
 /// Tile configuration: workgroup tile BM x BN, K step BK, per-invocation block TM x TN.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct Tiles {
     pub bm: u32,
     pub bn: u32,
     pub bk: u32,
     pub tm: u32,
     pub tn: u32,
+}
+
+/// `BMxBN/TMxTN`, with `kBK` when BK is not 8: e.g. `128x128/16x16`.
+impl std::fmt::Display for Tiles {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}x{}/{}x{}", self.bm, self.bn, self.tm, self.tn)?;
+        if self.bk != 8 {
+            write!(f, " k{}", self.bk)?;
+        }
+        Ok(())
+    }
 }
 
 impl Tiles {
@@ -147,7 +158,7 @@ impl Tiles {
 pub struct MatmulOptions {
     pub b_layout: BLayout,
     pub act: Activation,
-    /// Override the adapter-class tiles (benchmarks and tests).
+    /// Override the graph's tile table (benchmarks, tests, the tuner).
     pub tiles: Option<Tiles>,
 }
 
@@ -279,7 +290,7 @@ fn matmul_into(
             return Err(Error::Graph(format!("{label}: bias shape {shape:?} ({dtype:?}), expected [{n}] f32")));
         }
     }
-    let tiles = opts.tiles.unwrap_or_else(|| Tiles::for_class(g.class));
+    let tiles = opts.tiles.unwrap_or_else(|| g.tiles.matmul(n, k));
     tiles.validate()?;
     let mut defines = tiles.defines();
     defines.extend([

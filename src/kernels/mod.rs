@@ -12,5 +12,6 @@ pub mod permute;
 pub mod pool;
 pub mod registry;
 pub mod softmax;
+pub mod tuning;
 
 pub use matmul::Activation;

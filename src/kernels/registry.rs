@@ -162,6 +162,8 @@ pub struct KernelRegistry {
     cache: Option<wgpu::PipelineCache>,
     /// Where the pipeline cache is persisted, if anywhere.
     cache_file: Option<std::path::PathBuf>,
+    /// Bytes of cache data read from `cache_file` at start (0: cold start).
+    loaded_bytes: usize,
     /// Label and seconds of every pipeline compiled so far, in order (what start-up time goes to).
     compile_log: Mutex<Vec<(String, f64)>>,
 }
@@ -197,7 +199,13 @@ impl KernelRegistry {
         } else {
             None
         };
-        Self { pipelines: Mutex::new(HashMap::new()), cache, cache_file: None, compile_log: Mutex::new(Vec::new()) }
+        Self {
+            pipelines: Mutex::new(HashMap::new()),
+            cache,
+            cache_file: None,
+            loaded_bytes: 0,
+            compile_log: Mutex::new(Vec::new()),
+        }
     }
 
     /// A registry whose driver pipeline cache is loaded from, and saved to, a file in `dir` keyed
@@ -213,7 +221,19 @@ impl KernelRegistry {
         let data = std::fs::read(&file).ok();
         let mut r = Self::with_cache_data(ctx, data.as_deref());
         r.cache_file = Some(file);
+        r.loaded_bytes = data.map_or(0, |d| d.len());
         r
+    }
+
+    /// The file the pipeline cache is loaded from and saved to (None: not persisted).
+    pub fn cache_file(&self) -> Option<&std::path::Path> {
+        self.cache_file.as_deref()
+    }
+
+    /// Bytes of pipeline-cache data read from disk when the registry was made (0: cold start, or
+    /// no disk cache). The driver may still reject them as stale; it then starts empty.
+    pub fn loaded_cache_bytes(&self) -> usize {
+        self.loaded_bytes
     }
 
     /// Write the pipeline cache to its file (write to a temporary name, then rename). Returns the

@@ -1,0 +1,614 @@
+//! Tile choice per shape class, and the per-adapter autotuner that fills it.
+//!
+//! A [`TileTable`] maps a few **shape classes** of the matmul and conv families to [`Tiles`]. The
+//! default table is exactly the hand-picked choice ([`Tiles::for_class`], [`conv_tiles`]), so an
+//! untuned engine is unchanged. [`tune`] times a fixed candidate list per class on a reduced
+//! problem of that class, checks every candidate's output against the CPU reference (a candidate
+//! that is wrong, fails validation or fails to compile is never chosen), and keeps the fastest.
+//! [`load_or_tune`] caches the result as JSON, keyed by adapter, driver, crate version and a hash
+//! of the candidate lists and problems: anything that does not match is re-tuned, never an error.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+
+use crate::device::{AdapterClass, GpuContext};
+use crate::error::Result;
+use crate::graph::Graph;
+use crate::kernels::conv2d::{self, conv_tiles, Conv2dOptions, FeatureMap, Layout, RefConv};
+use crate::kernels::matmul::{self, Activation, BLayout, MatmulOptions, Tiles};
+use crate::kernels::registry::KernelRegistry;
+use crate::tensor::DType;
+
+/// Shape classes of the matmul family (`C[M, N] = A[M, K]·B`). The model's GEMMs: N = 192/256
+/// with K = 256 (TSA/SCA offsets+logits, value and output projections), N = 256 with K = 512 (FFN
+/// down), N = 512 with K = 256 (FFN up), and the planning head's narrow ones (N ≤ 64).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum MatmulClass {
+    /// N ≤ 64.
+    NarrowN,
+    /// 64 < N ≤ 256, K ≤ 256.
+    MidNShortK,
+    /// 64 < N ≤ 256, K > 256.
+    MidNLongK,
+    /// N > 256.
+    WideN,
+}
+
+impl MatmulClass {
+    pub const ALL: [MatmulClass; 4] =
+        [MatmulClass::NarrowN, MatmulClass::MidNShortK, MatmulClass::MidNLongK, MatmulClass::WideN];
+
+    pub fn of(n: usize, k: usize) -> Self {
+        match (n, k) {
+            (n, _) if n <= 64 => MatmulClass::NarrowN,
+            (n, k) if n <= 256 && k <= 256 => MatmulClass::MidNShortK,
+            (n, _) if n <= 256 => MatmulClass::MidNLongK,
+            _ => MatmulClass::WideN,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            MatmulClass::NarrowN => "matmul N<=64",
+            MatmulClass::MidNShortK => "matmul N<=256 K<=256",
+            MatmulClass::MidNLongK => "matmul N<=256 K>256",
+            MatmulClass::WideN => "matmul N>256",
+        }
+    }
+
+    /// The reduced problem (M, N, K) the tuner times: M is kept moderate so a run is ~0.13 GFLOP.
+    fn problem(self) -> (usize, usize, usize) {
+        match self {
+            MatmulClass::NarrowN => (4096, 64, 256),
+            MatmulClass::MidNShortK => (1024, 256, 256),
+            MatmulClass::MidNLongK => (512, 256, 512),
+            MatmulClass::WideN => (512, 512, 256),
+        }
+    }
+
+    fn index(self) -> usize {
+        Self::ALL.iter().position(|&c| c == self).expect("listed in ALL")
+    }
+}
+
+/// Shape classes of the conv family. The model's convs: C_out = 64 (stem 7×7, layer1's 1×1 and
+/// 3×3) and C_out ≥ 128 (layers 2–4, FPN), each as 1×1 and k×k.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum ConvClass {
+    Narrow1x1,
+    NarrowKxK,
+    Wide1x1,
+    WideKxK,
+}
+
+/// Geometry of a tuning conv: (h, w, c_in, c_out, k), batch 1, stride 1, "same" padding.
+type ConvProblem = (usize, usize, usize, usize, usize);
+
+impl ConvClass {
+    pub const ALL: [ConvClass; 4] =
+        [ConvClass::Narrow1x1, ConvClass::NarrowKxK, ConvClass::Wide1x1, ConvClass::WideKxK];
+
+    pub fn of(cout: usize, kh: usize, kw: usize) -> Self {
+        match (cout <= 64, kh * kw == 1) {
+            (true, true) => ConvClass::Narrow1x1,
+            (true, false) => ConvClass::NarrowKxK,
+            (false, true) => ConvClass::Wide1x1,
+            (false, false) => ConvClass::WideKxK,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            ConvClass::Narrow1x1 => "conv Cout<=64 1x1",
+            ConvClass::NarrowKxK => "conv Cout<=64 kxk",
+            ConvClass::Wide1x1 => "conv Cout>64 1x1",
+            ConvClass::WideKxK => "conv Cout>64 kxk",
+        }
+    }
+
+    /// A C_out of this class (what [`conv_tiles`] decides on).
+    fn cout(self) -> usize {
+        self.problem().3
+    }
+
+    fn problem(self) -> ConvProblem {
+        match self {
+            ConvClass::Narrow1x1 => (48, 64, 256, 64, 1),
+            ConvClass::NarrowKxK => (32, 48, 64, 64, 3),
+            ConvClass::Wide1x1 => (32, 32, 256, 256, 1),
+            ConvClass::WideKxK => (16, 32, 128, 128, 3),
+        }
+    }
+
+    fn index(self) -> usize {
+        Self::ALL.iter().position(|&c| c == self).expect("listed in ALL")
+    }
+}
+
+/// Tiles per shape class; graphs look their kernels' tiles up here.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TileTable {
+    /// Indexed like [`MatmulClass::ALL`].
+    pub matmul: [Tiles; 4],
+    /// Indexed like [`ConvClass::ALL`].
+    pub conv: [Tiles; 4],
+}
+
+impl TileTable {
+    /// The hand-picked tiles of an adapter class (what the engine used before tuning existed).
+    pub fn defaults(class: AdapterClass) -> Self {
+        Self {
+            matmul: MatmulClass::ALL.map(|_| Tiles::for_class(class)),
+            conv: ConvClass::ALL.map(|c| conv_tiles(class, c.cout())),
+        }
+    }
+
+    pub fn matmul(&self, n: usize, k: usize) -> Tiles {
+        self.matmul[MatmulClass::of(n, k).index()]
+    }
+
+    pub fn conv(&self, cout: usize, kh: usize, kw: usize) -> Tiles {
+        self.conv[ConvClass::of(cout, kh, kw).index()]
+    }
+
+    /// (class name, tiles) rows for reports.
+    pub fn rows(&self) -> Vec<(String, String)> {
+        let m = MatmulClass::ALL.iter().map(|c| (c.name().to_string(), self.matmul[c.index()].to_string()));
+        let c = ConvClass::ALL.iter().map(|c| (c.name().to_string(), self.conv[c.index()].to_string()));
+        m.chain(c).collect()
+    }
+}
+
+/// The fixed candidate lists the tuner times (the class's default is always tried as well).
+#[derive(Clone, Debug, PartialEq, Eq, Serialize)]
+pub struct Candidates {
+    pub matmul: Vec<Tiles>,
+    pub conv: Vec<Tiles>,
+}
+
+impl Candidates {
+    pub fn for_class(class: AdapterClass) -> Self {
+        let t = |bm, bn, tm, tn| Tiles { bm, bn, bk: 8, tm, tn };
+        let list = match class {
+            // One SIMD lane per invocation: big per-invocation blocks (docs/perf.md).
+            AdapterClass::Cpu => vec![
+                t(128, 128, 16, 16),
+                t(256, 128, 16, 16),
+                t(128, 256, 16, 16),
+                t(256, 256, 16, 16),
+                t(256, 64, 32, 8),
+                t(128, 64, 16, 8),
+            ],
+            AdapterClass::Gpu => {
+                vec![t(128, 128, 8, 8), t(64, 64, 4, 4), t(128, 64, 8, 8), t(64, 128, 8, 8), t(32, 64, 4, 4)]
+            }
+        };
+        Self { matmul: list.clone(), conv: list }
+    }
+
+    /// Stable hash (FNV-1a) of the lists and the tuning problems: a change to either invalidates
+    /// cached results.
+    pub fn hash(&self) -> String {
+        let problems: Vec<String> = MatmulClass::ALL
+            .iter()
+            .map(|c| format!("{:?}", c.problem()))
+            .chain(ConvClass::ALL.iter().map(|c| format!("{:?}", c.problem())))
+            .collect();
+        let text = format!("{self:?}{problems:?}");
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        for b in text.bytes() {
+            h = (h ^ b as u64).wrapping_mul(0x0100_0000_01b3);
+        }
+        format!("{h:016x}")
+    }
+}
+
+/// How the engine gets its tile table.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Autotune {
+    /// The hand-picked defaults (no tuning cost; the library's and the tests' default).
+    #[default]
+    Off,
+    /// A cached tuning result for this adapter if there is one, else tune now and cache it.
+    Cached,
+    /// Tune now (and cache), ignoring any cached result.
+    Force,
+}
+
+impl std::str::FromStr for Autotune {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s.to_ascii_lowercase().as_str() {
+            "off" => Ok(Autotune::Off),
+            "cached" => Ok(Autotune::Cached),
+            "force" => Ok(Autotune::Force),
+            _ => Err(format!("unknown autotune mode '{s}' (off, cached or force)")),
+        }
+    }
+}
+
+/// Where an engine's tile table came from.
+#[derive(Clone, Debug, PartialEq)]
+pub enum TileSource {
+    Defaults,
+    /// Loaded from this cache file.
+    Cache(PathBuf),
+    /// Tuned in this process, taking this many seconds.
+    Tuned {
+        seconds: f64,
+    },
+}
+
+impl std::fmt::Display for TileSource {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            TileSource::Defaults => write!(f, "defaults"),
+            TileSource::Cache(p) => write!(f, "cache ({})", p.display()),
+            TileSource::Tuned { seconds } => write!(f, "fresh tune ({seconds:.1} s)"),
+        }
+    }
+}
+
+/// One timed (or rejected) candidate.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct CandidateResult {
+    pub tiles: Tiles,
+    /// Best of the timed runs, GFLOP/s (None when rejected).
+    pub gflops: Option<f64>,
+    /// Max |error| / max |reference| of the candidate's output.
+    pub rel_error: Option<f64>,
+    /// Why the candidate was not eligible (invalid tiles, compile failure, wrong output).
+    pub rejected: Option<String>,
+}
+
+/// The outcome for one shape class.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct ClassResult {
+    pub class: String,
+    /// The problem timed, e.g. "M=1024 N=256 K=256".
+    pub problem: String,
+    pub default: Tiles,
+    pub winner: Tiles,
+    pub candidates: Vec<CandidateResult>,
+}
+
+/// What [`tune`] measured.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct TuneReport {
+    pub table: TileTable,
+    pub classes: Vec<ClassResult>,
+    pub seconds: f64,
+    /// Of `seconds`, the pipeline compiles of the candidates.
+    pub compile_seconds: f64,
+}
+
+impl TuneReport {
+    /// Per class, each candidate's GFLOP/s (or why it was rejected) and the winner.
+    pub fn table_text(&self) -> String {
+        use std::fmt::Write as _;
+        let mut s = String::new();
+        for c in &self.classes {
+            let _ = writeln!(s, "{} ({}): winner {}, default {}", c.class, c.problem, c.winner, c.default);
+            for r in &c.candidates {
+                let what = match (&r.rejected, r.gflops) {
+                    (Some(why), _) => format!("rejected: {why}"),
+                    (None, Some(g)) => format!("{g:8.2} GFLOP/s"),
+                    (None, None) => "not timed".to_string(),
+                };
+                let mark = if r.tiles == c.winner { " *" } else { "" };
+                let _ = writeln!(s, "  {:<18} {what}{mark}", r.tiles.to_string());
+            }
+        }
+        let _ = writeln!(s, "tuned in {:.1} s ({:.1} s of it pipeline compiles)", self.seconds, self.compile_seconds);
+        s
+    }
+}
+
+/// Options of [`tune`].
+#[derive(Clone, Debug)]
+pub struct TuneOptions {
+    pub candidates: Candidates,
+    /// Timed runs per candidate after one warm-up; the best counts.
+    pub runs: usize,
+    /// Fault injection for tests: this candidate's output is perturbed before the correctness
+    /// check, standing in for a driver that miscompiles it. It must then never win.
+    pub corrupt: Option<Tiles>,
+}
+
+impl TuneOptions {
+    pub fn for_class(class: AdapterClass) -> Self {
+        Self { candidates: Candidates::for_class(class), runs: 3, corrupt: None }
+    }
+}
+
+/// Largest relative error (max |got − want| / max |want|) a candidate may have.
+pub const MAX_REL_ERROR: f64 = 1e-4;
+
+fn rel_error(got: &[f32], want: &[f32]) -> f64 {
+    if got.len() != want.len() {
+        return f64::INFINITY;
+    }
+    let scale = want.iter().fold(0f64, |m, &v| m.max((v as f64).abs())).max(f64::MIN_POSITIVE);
+    let mut worst = 0f64;
+    for (&g, &w) in got.iter().zip(want) {
+        let d = (g as f64 - w as f64).abs();
+        // NaN compares false: count it as infinitely wrong.
+        if d.is_nan() {
+            return f64::INFINITY;
+        }
+        worst = worst.max(d);
+    }
+    worst / scale
+}
+
+/// Deterministic inputs in [-1, 1) (SplitMix64).
+fn data(seed: u64, n: usize) -> Vec<f32> {
+    let mut s = seed;
+    (0..n)
+        .map(|_| {
+            s = s.wrapping_add(0x9e37_79b9_7f4a_7c15);
+            let mut z = s;
+            z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+            z ^= z >> 31;
+            (z >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+        })
+        .collect()
+}
+
+/// Adds a problem's op with the given tiles to a graph.
+type BuildFn = dyn Fn(&mut Graph, Tiles) -> Result<()>;
+
+/// One class's problem: builds the graph for some tiles, and knows its inputs, reference, FLOPs.
+struct Problem {
+    describe: String,
+    inputs: Vec<(&'static str, Vec<f32>)>,
+    reference: Vec<f32>,
+    flops: f64,
+    build: Box<BuildFn>,
+}
+
+fn matmul_problem(c: MatmulClass) -> Problem {
+    let (m, n, k) = c.problem();
+    let (a, b, bias) = (data(1, m * k), data(2, n * k), data(3, n));
+    let reference = matmul::matmul_reference(&a, &b, Some(&bias), None, 1, m, n, k, BLayout::NK, Activation::Relu);
+    Problem {
+        describe: format!("M={m} N={n} K={k}"),
+        inputs: vec![("a", a), ("b", b), ("bias", bias)],
+        reference,
+        flops: 2.0 * (m * n * k) as f64,
+        // The canonical epilogue (bias + ReLU, NK weight), so each candidate compiles once.
+        build: Box::new(move |g, tiles| {
+            let a = g.input("a", &[m, k], DType::F32);
+            let b = g.input("b", &[n, k], DType::F32);
+            let bias = g.input("bias", &[n], DType::F32);
+            let opts = MatmulOptions { b_layout: BLayout::NK, act: Activation::Relu, tiles: Some(tiles) };
+            let c = matmul::matmul(g, "tune.matmul", a, b, Some(bias), None, opts)?;
+            g.mark_output(c)
+        }),
+    }
+}
+
+fn conv_problem(c: ConvClass) -> Problem {
+    let (h, w, cin, cout, kk) = c.problem();
+    let pad = kk / 2;
+    let kdim = kk * kk * cin;
+    let (x, wt, bias) = (data(4, h * w * cin), data(5, cout * kdim), data(6, cout));
+    let geo = RefConv {
+        n: 1,
+        h,
+        w,
+        cin,
+        cout,
+        kh: kk,
+        kw: kk,
+        stride: 1,
+        pad,
+        input: Layout::Nhwc,
+        output: Layout::Nhwc,
+        act: Activation::Relu,
+    };
+    let reference = conv2d::conv2d_reference(&x, &wt, Some(&bias), None, geo);
+    Problem {
+        describe: format!("{kk}x{kk} {cin}->{cout} at {h}x{w} (M={} K={kdim})", h * w),
+        inputs: vec![("x", x), ("w", wt), ("bias", bias)],
+        reference,
+        flops: conv2d::conv_flops(h * w, cout, kdim) as f64,
+        build: Box::new(move |g, tiles| {
+            let xid = g.input("x", &[h * w, cin], DType::F32);
+            let wid = g.input("w", &[cout, kdim], DType::F32);
+            let bias = g.input("bias", &[cout], DType::F32);
+            let x = FeatureMap::wrap(g, xid, Layout::Nhwc, 1, h, w, cin)?;
+            let opts = Conv2dOptions::square(kk, 1, pad).act(Activation::Relu).tiles(tiles);
+            let y = conv2d::conv2d(g, "tune.conv", x, wid, Some(bias), None, opts)?;
+            g.mark_output(y.id)
+        }),
+    }
+}
+
+/// Time one candidate: compile, warm-up run (checked against the reference), best of `runs`.
+fn time_candidate(
+    ctx: &GpuContext,
+    registry: &KernelRegistry,
+    p: &Problem,
+    tiles: Tiles,
+    opts: &TuneOptions,
+) -> CandidateResult {
+    let rejected = |why: String| CandidateResult { tiles, gflops: None, rel_error: None, rejected: Some(why) };
+    let mut g = Graph::new(ctx);
+    if let Err(e) = (p.build)(&mut g, tiles) {
+        return rejected(e.to_string());
+    }
+    let plan = match g.compile(ctx, registry) {
+        Ok(plan) => plan,
+        Err(e) => return rejected(format!("does not compile: {e}")),
+    };
+    // NaN in the output buffer first, so a tile that skips elements cannot pass.
+    plan.poison(ctx, f32::NAN);
+    let inputs: Vec<(&str, &[f32])> = p.inputs.iter().map(|(n, v)| (*n, v.as_slice())).collect();
+    let mut out = match plan.run(ctx, &inputs) {
+        Ok(o) => o.tensors.into_values().next().unwrap_or_default(),
+        Err(e) => return rejected(format!("run failed: {e}")),
+    };
+    if opts.corrupt == Some(tiles) {
+        if let Some(v) = out.first_mut() {
+            *v += 1.0;
+        }
+    }
+    let err = rel_error(&out, &p.reference);
+    // rel_error is never NaN (NaN elements make it infinite), so this also rejects those.
+    if err >= MAX_REL_ERROR {
+        return CandidateResult {
+            tiles,
+            gflops: None,
+            rel_error: Some(err),
+            rejected: Some(format!("wrong output (relative error {err:.2e})")),
+        };
+    }
+    let mut best = f64::INFINITY;
+    for _ in 0..opts.runs.max(1) {
+        let t = Instant::now();
+        if let Err(e) = plan.run(ctx, &inputs) {
+            return rejected(format!("run failed: {e}"));
+        }
+        best = best.min(t.elapsed().as_secs_f64());
+    }
+    CandidateResult { tiles, gflops: Some(p.flops / best * 1e-9), rel_error: Some(err), rejected: None }
+}
+
+/// A shape class of either family.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ShapeClass {
+    Matmul(MatmulClass),
+    Conv(ConvClass),
+}
+
+/// Time the candidates of one class (its default first) and pick the fastest correct one.
+pub fn tune_class(ctx: &GpuContext, registry: &KernelRegistry, class: ShapeClass, opts: &TuneOptions) -> ClassResult {
+    let defaults = TileTable::defaults(ctx.class);
+    let (name, p, default, list) = match class {
+        ShapeClass::Matmul(c) => (c.name(), matmul_problem(c), defaults.matmul[c.index()], &opts.candidates.matmul),
+        ShapeClass::Conv(c) => (c.name(), conv_problem(c), defaults.conv[c.index()], &opts.candidates.conv),
+    };
+    let mut tiles_list = vec![default];
+    tiles_list.extend(list.iter().copied().filter(|t| *t != default));
+    let candidates: Vec<CandidateResult> =
+        tiles_list.iter().map(|&t| time_candidate(ctx, registry, &p, t, opts)).collect();
+    // If even the default is rejected the default still runs (the untuned behaviour) and the
+    // report says why.
+    let winner = candidates
+        .iter()
+        .filter(|c| c.rejected.is_none())
+        .max_by(|a, b| a.gflops.unwrap_or(0.0).total_cmp(&b.gflops.unwrap_or(0.0)))
+        .map_or(default, |c| c.tiles);
+    ClassResult { class: name.to_string(), problem: p.describe.clone(), default, winner, candidates }
+}
+
+/// Tune every class on this adapter. Pipelines go through `registry` (and so into its cache).
+/// Driver errors while compiling or running a candidate reject that candidate; only a device that
+/// is lost afterwards is an error.
+pub fn tune(ctx: &GpuContext, registry: &KernelRegistry, opts: &TuneOptions) -> Result<TuneReport> {
+    let t0 = Instant::now();
+    let compiled_before = registry.compile_times().len();
+    let mut table = TileTable::defaults(ctx.class);
+    let mut classes = Vec::new();
+    for c in MatmulClass::ALL {
+        let r = tune_class(ctx, registry, ShapeClass::Matmul(c), opts);
+        table.matmul[c.index()] = r.winner;
+        classes.push(r);
+    }
+    for c in ConvClass::ALL {
+        let r = tune_class(ctx, registry, ShapeClass::Conv(c), opts);
+        table.conv[c.index()] = r.winner;
+        classes.push(r);
+    }
+    ctx.check_errors()?;
+    let compile_seconds = registry.compile_times().iter().skip(compiled_before).map(|c| c.1).sum();
+    Ok(TuneReport { table, classes, seconds: t0.elapsed().as_secs_f64(), compile_seconds })
+}
+
+/// What a cached result is valid for.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TuneKey {
+    pub adapter: String,
+    pub backend: String,
+    pub driver: String,
+    pub driver_info: String,
+    pub crate_version: String,
+    pub candidates: String,
+}
+
+impl TuneKey {
+    pub fn new(ctx: &GpuContext, candidates: &Candidates) -> Self {
+        let i = &ctx.adapter_info;
+        Self {
+            adapter: i.name.clone(),
+            backend: format!("{:?}", i.backend),
+            driver: i.driver.clone(),
+            driver_info: i.driver_info.clone(),
+            crate_version: env!("CARGO_PKG_VERSION").to_string(),
+            candidates: candidates.hash(),
+        }
+    }
+}
+
+#[derive(Serialize, Deserialize)]
+struct CacheFile {
+    key: TuneKey,
+    report: TuneReport,
+}
+
+/// The cache file of an adapter in `dir` (one per adapter name, so two GPUs don't evict each other).
+pub fn cache_path(dir: &Path, ctx: &GpuContext) -> PathBuf {
+    let name: String =
+        ctx.adapter_info.name.chars().map(|c| if c.is_ascii_alphanumeric() { c } else { '_' }).take(64).collect();
+    dir.join(format!("tiles-{name}.json"))
+}
+
+/// The cached report in `file` if it exists, parses and was made for `key`; None otherwise.
+pub fn load_cached(file: &Path, key: &TuneKey) -> Option<TuneReport> {
+    let text = std::fs::read_to_string(file).ok()?;
+    let c: CacheFile = serde_json::from_str(&text).ok()?;
+    (c.key == *key).then_some(c.report)
+}
+
+/// Write `report` for `key` to `file` (atomically).
+pub fn save_cached(file: &Path, key: &TuneKey, report: &TuneReport) -> std::io::Result<()> {
+    if let Some(dir) = file.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    let c = CacheFile { key: key.clone(), report: report.clone() };
+    let text = serde_json::to_string_pretty(&c).map_err(std::io::Error::other)?;
+    crate::io::atomic::write_atomic(file, text.as_bytes())
+}
+
+/// The tile table for `mode`: defaults (Off), the cached result in `dir` when it matches this
+/// adapter (Cached), or a fresh tune saved to `dir`. Without a `dir` nothing is cached. A cache
+/// that cannot be written is a warning on stderr.
+pub fn load_or_tune(
+    ctx: &GpuContext,
+    registry: &KernelRegistry,
+    mode: Autotune,
+    dir: Option<&Path>,
+    opts: &TuneOptions,
+) -> Result<(TileTable, TileSource, Option<TuneReport>)> {
+    if mode == Autotune::Off {
+        return Ok((TileTable::defaults(ctx.class), TileSource::Defaults, None));
+    }
+    let key = TuneKey::new(ctx, &opts.candidates);
+    let file = dir.map(|d| cache_path(d, ctx));
+    if mode == Autotune::Cached {
+        if let Some(r) = file.as_deref().and_then(|f| load_cached(f, &key)) {
+            return Ok((r.table.clone(), TileSource::Cache(file.expect("loaded from it")), Some(r)));
+        }
+    }
+    let report = tune(ctx, registry, opts)?;
+    if let Some(f) = &file {
+        if let Err(e) = save_cached(f, &key, &report) {
+            eprintln!("warning: could not save the tile tuning result to {}: {e}", f.display());
+        }
+    }
+    Ok((report.table.clone(), TileSource::Tuned { seconds: report.seconds }, Some(report)))
+}

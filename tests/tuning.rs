@@ -1,0 +1,237 @@
+//! Tile table and autotuner (src/kernels/tuning.rs): the default table is the hand-picked tiles; a
+//! graph with a non-default table still matches the CPU reference (awkward sizes, poisoned
+//! outputs) and really compiles the table's tiles; a tuned table round-trips through the JSON
+//! cache, a corrupt or mismatched cache file is ignored; a wrong or invalid candidate is never
+//! chosen.
+
+mod common;
+use common::*;
+
+use std::sync::Arc;
+
+use ssr_gpu::device::AdapterClass;
+use ssr_gpu::graph::Graph;
+use ssr_gpu::kernels::conv2d::{self, conv2d_reference, conv_tiles, Conv2dOptions, FeatureMap, Layout, RefConv};
+use ssr_gpu::kernels::matmul::{self, matmul_reference, Activation, BLayout, MatmulOptions, Tiles};
+use ssr_gpu::kernels::registry::KernelRegistry;
+use ssr_gpu::kernels::tuning::{
+    cache_path, load_cached, load_or_tune, save_cached, tune_class, Autotune, Candidates, ConvClass, MatmulClass,
+    ShapeClass, TileSource, TileTable, TuneKey, TuneOptions, TuneReport,
+};
+use ssr_gpu::tensor::DType;
+
+const fn t(bm: u32, bn: u32, tm: u32, tn: u32) -> Tiles {
+    Tiles { bm, bn, bk: 8, tm, tn }
+}
+
+/// A table unlike both adapter classes' defaults, every entry a valid tile.
+fn odd_table() -> TileTable {
+    TileTable {
+        matmul: [t(128, 64, 16, 8), t(256, 256, 16, 16), t(64, 128, 8, 8), t(256, 128, 16, 16)],
+        conv: [t(128, 64, 16, 8), t(128, 256, 16, 16), t(256, 64, 32, 8), t(32, 64, 4, 4)],
+    }
+}
+
+#[test]
+fn default_table_is_the_hand_picked_tiles() {
+    for class in [AdapterClass::Cpu, AdapterClass::Gpu] {
+        let d = TileTable::defaults(class);
+        for (n, k) in [(1, 1), (12, 256), (64, 4096), (65, 64), (192, 256), (256, 257), (512, 256), (2048, 512)] {
+            assert_eq!(d.matmul(n, k), Tiles::for_class(class), "{class:?} matmul N={n} K={k}");
+        }
+        for (cout, kk) in [(64, 1), (64, 3), (64, 7), (1, 3), (65, 1), (128, 3), (256, 1), (2048, 1)] {
+            assert_eq!(d.conv(cout, kk, kk), conv_tiles(class, cout), "{class:?} conv C_out={cout} {kk}x{kk}");
+        }
+    }
+    let gpu = gpu();
+    assert_eq!(*Graph::new(&gpu.ctx).tiles, TileTable::defaults(gpu.ctx.class));
+}
+
+#[test]
+fn shape_classes_separate_the_model_shapes() {
+    assert_eq!(MatmulClass::of(12, 256), MatmulClass::NarrowN);
+    assert_eq!(MatmulClass::of(192, 256), MatmulClass::MidNShortK);
+    assert_eq!(MatmulClass::of(256, 512), MatmulClass::MidNLongK);
+    assert_eq!(MatmulClass::of(512, 256), MatmulClass::WideN);
+    assert_eq!(ConvClass::of(64, 7, 7), ConvClass::NarrowKxK);
+    assert_eq!(ConvClass::of(64, 1, 1), ConvClass::Narrow1x1);
+    assert_eq!(ConvClass::of(256, 1, 1), ConvClass::Wide1x1);
+    assert_eq!(ConvClass::of(512, 3, 3), ConvClass::WideKxK);
+    // Each class of odd_table has its own tiles, so the lookups below prove the class mapping.
+    let o = odd_table();
+    assert_eq!(o.matmul(300, 64), o.matmul[3]);
+    assert_eq!(o.conv(100, 1, 1), o.conv[2]);
+}
+
+/// Matmuls of each class through a graph with `odd_table`: NaN-poisoned outputs, sizes off the
+/// tile grid, against the CPU reference; the pipelines compiled carry the table's tiles.
+#[test]
+fn graph_with_non_default_table_matches_reference() {
+    let gpu = gpu();
+    let registry = KernelRegistry::new(&gpu.ctx);
+    let table = Arc::new(odd_table());
+    let mut rng = Rng::new(11);
+    for (m, n, k) in [(77, 45, 130), (33, 200, 100), (19, 129, 300), (70, 300, 37)] {
+        let (a, b, bias) = (rng.vec(m * k, -1.0, 1.0), rng.vec(n * k, -1.0, 1.0), rng.vec(n, -1.0, 1.0));
+        let mut g = Graph::new(&gpu.ctx);
+        g.set_tile_table(table.clone());
+        let ai = g.input("a", &[m, k], DType::F32);
+        let bi = g.input("b", &[n, k], DType::F32);
+        let bb = g.input("bias", &[n], DType::F32);
+        let opts = MatmulOptions { b_layout: BLayout::NK, act: Activation::Gelu, tiles: None };
+        let c = matmul::matmul(&mut g, "c", ai, bi, Some(bb), None, opts).unwrap();
+        g.mark_output(c).unwrap();
+        let plan = g.compile(&gpu.ctx, &registry).unwrap();
+        plan.poison(&gpu.ctx, f32::NAN);
+        let out = plan.run(&gpu.ctx, &[("a", &a), ("b", &b), ("bias", &bias)]).unwrap();
+        let want = matmul_reference(&a, &b, Some(&bias), None, 1, m, n, k, BLayout::NK, Activation::Gelu);
+        assert_close(&format!("matmul {m}x{n}x{k}"), &out.tensors["c"], &want, 1e-4);
+        let tiles = table.matmul(n, k);
+        let label = format!("BM={},BN={}", tiles.bm, tiles.bn);
+        let compiled = registry.compile_times();
+        assert!(compiled.last().is_some_and(|(l, _)| l.contains(&label)), "{label} not in {compiled:?}");
+    }
+    for (h, w, cin, cout, kk) in [(5, 7, 6, 13, 1), (6, 5, 5, 20, 3), (4, 9, 8, 70, 1), (7, 6, 3, 90, 3)] {
+        let pad = kk / 2;
+        let kdim = kk * kk * cin;
+        let (x, wt, bias, res) = (
+            rng.vec(h * w * cin, -1.0, 1.0),
+            rng.vec(cout * kdim, -1.0, 1.0),
+            rng.vec(cout, -1.0, 1.0),
+            rng.vec(h * w * cout, -1.0, 1.0),
+        );
+        let mut g = Graph::new(&gpu.ctx);
+        g.set_tile_table(table.clone());
+        let xi = g.input("x", &[h * w, cin], DType::F32);
+        let wi = g.input("w", &[cout, kdim], DType::F32);
+        let bi = g.input("bias", &[cout], DType::F32);
+        let ri = g.input("r", &[h * w, cout], DType::F32);
+        let fm = FeatureMap::wrap(&g, xi, Layout::Nhwc, 1, h, w, cin).unwrap();
+        let opts = Conv2dOptions::square(kk, 1, pad).act(Activation::Relu);
+        let y = conv2d::conv2d(&mut g, "y", fm, wi, Some(bi), Some(ri), opts).unwrap();
+        g.mark_output(y.id).unwrap();
+        let plan = g.compile(&gpu.ctx, &registry).unwrap();
+        plan.poison(&gpu.ctx, f32::NAN);
+        let out = plan.run(&gpu.ctx, &[("x", &x), ("w", &wt), ("bias", &bias), ("r", &res)]).unwrap();
+        let geo = RefConv {
+            n: 1,
+            h,
+            w,
+            cin,
+            cout,
+            kh: kk,
+            kw: kk,
+            stride: 1,
+            pad,
+            input: Layout::Nhwc,
+            output: Layout::Nhwc,
+            act: Activation::Relu,
+        };
+        let want = conv2d_reference(&x, &wt, Some(&bias), Some(&res), geo);
+        assert_close(&format!("conv {kk}x{kk} {cin}->{cout} at {h}x{w}"), &out.tensors["y"], &want, 1e-4);
+        let tiles = table.conv(cout, kk, kk);
+        let label = format!("BM={},BN={}", tiles.bm, tiles.bn);
+        let compiled = registry.compile_times();
+        assert!(compiled.last().is_some_and(|(l, _)| l.contains(&label)), "{label} not in {compiled:?}");
+    }
+}
+
+/// A candidate whose output is wrong (fault injected by `TuneOptions::corrupt`) and one that fails
+/// validation are rejected and never win, whatever their speed.
+#[test]
+fn wrong_and_invalid_candidates_are_rejected() {
+    let gpu = gpu();
+    let class = gpu.ctx.class;
+    let default = TileTable::defaults(class);
+    let invalid = Tiles { bm: 128, bn: 128, bk: 8, tm: 6, tn: 16 };
+    let other = match class {
+        AdapterClass::Cpu => t(128, 64, 16, 8),
+        AdapterClass::Gpu => t(64, 64, 4, 4),
+    };
+    // Corrupt the default: then only `other` is eligible and must win.
+    let for_class = |d: Tiles| TuneOptions {
+        candidates: Candidates { matmul: vec![invalid, other], conv: vec![invalid, other] },
+        runs: 1,
+        corrupt: Some(d),
+    };
+    for (shape, d) in [
+        (ShapeClass::Matmul(MatmulClass::MidNShortK), default.matmul[1]),
+        (ShapeClass::Conv(ConvClass::NarrowKxK), default.conv[1]),
+    ] {
+        let r = tune_class(&gpu.ctx, &gpu.registry, shape, &for_class(d));
+        let get = |tl: Tiles| r.candidates.iter().find(|c| c.tiles == tl).unwrap_or_else(|| panic!("{tl} not tried"));
+        let bad = get(d);
+        assert!(bad.rejected.as_deref().is_some_and(|w| w.contains("wrong output")), "{shape:?}: {bad:?}");
+        assert!(get(invalid).rejected.as_deref().is_some_and(|w| w.contains("invalid")), "{shape:?}: {r:?}");
+        let good = get(other);
+        assert!(good.rejected.is_none() && good.gflops.is_some_and(|g| g > 0.0), "{shape:?}: {good:?}");
+        assert!(good.rel_error.is_some_and(|e| e < 1e-4));
+        assert_eq!(r.winner, other, "{shape:?}: {r:?}");
+    }
+    // With every candidate rejected the default stays.
+    let opts = TuneOptions {
+        candidates: Candidates { matmul: vec![invalid], conv: vec![] },
+        runs: 1,
+        corrupt: Some(default.matmul[0]),
+    };
+    let r = tune_class(&gpu.ctx, &gpu.registry, ShapeClass::Matmul(MatmulClass::NarrowN), &opts);
+    assert!(r.candidates.iter().all(|c| c.rejected.is_some()), "{r:?}");
+    assert_eq!(r.winner, default.matmul[0]);
+}
+
+fn report(table: TileTable) -> TuneReport {
+    TuneReport { table, classes: Vec::new(), seconds: 1.5, compile_seconds: 1.0 }
+}
+
+#[test]
+fn tuned_table_round_trips_through_the_json_cache() {
+    let gpu = gpu();
+    let dir = tempfile::tempdir().unwrap();
+    let file = cache_path(dir.path(), &gpu.ctx);
+    let cands = Candidates::for_class(gpu.ctx.class);
+    let key = TuneKey::new(&gpu.ctx, &cands);
+    save_cached(&file, &key, &report(odd_table())).unwrap();
+    assert_eq!(load_cached(&file, &key).unwrap().table, odd_table());
+    // Cached mode takes it without tuning.
+    let opts = TuneOptions::for_class(gpu.ctx.class);
+    let (table, source, _) = load_or_tune(&gpu.ctx, &gpu.registry, Autotune::Cached, Some(dir.path()), &opts).unwrap();
+    assert_eq!((table, source), (odd_table(), TileSource::Cache(file.clone())));
+    // Off ignores it.
+    let (table, source, _) = load_or_tune(&gpu.ctx, &gpu.registry, Autotune::Off, Some(dir.path()), &opts).unwrap();
+    assert_eq!((table, source), (TileTable::defaults(gpu.ctx.class), TileSource::Defaults));
+}
+
+#[test]
+fn mismatched_or_corrupt_cache_is_ignored() {
+    let gpu = gpu();
+    let dir = tempfile::tempdir().unwrap();
+    let file = cache_path(dir.path(), &gpu.ctx);
+    let cands = Candidates::for_class(gpu.ctx.class);
+    let key = TuneKey::new(&gpu.ctx, &cands);
+    save_cached(&file, &key, &report(odd_table())).unwrap();
+    let mismatched = [
+        TuneKey { driver_info: "another driver build".into(), ..key.clone() },
+        TuneKey { adapter: "another adapter".into(), ..key.clone() },
+        TuneKey { crate_version: "0.0.0".into(), ..key.clone() },
+        TuneKey::new(&gpu.ctx, &Candidates { matmul: vec![t(64, 64, 4, 4)], conv: cands.conv.clone() }),
+    ];
+    for k in &mismatched {
+        assert!(load_cached(&file, k).is_none(), "{k:?} must not match {key:?}");
+    }
+    let text = std::fs::read(&file).unwrap();
+    for bad in [&b"not json"[..], &text[..text.len() / 2], b"", b"{\"key\": 1}"] {
+        std::fs::write(&file, bad).unwrap();
+        assert!(load_cached(&file, &key).is_none());
+    }
+    // Cached mode over a corrupt file re-tunes (here with no candidates beyond the defaults, so
+    // it stays cheap) and replaces the file with a valid one.
+    std::fs::write(&file, b"\x00garbage").unwrap();
+    let opts = TuneOptions { candidates: Candidates { matmul: vec![], conv: vec![] }, runs: 1, corrupt: None };
+    let (table, source, rep) =
+        load_or_tune(&gpu.ctx, &gpu.registry, Autotune::Cached, Some(dir.path()), &opts).unwrap();
+    assert!(matches!(source, TileSource::Tuned { .. }), "{source:?}");
+    assert_eq!(table, TileTable::defaults(gpu.ctx.class));
+    assert_eq!(rep.unwrap().classes.len(), MatmulClass::ALL.len() + ConvClass::ALL.len());
+    let key0 = TuneKey::new(&gpu.ctx, &opts.candidates);
+    assert_eq!(load_cached(&file, &key0).map(|r| r.table), Some(table));
+}
