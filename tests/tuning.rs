@@ -153,6 +153,7 @@ fn wrong_and_invalid_candidates_are_rejected() {
         candidates: Candidates { matmul: vec![invalid, other], conv: vec![invalid, other] },
         runs: 1,
         corrupt: Some(d),
+        min_gain: 1.0,
     };
     for (shape, d) in [
         (ShapeClass::Matmul(MatmulClass::MidNShortK), default.matmul[1]),
@@ -173,10 +174,21 @@ fn wrong_and_invalid_candidates_are_rejected() {
         candidates: Candidates { matmul: vec![invalid], conv: vec![] },
         runs: 1,
         corrupt: Some(default.matmul[0]),
+        min_gain: 1.0,
     };
     let r = tune_class(&gpu.ctx, &gpu.registry, ShapeClass::Matmul(MatmulClass::NarrowN), &opts);
     assert!(r.candidates.iter().all(|c| c.rejected.is_some()), "{r:?}");
     assert_eq!(r.winner, default.matmul[0]);
+    // A correct default is only replaced by a candidate that is min_gain times faster.
+    let opts = TuneOptions {
+        candidates: Candidates { matmul: vec![other], conv: vec![] },
+        runs: 1,
+        corrupt: None,
+        min_gain: f64::INFINITY,
+    };
+    let r = tune_class(&gpu.ctx, &gpu.registry, ShapeClass::Matmul(MatmulClass::WideN), &opts);
+    assert!(r.candidates.iter().all(|c| c.rejected.is_none()), "{r:?}");
+    assert_eq!(r.winner, default.matmul[3]);
 }
 
 fn report(table: TileTable) -> TuneReport {
@@ -226,7 +238,8 @@ fn mismatched_or_corrupt_cache_is_ignored() {
     // Cached mode over a corrupt file re-tunes (here with no candidates beyond the defaults, so
     // it stays cheap) and replaces the file with a valid one.
     std::fs::write(&file, b"\x00garbage").unwrap();
-    let opts = TuneOptions { candidates: Candidates { matmul: vec![], conv: vec![] }, runs: 1, corrupt: None };
+    let opts =
+        TuneOptions { candidates: Candidates { matmul: vec![], conv: vec![] }, runs: 1, corrupt: None, min_gain: 1.0 };
     let (table, source, rep) =
         load_or_tune(&gpu.ctx, &gpu.registry, Autotune::Cached, Some(dir.path()), &opts).unwrap();
     assert!(matches!(source, TileSource::Tuned { .. }), "{source:?}");

@@ -315,11 +315,14 @@ pub struct TuneOptions {
     /// Fault injection for tests: this candidate's output is perturbed before the correctness
     /// check, standing in for a driver that miscompiles it. It must then never win.
     pub corrupt: Option<Tiles>,
+    /// A candidate replaces the class default only if it is at least this much faster (1.05: 5 %),
+    /// so run-to-run noise on a shared machine does not flip tiles for nothing.
+    pub min_gain: f64,
 }
 
 impl TuneOptions {
     pub fn for_class(class: AdapterClass) -> Self {
-        Self { candidates: Candidates::for_class(class), runs: 3, corrupt: None }
+        Self { candidates: Candidates::for_class(class), runs: 3, corrupt: None, min_gain: 1.05 }
     }
 }
 
@@ -498,10 +501,13 @@ pub fn tune_class(ctx: &GpuContext, registry: &KernelRegistry, class: ShapeClass
         tiles_list.iter().map(|&t| time_candidate(ctx, registry, &p, t, opts)).collect();
     // If even the default is rejected the default still runs (the untuned behaviour) and the
     // report says why.
+    let speed = |c: &CandidateResult| if c.rejected.is_none() { c.gflops.unwrap_or(0.0) } else { 0.0 };
+    let default_speed = candidates.first().map_or(0.0, speed);
     let winner = candidates
         .iter()
         .filter(|c| c.rejected.is_none())
-        .max_by(|a, b| a.gflops.unwrap_or(0.0).total_cmp(&b.gflops.unwrap_or(0.0)))
+        .max_by(|a, b| speed(a).total_cmp(&speed(b)))
+        .filter(|c| default_speed == 0.0 || speed(c) >= default_speed * opts.min_gain)
         .map_or(default, |c| c.tiles);
     ClassResult { class: name.to_string(), problem: p.describe.clone(), default, winner, candidates }
 }
