@@ -33,7 +33,7 @@ struct DeviceArgs {
     #[arg(long, global = true)]
     no_cache: bool,
     /// Kernel tiles: off (hand-picked defaults), cached (tune once per adapter and driver, then
-    /// reuse the cached result; ~10-15 s on lavapipe the first time) or force (tune again).
+    /// reuse the cached result; ~15-20 s on lavapipe the first time) or force (tune again).
     #[arg(long, global = true, env = "SSR_GPU_AUTOTUNE", default_value = "off")]
     autotune: Autotune,
 }
