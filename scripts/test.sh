@@ -8,6 +8,8 @@ if [ -z "${XDG_RUNTIME_DIR:-}" ] || [ ! -d "${XDG_RUNTIME_DIR}" ]; then
     XDG_RUNTIME_DIR="$(mktemp -d)"; chmod 700 "$XDG_RUNTIME_DIR"; export XDG_RUNTIME_DIR
 fi
 export SSR_GPU_BACKEND="${SSR_GPU_BACKEND:-vulkan}"
+# Engines built by the tests keep their pipeline cache in a fresh directory, not in ~/.cache.
+export SSR_GPU_CACHE_DIR="${SSR_GPU_CACHE_DIR:-$(mktemp -d)}"
 export SSR_GPU_REQUIRE_BACKEND="${SSR_GPU_REQUIRE_BACKEND:-Vulkan}"
 cargo build --release --locked
 ./target/release/ssr-gpu info

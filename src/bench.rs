@@ -13,6 +13,42 @@ use crate::graph::StageWork;
 pub struct BenchOptions {
     pub warmup: usize,
     pub frames: usize,
+    /// The adapter's attainable peaks, for the "of floor" column; None: [`Peaks::known`].
+    pub peaks: Option<Peaks>,
+}
+
+/// Attainable peaks of an adapter: a stage's floor is max(FLOPs / gflops, bytes / gbytes_per_s).
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct Peaks {
+    pub gflops: f64,
+    /// 0: no bandwidth bound known (the floor is the FLOP floor alone).
+    pub gbytes_per_s: f64,
+    /// Where the figures come from.
+    pub source: String,
+}
+
+impl Peaks {
+    /// Built-in figures: on a CPU rasteriser (lavapipe) the best f32 GEMM measured on it (17.5
+    /// GFLOP/s on this project's 2-core machine, docs/perf.md; the CPU's memory is not the limit at
+    /// these rates). GPUs have none built in: pass `--peak-gflops` / `--peak-gbs` (the card's
+    /// datasheet f32 FLOP rate and memory bandwidth, as tools/bench_gpu.sh does).
+    pub fn known(class: crate::device::AdapterClass) -> Option<Peaks> {
+        match class {
+            crate::device::AdapterClass::Cpu => Some(Peaks {
+                gflops: 17.5,
+                gbytes_per_s: 0.0,
+                source: "CPU adapter: best f32 GEMM measured on lavapipe, 2 cores (docs/perf.md)".into(),
+            }),
+            crate::device::AdapterClass::Gpu => None,
+        }
+    }
+
+    /// The floor of `gflop` / `mbytes` of work, in ms.
+    pub fn floor_ms(&self, gflop: f64, mbytes: f64) -> f64 {
+        let compute = gflop / self.gflops * 1e3;
+        let memory = if self.gbytes_per_s > 0.0 { mbytes * 1e-3 / self.gbytes_per_s * 1e3 } else { 0.0 };
+        compute.max(memory)
+    }
 }
 
 /// One row of the per-stage table.
@@ -26,6 +62,9 @@ pub struct StageRow {
     pub mbytes: f64,
     pub gflops_per_s: f64,
     pub gbytes_per_s: f64,
+    /// The stage's floor under the report's peaks (ms), and floor / measured (1 = at the floor).
+    pub floor_ms: Option<f64>,
+    pub of_floor: Option<f64>,
 }
 
 /// The result of a benchmark run.
@@ -59,6 +98,11 @@ pub struct BenchReport {
     pub p90_ms: f64,
     pub fps: f64,
     pub frame_gflop: f64,
+    /// The peaks the floors are computed from (None: unknown for this adapter).
+    pub peaks: Option<Peaks>,
+    /// Sum of the stages' floors (ms) and that over the median frame.
+    pub frame_floor_ms: Option<f64>,
+    pub frame_of_floor: Option<f64>,
     pub stages: Vec<StageRow>,
 }
 
@@ -116,6 +160,7 @@ pub fn run(engine: &Engine, frames: &[Frame], opts: &BenchOptions, engine_build_
     let median_ms = percentile(&wall, 0.5);
 
     let work: Vec<StageWork> = session.stage_work(true).map(|w| w.to_vec()).unwrap_or_default();
+    let peaks = opts.peaks.clone().or_else(|| Peaks::known(ctx.class));
     let mut stages = Vec::new();
     for w in &work {
         let mut times = per_stage.iter().find(|(n, _)| *n == w.stage).map(|e| e.1.clone()).unwrap_or_default();
@@ -130,8 +175,11 @@ pub fn run(engine: &Engine, frames: &[Frame], opts: &BenchOptions, engine_build_
             mbytes: mb,
             gflops_per_s: gflop / (ms * 1e-3),
             gbytes_per_s: mb * 1e-3 / (ms * 1e-3),
+            floor_ms: peaks.as_ref().map(|p| p.floor_ms(gflop, mb)),
+            of_floor: peaks.as_ref().map(|p| p.floor_ms(gflop, mb) / ms),
         });
     }
+    let frame_floor_ms = peaks.as_ref().map(|_| stages.iter().filter_map(|r: &StageRow| r.floor_ms).sum::<f64>());
     let mut compiles: Vec<(String, f64)> = engine.pipeline_compiles().into_iter().map(|(l, t)| (l, t * 1e3)).collect();
     compiles.sort_by(|a, b| b.1.total_cmp(&a.1));
     Ok(BenchReport {
@@ -161,6 +209,9 @@ pub fn run(engine: &Engine, frames: &[Frame], opts: &BenchOptions, engine_build_
         p90_ms: percentile(&wall, 0.9),
         fps: 1e3 / median_ms,
         frame_gflop: work.iter().map(|w| w.flops as f64).sum::<f64>() * 1e-9,
+        frame_floor_ms,
+        frame_of_floor: frame_floor_ms.map(|f| f / median_ms),
+        peaks,
         stages,
     })
 }
@@ -202,18 +253,113 @@ impl BenchReport {
             self.frame_gflop / (self.median_ms * 1e-3)
         );
         let _ = writeln!(s, "timing: {}", self.timing);
+        match (&self.peaks, self.frame_floor_ms, self.frame_of_floor) {
+            (Some(p), Some(f), Some(of)) => {
+                let bw = if p.gbytes_per_s > 0.0 { format!(", {:.0} GB/s", p.gbytes_per_s) } else { String::new() };
+                let _ = writeln!(
+                    s,
+                    "floor: {:.1} GFLOP/s{bw} ({}); frame floor {f:.2} ms = {:.1} % of the median frame",
+                    p.gflops,
+                    p.source,
+                    of * 100.0
+                );
+            }
+            _ => {
+                let _ = writeln!(s, "floor: unknown for this adapter (pass --peak-gflops and --peak-gbs)");
+            }
+        }
         let _ = writeln!(
             s,
-            "{:<28} {:>5} {:>10} {:>9} {:>9} {:>9} {:>8}",
-            "stage", "disp", "GPU ms", "GFLOP", "GFLOP/s", "MB", "GB/s"
+            "{:<28} {:>5} {:>10} {:>9} {:>9} {:>9} {:>8} {:>10} {:>7}",
+            "stage", "disp", "GPU ms", "GFLOP", "GFLOP/s", "MB", "GB/s", "floor ms", "floor%"
         );
+        let opt =
+            |v: Option<f64>, scale: f64, prec: usize| v.map_or("-".to_string(), |v| format!("{:.*}", prec, v * scale));
         for r in &self.stages {
             let _ = writeln!(
                 s,
-                "{:<28} {:>5} {:>10.3} {:>9.3} {:>9.2} {:>9.1} {:>8.2}",
-                r.stage, r.dispatches, r.median_ms, r.gflop, r.gflops_per_s, r.mbytes, r.gbytes_per_s
+                "{:<28} {:>5} {:>10.3} {:>9.3} {:>9.2} {:>9.1} {:>8.2} {:>10} {:>7}",
+                r.stage,
+                r.dispatches,
+                r.median_ms,
+                r.gflop,
+                r.gflops_per_s,
+                r.mbytes,
+                r.gbytes_per_s,
+                opt(r.floor_ms, 1.0, 3),
+                opt(r.of_floor, 100.0, 1)
             );
         }
         s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn floor_is_the_slower_of_compute_and_memory() {
+        let p = Peaks { gflops: 100.0, gbytes_per_s: 1000.0, source: "test".into() };
+        // 1 GFLOP at 100 GFLOP/s = 10 ms; 2 GB at 1000 GB/s = 2 ms.
+        assert!((p.floor_ms(1.0, 2000.0) - 10.0).abs() < 1e-9);
+        // 0.1 GFLOP = 1 ms; 5 GB = 5 ms.
+        assert!((p.floor_ms(0.1, 5000.0) - 5.0).abs() < 1e-9);
+        let compute_only = Peaks { gbytes_per_s: 0.0, ..p };
+        assert!((compute_only.floor_ms(0.1, 5000.0) - 1.0).abs() < 1e-9);
+    }
+
+    fn report(peaks: Option<Peaks>) -> BenchReport {
+        let row = |stage: &str, ms: f64, gflop: f64| StageRow {
+            stage: stage.into(),
+            dispatches: 3,
+            median_ms: ms,
+            gflop,
+            mbytes: 10.0,
+            gflops_per_s: gflop / (ms * 1e-3),
+            gbytes_per_s: 0.01 / (ms * 1e-3),
+            floor_ms: peaks.as_ref().map(|p| p.floor_ms(gflop, 10.0)),
+            of_floor: peaks.as_ref().map(|p| p.floor_ms(gflop, 10.0) / ms),
+        };
+        let stages = vec![row("backbone.stem", 40.0, 2.0), row("head.navi", 5.0, 0.0)];
+        let frame_floor_ms = peaks.as_ref().map(|_| stages.iter().filter_map(|r| r.floor_ms).sum::<f64>());
+        BenchReport {
+            adapter: "test".into(),
+            backend: "Vulkan".into(),
+            precision: "f32",
+            timing: "wall",
+            engine_build_ms: 1.0,
+            first_frame_ms: 2.0,
+            pipelines_compiled: 0,
+            pipeline_compile_ms: 0.0,
+            pipeline_cache_loaded_bytes: 0,
+            pipeline_cache_file: None,
+            tiles: vec![],
+            tile_source: "defaults".into(),
+            tune_ms: 0.0,
+            slowest_compiles: vec![],
+            frames: 1,
+            median_ms: 50.0,
+            p90_ms: 50.0,
+            fps: 20.0,
+            frame_gflop: 2.0,
+            frame_floor_ms,
+            frame_of_floor: frame_floor_ms.map(|f| f / 50.0),
+            peaks,
+            stages,
+        }
+    }
+
+    #[test]
+    fn table_has_floor_columns() {
+        let r = report(Some(Peaks { gflops: 100.0, gbytes_per_s: 0.0, source: "test".into() }));
+        let t = r.table();
+        // stem: 2 GFLOP at 100 GFLOP/s = 20 ms of 40 ms measured = 50 %.
+        let stem = t.lines().find(|l| l.starts_with("backbone.stem")).unwrap();
+        assert!(stem.contains("20.000") && stem.trim_end().ends_with("50.0"), "{stem}");
+        assert!(t.contains("frame floor 20.00 ms = 40.0 % of the median frame"), "{t}");
+        let unknown = report(None).table();
+        assert!(unknown.contains("floor: unknown"), "{unknown}");
+        assert!(unknown.lines().find(|l| l.starts_with("backbone.stem")).unwrap().trim_end().ends_with('-'));
     }
 }

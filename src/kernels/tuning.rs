@@ -172,7 +172,9 @@ impl Candidates {
     pub fn for_class(class: AdapterClass) -> Self {
         let t = |bm, bn, tm, tn| Tiles { bm, bn, bk: 8, tm, tn };
         let list = match class {
-            // One SIMD lane per invocation: big per-invocation blocks (docs/perf.md).
+            // One SIMD lane per invocation: big per-invocation blocks (docs/perf.md). The 16x32,
+            // 32x16 and 32x32 blocks win on the big GEMMs (up to 16-18 GFLOP/s) but compile in
+            // 1.1-2.7 s each, so they are tuning candidates, not defaults.
             AdapterClass::Cpu => vec![
                 t(128, 128, 16, 16),
                 t(256, 128, 16, 16),
@@ -180,6 +182,9 @@ impl Candidates {
                 t(256, 256, 16, 16),
                 t(256, 64, 32, 8),
                 t(128, 64, 16, 8),
+                t(128, 256, 16, 32),
+                t(256, 128, 32, 16),
+                t(256, 256, 32, 32),
             ],
             AdapterClass::Gpu => {
                 vec![t(128, 128, 8, 8), t(64, 64, 4, 4), t(128, 64, 8, 8), t(64, 128, 8, 8), t(32, 64, 4, 4)]
