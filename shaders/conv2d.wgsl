@@ -73,6 +73,20 @@ fn load_a(rb: u32, iy: i32, ix: i32, ci: u32) -> f32 {
     return 0.0;
 }
 
+// Element e of the weight tile (column e / BK, k e % BK); zero past C_out or this K range.
+fn load_b_elem(e: u32, col0: u32, k0: u32) {
+    let nn = e / BK;
+    let kk = e % BK;
+    let gn = col0 + nn;
+    let gkb = k0 + kk;
+    var v = 0.0;
+    if (gn < p.n && gkb < p.k_end) {
+        v = f32(wt[gn * p.k + gkb]);
+    }
+    let idx = kk * BN + nn;
+    b_tile[idx / 4u][idx % 4u] = v;
+}
+
 fn set_a(idx: u32, v: f32) {
     a_tile[idx / 4u][idx % 4u] = v;
 }
@@ -104,19 +118,10 @@ fn main(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wg:
         let a_col = kk_a * BM + r_a;
         // set_a(a_col + l * A_ROW_STEP, load_a(rb_l, iy_l + ky, ix_l + kx, ci)) for every l.
         //!gen a_load
-        for (var l = 0u; l < B_LOADS; l++) {
-            let e = tid + l * THREADS;
-            let nn = e / BK;
-            let kk = e % BK;
-            let gn = col0 + nn;
-            let gkb = k0 + kk;
-            var v = 0.0;
-            if (gn < p.n && gkb < p.k_end) {
-                v = f32(wt[gn * p.k + gkb]);
-            }
-            let idx = kk * BN + nn;
-            b_tile[idx / 4u][idx % 4u] = v;
-        }
+        // load_b_elem(tid + l * THREADS, ..) for every l < B_LOADS, straight-line (generated):
+        // lavapipe ends a shader invocation's loops after 65 535 iterations in all (its loop
+        // limiter), so the K loop must be the only loop (docs/perf.md).
+        //!gen b_load
         workgroupBarrier();
 
         // acc_i_j += Σ_k a_tile[k][i] · b_tile[k][j] over the BK values of k, unrolled (generated).

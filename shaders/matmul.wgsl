@@ -35,8 +35,6 @@ const WG_X: u32 = BN / TN;
 const WG_Y: u32 = BM / TM;
 const THREADS: u32 = WG_X * WG_Y;
 const TN4: u32 = TN / 4u;
-const A_LOADS: u32 = (BM * BK) / THREADS;
-const B_LOADS: u32 = (BN * BK) / THREADS;
 
 var<workgroup> a_tile: array<vec4<f32>, BK * BM / 4u>; // [k][m / 4]
 var<workgroup> b_tile: array<vec4<f32>, BK * BN / 4u>; // [k][n / 4]
@@ -54,43 +52,11 @@ fn main(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wg:
     //!gen acc_decl
 
     for (var k0 = 0u; k0 < p.k; k0 += BK) {
-        for (var l = 0u; l < A_LOADS; l++) {
-            let e = tid + l * THREADS;
-            let r = e / BK;
-            let kk = e % BK;
-            let gr = row0 + r;
-            let gk = k0 + kk;
-            var v = 0.0;
-            if (gr < p.m && gk < p.k) {
-                v = f32(a[a_base + gr * p.k + gk]);
-            }
-            let ia = kk * BM + r;
-            a_tile[ia / 4u][ia % 4u] = v;
-        }
-        for (var l = 0u; l < B_LOADS; l++) {
-            let e = tid + l * THREADS;
-            var kk: u32;
-            var nn: u32;
-            if (B_TRANSPOSED) {
-                nn = e / BK;
-                kk = e % BK;
-            } else {
-                kk = e / BN;
-                nn = e % BN;
-            }
-            let gn = col0 + nn;
-            let gk = k0 + kk;
-            var v = 0.0;
-            if (gn < p.n && gk < p.k) {
-                if (B_TRANSPOSED) {
-                    v = f32(b[b_base + gn * p.k + gk]);
-                } else {
-                    v = f32(b[b_base + gk * p.n + gn]);
-                }
-            }
-            let idx = kk * BN + nn;
-            b_tile[idx / 4u][idx % 4u] = v;
-        }
+        // load_a_elem(tid + l * THREADS, ..) for l < BM·BK / THREADS, then load_b_elem likewise
+        // for l < BN·BK / THREADS, as straight-line calls (generated): lavapipe ends every loop of a shader
+        // invocation after 65 535 iterations in all (its loop limiter), so loops nested in the K
+        // loop silently cut long reductions short (docs/perf.md). The K loop is the only loop.
+        //!gen tile_loads
         workgroupBarrier();
 
         // acc_i_j += Σ_k a_tile[k][i] · b_tile[k][j] over the BK values of k, unrolled (generated).
@@ -102,6 +68,45 @@ fn main(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wg:
     let c0 = col0 + lid.x * TN;
     // store4(c_base, r0 + i, c0 + 4j, acc_i_j) for every block element (generated).
     //!gen acc_store
+}
+
+// Element e of the A tile (row e / BK, k e % BK) from global memory; zero past M or K.
+fn load_a_elem(e: u32, row0: u32, k0: u32, a_base: u32) {
+    let r = e / BK;
+    let kk = e % BK;
+    let gr = row0 + r;
+    let gk = k0 + kk;
+    var v = 0.0;
+    if (gr < p.m && gk < p.k) {
+        v = f32(a[a_base + gr * p.k + gk]);
+    }
+    let ia = kk * BM + r;
+    a_tile[ia / 4u][ia % 4u] = v;
+}
+
+// Element e of the B tile; zero past N or K.
+fn load_b_elem(e: u32, col0: u32, k0: u32, b_base: u32) {
+    var kk: u32;
+    var nn: u32;
+    if (B_TRANSPOSED) {
+        nn = e / BK;
+        kk = e % BK;
+    } else {
+        kk = e / BN;
+        nn = e % BN;
+    }
+    let gn = col0 + nn;
+    let gk = k0 + kk;
+    var v = 0.0;
+    if (gn < p.n && gk < p.k) {
+        if (B_TRANSPOSED) {
+            v = f32(b[b_base + gn * p.k + gk]);
+        } else {
+            v = f32(b[b_base + gk * p.n + gn]);
+        }
+    }
+    let idx = kk * BN + nn;
+    b_tile[idx / 4u][idx % 4u] = v;
 }
 
 // Epilogue of one output element: bias, activation, residual, bounds.

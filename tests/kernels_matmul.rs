@@ -116,6 +116,8 @@ fn check_typed(
 const CPU_TILES: Tiles = Tiles { bm: 128, bn: 128, bk: 8, tm: 16, tn: 16 };
 const GPU_TILES: Tiles = Tiles { bm: 128, bn: 128, bk: 8, tm: 8, tn: 8 };
 const SMALL_TILES: Tiles = Tiles { bm: 32, bn: 32, bk: 8, tm: 4, tn: 4 };
+/// `tuning::small_m_tiles` on CPU adapters: one row of 8 invocations (WG_Y = 1).
+const SMALL_M_TILES: Tiles = Tiles { bm: 16, bn: 128, bk: 8, tm: 16, tn: 16 };
 
 #[test]
 fn awkward_sizes_both_layouts() {
@@ -148,7 +150,7 @@ fn batched_and_shared_b() {
 
 #[test]
 fn every_tile_configuration() {
-    for (i, t) in [CPU_TILES, GPU_TILES, SMALL_TILES].into_iter().enumerate() {
+    for (i, t) in [CPU_TILES, GPU_TILES, SMALL_TILES, SMALL_M_TILES].into_iter().enumerate() {
         check(300 + i as u64, 1, 150, 260, 67, BLayout::NK, Activation::Gelu, true, true, false, Some(t));
         check(310 + i as u64, 2, 3, 5, 300, BLayout::KN, Activation::None, false, false, true, Some(t));
     }
@@ -171,6 +173,12 @@ fn rejects_mismatched_shapes() {
 fn long_k() {
     check(400, 1, 16, 512, 10000, BLayout::KN, Activation::None, false, false, false, None);
     check(401, 1, 130, 70, 4608, BLayout::NK, Activation::Relu, true, true, false, None);
+    // lavapipe ends a shader invocation's loops after 65 535 iterations in all. While the tile
+    // loads were loops inside the K loop, these lost most of their output at K = 10 000: the
+    // one-row tile (8 invocations, 128 B loads per K step) and the 32×32 block (32 + 32).
+    check(402, 1, 16, 300, 10000, BLayout::KN, Activation::None, false, false, false, Some(SMALL_M_TILES));
+    let big = Tiles { bm: 256, bn: 256, bk: 8, tm: 32, tn: 32 };
+    check(403, 1, 20, 260, 10000, BLayout::NK, Activation::None, true, false, false, Some(big));
 }
 
 /// f16 storage: every operand f16, f16 weights only (the encoder's linears), each other operand

@@ -47,6 +47,17 @@ fn default_table_is_the_hand_picked_tiles() {
     assert_eq!(*Graph::new(&gpu.ctx).tiles, TileTable::defaults(gpu.ctx.class));
 }
 
+/// GEMMs of at most 16 rows (the head's token matmuls) get one-row tiles on CPU adapters only.
+#[test]
+fn small_m_rule_is_cpu_only() {
+    use ssr_gpu::kernels::tuning::{small_m_tiles, SMALL_M};
+    let t = small_m_tiles(AdapterClass::Cpu, 16).expect("CPU, M = 16");
+    assert_eq!((t.bm, t.tm), (16, 16), "one row of invocations covers all 16 rows");
+    assert_eq!(small_m_tiles(AdapterClass::Cpu, 1), Some(t));
+    assert_eq!(small_m_tiles(AdapterClass::Cpu, SMALL_M + 1), None);
+    assert_eq!(small_m_tiles(AdapterClass::Gpu, 16), None);
+}
+
 #[test]
 fn shape_classes_separate_the_model_shapes() {
     assert_eq!(MatmulClass::of(12, 256), MatmulClass::NarrowN);

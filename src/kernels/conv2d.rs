@@ -266,6 +266,7 @@ pub fn conv2d(
             .with_generated("row_decl", row_decl)
             .with_generated("acc_decl", acc_decl)
             .with_generated("a_load", a_load)
+            .with_generated("b_load", b_load_code(&tiles))
             .with_generated("acc_step", acc_step)
             .with_generated("acc_store", acc_store);
         let params = Params::new()
@@ -331,6 +332,13 @@ fn generated_code(t: &Tiles, uniform_rows: bool) -> (String, String, String, Str
     }
     let step = crate::kernels::matmul::k_step_code(t);
     (rows, decl, load, step, store)
+}
+
+/// The weight-tile loads of one K step as straight-line calls (no loop: lavapipe's loop limiter,
+/// see `shaders/conv2d.wgsl`).
+fn b_load_code(t: &Tiles) -> String {
+    let threads = (t.bm / t.tm) * (t.bn / t.tn);
+    (0..t.bn * t.bk / threads).map(|l| format!("        load_b_elem(tid + {}u, col0, k0);\n", l * threads)).collect()
 }
 
 /// FLOPs of a convolution as a GEMM: 2·M·N·K (M = output pixels, N = C_out, K = KH·KW·C_in).

@@ -290,7 +290,10 @@ fn matmul_into(
             return Err(Error::Graph(format!("{label}: bias shape {shape:?} ({dtype:?}), expected [{n}] f32")));
         }
     }
-    let tiles = opts.tiles.unwrap_or_else(|| g.tiles.matmul(n, k));
+    let tiles = opts
+        .tiles
+        .or_else(|| crate::kernels::tuning::small_m_tiles(g.class, m))
+        .unwrap_or_else(|| g.tiles.matmul(n, k));
     tiles.validate()?;
     let mut defines = tiles.defines();
     defines.extend([
@@ -305,7 +308,11 @@ fn matmul_into(
     ]);
     let key = KernelKey::new("matmul", "main", defines);
     let (decl, step, store) = register_tile_code(&tiles, g.uniform_rows(&tiles));
-    let key = key.with_generated("acc_decl", decl).with_generated("acc_step", step).with_generated("acc_store", store);
+    let key = key
+        .with_generated("acc_decl", decl)
+        .with_generated("tile_loads", tile_loads_code(&tiles))
+        .with_generated("acc_step", step)
+        .with_generated("acc_store", store);
 
     let params = Params::new()
         .usize(m)
@@ -345,6 +352,17 @@ pub fn register_tile_code(t: &Tiles, uniform_rows: bool) -> (String, String, Str
         }
     }
     (decl, k_step_code(t), store)
+}
+
+/// The A- and B-tile loads of one K step as straight-line calls (no loop: lavapipe's loop limiter,
+/// see `shaders/matmul.wgsl`).
+fn tile_loads_code(t: &Tiles) -> String {
+    let threads = (t.bm / t.tm) * (t.bn / t.tn);
+    let a =
+        (0..t.bm * t.bk / threads).map(|l| format!("        load_a_elem(tid + {}u, row0, k0, a_base);\n", l * threads));
+    let b =
+        (0..t.bn * t.bk / threads).map(|l| format!("        load_b_elem(tid + {}u, col0, k0, b_base);\n", l * threads));
+    a.chain(b).collect()
 }
 
 /// `bias_<j>`: the bias of the block's columns 4j..4j+3, loaded once for all TM rows.

@@ -127,6 +127,18 @@ impl ConvClass {
     }
 }
 
+/// Most rows of a GEMM that [`small_m_tiles`] covers.
+pub const SMALL_M: usize = 16;
+
+/// Tiles for a GEMM of at most [`SMALL_M`] rows on a CPU adapter, ahead of the class table: the
+/// planning head's token matmuls (M = 16 scene tokens: T = A·X with K = 10 000, the decoders'
+/// projections). One row of 8 invocations covers all rows, so no part of the tile idles and the
+/// A-row reads are uniform: 17.2 ms against 71.8 ms for the 128×128 tile at 16×256×10 000 on
+/// lavapipe (docs/perf.md). Not tuned (the class table is keyed by N and K); None elsewhere.
+pub fn small_m_tiles(class: AdapterClass, m: usize) -> Option<Tiles> {
+    (class == AdapterClass::Cpu && m <= SMALL_M).then_some(Tiles { bm: 16, bn: 128, bk: 8, tm: 16, tn: 16 })
+}
+
 /// Tiles per shape class; graphs look their kernels' tiles up here.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct TileTable {
