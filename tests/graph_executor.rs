@@ -131,6 +131,7 @@ fn shader_compile_error_is_typed() {
         ],
     )
     .with_generated("acc_decl", String::new())
+    .with_generated("tile_loads", String::new())
     .with_generated("acc_step", String::new())
     .with_generated("acc_store", String::new());
     let e = gpu.registry.get(&gpu.ctx, &key).unwrap_err();
