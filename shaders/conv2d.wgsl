@@ -21,6 +21,7 @@
 // the output pixels of its A rows can be decomposed once, outside the K loop.
 
 //!include activation
+//!include block_bias
 
 struct Params {
     m: u32,
@@ -159,21 +160,4 @@ fn store4(r: u32, col: u32, v: vec4<f32>, b: vec4<f32>) {
     store1(r, col + 1u, v.y, b.y);
     store1(r, col + 2u, v.z, b.z);
     store1(r, col + 3u, v.w, b.w);
-}
-
-// Bias of columns col..col+3 (0 past N, or without a bias). The generated epilogue loads it once
-// per column of the block, not once per element: on a CPU rasteriser every per-lane load is a
-// loop over the SIMD lanes.
-fn bias4(col: u32) -> vec4<f32> {
-    if (!HAS_BIAS) {
-        return vec4<f32>(0.0);
-    }
-    return vec4<f32>(bias_at(col), bias_at(col + 1u), bias_at(col + 2u), bias_at(col + 3u));
-}
-
-fn bias_at(col: u32) -> f32 {
-    if (col < p.n) {
-        return bias[col];
-    }
-    return 0.0;
 }
