@@ -51,7 +51,6 @@ const WG_Y: u32 = BM / TM;
 const THREADS: u32 = WG_X * WG_Y;
 const TN4: u32 = TN / 4u;
 const A_LOADS: u32 = (BM * BK) / THREADS;
-const B_LOADS: u32 = (BN * BK) / THREADS;
 // Rows of the A tile between two loads of one invocation.
 const A_ROW_STEP: u32 = THREADS / BK;
 
@@ -119,7 +118,7 @@ fn main(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wg:
         let a_col = kk_a * BM + r_a;
         // set_a(a_col + l * A_ROW_STEP, load_a(rb_l, iy_l + ky, ix_l + kx, ci)) for every l.
         //!gen a_load
-        // load_b_elem(tid + l * THREADS, ..) for every l < B_LOADS, straight-line (generated):
+        // load_b_elem(tid + l * THREADS, ..) for l < BN·BK / THREADS, straight-line (generated):
         // lavapipe ends a shader invocation's loops after 65 535 iterations in all (its loop
         // limiter), so the K loop must be the only loop (docs/perf.md).
         //!gen b_load

@@ -54,9 +54,10 @@ fn main(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wg:
 
     for (var k0 = 0u; k0 < p.k; k0 += BK) {
         // load_a_elem(tid + l * THREADS, ..) for l < BM·BK / THREADS, then load_b_elem likewise
-        // for l < BN·BK / THREADS, as straight-line calls (generated): lavapipe ends every loop of a shader
-        // invocation after 65 535 iterations in all (its loop limiter), so loops nested in the K
-        // loop silently cut long reductions short (docs/perf.md). The K loop is the only loop.
+        // for l < BN·BK / THREADS, as straight-line calls (generated): lavapipe ends every loop of
+        // a shader invocation after 65 535 iterations in all (its loop limiter), so loops nested
+        // in the K loop silently cut long reductions short (docs/perf.md). The K loop is the only
+        // loop.
         //!gen tile_loads
         workgroupBarrier();
 

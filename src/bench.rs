@@ -106,6 +106,29 @@ pub struct BenchReport {
     pub stages: Vec<StageRow>,
 }
 
+impl StageRow {
+    /// A row from the stage's median time and work; the floor columns need `peaks`.
+    pub fn new(stage: &str, dispatches: usize, ms: f64, gflop: f64, mbytes: f64, peaks: Option<&Peaks>) -> Self {
+        let floor_ms = peaks.map(|p| p.floor_ms(gflop, mbytes));
+        StageRow {
+            stage: stage.to_string(),
+            dispatches,
+            median_ms: ms,
+            gflop,
+            mbytes,
+            gflops_per_s: gflop / (ms * 1e-3),
+            gbytes_per_s: mbytes * 1e-3 / (ms * 1e-3),
+            floor_ms,
+            of_floor: floor_ms.map(|f| f / ms),
+        }
+    }
+}
+
+/// Sum of the stages' floors (None without peaks).
+fn frame_floor_ms(stages: &[StageRow], peaks: Option<&Peaks>) -> Option<f64> {
+    peaks.map(|_| stages.iter().filter_map(|r| r.floor_ms).sum())
+}
+
 fn percentile(sorted: &[f64], q: f64) -> f64 {
     if sorted.is_empty() {
         return f64::NAN;
@@ -167,19 +190,9 @@ pub fn run(engine: &Engine, frames: &[Frame], opts: &BenchOptions, engine_build_
         times.sort_by(|a, b| a.total_cmp(b));
         let ms = percentile(&times, 0.5);
         let (gflop, mb) = (w.flops as f64 * 1e-9, w.bytes as f64 * 1e-6);
-        stages.push(StageRow {
-            stage: w.stage.clone(),
-            dispatches: w.dispatches,
-            median_ms: ms,
-            gflop,
-            mbytes: mb,
-            gflops_per_s: gflop / (ms * 1e-3),
-            gbytes_per_s: mb * 1e-3 / (ms * 1e-3),
-            floor_ms: peaks.as_ref().map(|p| p.floor_ms(gflop, mb)),
-            of_floor: peaks.as_ref().map(|p| p.floor_ms(gflop, mb) / ms),
-        });
+        stages.push(StageRow::new(&w.stage, w.dispatches, ms, gflop, mb, peaks.as_ref()));
     }
-    let frame_floor_ms = peaks.as_ref().map(|_| stages.iter().filter_map(|r: &StageRow| r.floor_ms).sum::<f64>());
+    let frame_floor_ms = frame_floor_ms(&stages, peaks.as_ref());
     let mut compiles: Vec<(String, f64)> = engine.pipeline_compiles().into_iter().map(|(l, t)| (l, t * 1e3)).collect();
     compiles.sort_by(|a, b| b.1.total_cmp(&a.1));
     Ok(BenchReport {
@@ -310,19 +323,9 @@ mod tests {
     }
 
     fn report(peaks: Option<Peaks>) -> BenchReport {
-        let row = |stage: &str, ms: f64, gflop: f64| StageRow {
-            stage: stage.into(),
-            dispatches: 3,
-            median_ms: ms,
-            gflop,
-            mbytes: 10.0,
-            gflops_per_s: gflop / (ms * 1e-3),
-            gbytes_per_s: 0.01 / (ms * 1e-3),
-            floor_ms: peaks.as_ref().map(|p| p.floor_ms(gflop, 10.0)),
-            of_floor: peaks.as_ref().map(|p| p.floor_ms(gflop, 10.0) / ms),
-        };
+        let row = |stage: &str, ms: f64, gflop: f64| StageRow::new(stage, 3, ms, gflop, 10.0, peaks.as_ref());
         let stages = vec![row("backbone.stem", 40.0, 2.0), row("head.navi", 5.0, 0.0)];
-        let frame_floor_ms = peaks.as_ref().map(|_| stages.iter().filter_map(|r| r.floor_ms).sum::<f64>());
+        let frame_floor_ms = frame_floor_ms(&stages, peaks.as_ref());
         BenchReport {
             adapter: "test".into(),
             backend: "Vulkan".into(),

@@ -124,20 +124,7 @@ fn graph_with_non_default_table_matches_reference() {
         let plan = g.compile(&gpu.ctx, &registry).unwrap();
         plan.poison(&gpu.ctx, f32::NAN);
         let out = plan.run(&gpu.ctx, &[("x", &x), ("w", &wt), ("bias", &bias), ("r", &res)]).unwrap();
-        let geo = RefConv {
-            n: 1,
-            h,
-            w,
-            cin,
-            cout,
-            kh: kk,
-            kw: kk,
-            stride: 1,
-            pad,
-            input: Layout::Nhwc,
-            output: Layout::Nhwc,
-            act: Activation::Relu,
-        };
+        let geo = RefConv::nhwc(h, w, cin, cout, kk, pad, Activation::Relu);
         let want = conv2d_reference(&x, &wt, Some(&bias), Some(&res), geo);
         assert_close(&format!("conv {kk}x{kk} {cin}->{cout} at {h}x{w}"), &out.tensors["y"], &want, 1e-4);
         let tiles = table.conv(cout, kk, kk);

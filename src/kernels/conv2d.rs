@@ -13,7 +13,7 @@
 use crate::device::AdapterClass;
 use crate::error::{Error, Result};
 use crate::graph::{Access, Binding, Dispatch, Graph, Params, TensorId};
-use crate::kernels::matmul::{Activation, Tiles};
+use crate::kernels::matmul::{register_tile_code, tile_load_calls, Activation, Tiles};
 use crate::kernels::registry::{Define, KernelKey};
 use crate::tensor::DType;
 
@@ -245,7 +245,8 @@ pub fn conv2d(
         // Partial sums of a K split stay f32 whatever the output type.
         let out = if last { y } else { g.tensor(&format!("{label} (K {kb}..{ke})"), &out_shape, DType::F32) };
         let res_dtype = prev.map_or(DType::F32, |r| g.dtype(r));
-        let (row_decl, acc_decl, a_load, acc_step, acc_store) = generated_code(&tiles, g.uniform_rows(&tiles));
+        let (row_decl, a_load) = im2col_code(&tiles);
+        let (acc_decl, acc_step, acc_store) = register_tile_code(&tiles, g.uniform_rows(&tiles), "");
         let mut defines = tiles.defines();
         defines.extend([
             Define::U32("KH", opts.kh as u32),
@@ -266,7 +267,7 @@ pub fn conv2d(
             .with_generated("row_decl", row_decl)
             .with_generated("acc_decl", acc_decl)
             .with_generated("a_load", a_load)
-            .with_generated("b_load", b_load_code(&tiles))
+            .with_generated("b_load", tile_load_calls(&tiles, tiles.bn, "load_b_elem", "col0, k0"))
             .with_generated("acc_step", acc_step)
             .with_generated("acc_store", acc_store);
         let params = Params::new()
@@ -301,20 +302,17 @@ pub fn conv2d(
     Ok(FeatureMap { id: y, n: x.n, h: ho, w: wo, c: cout, layout: opts.output })
 }
 
-/// Straight-line code for the `//!gen` markers of `shaders/conv2d.wgsl`: per-row state
-/// (`row_decl`), accumulators (`acc_decl`), the im2col loads of one K step (`a_load`), the unrolled
-/// FMA block of one K step (`acc_step`, shared with the matmul) and the epilogue stores (`acc_store`). Named variables instead of
-/// loop-indexed private arrays, which lavapipe lowers to per-lane gathers/scatters.
-fn generated_code(t: &Tiles, uniform_rows: bool) -> (String, String, String, String, String) {
+/// The im2col part of the `//!gen` markers of `shaders/conv2d.wgsl`: per-row state (`row_decl`)
+/// and the A-tile loads of one K step (`a_load`), as named variables and straight-line code:
+/// lavapipe lowers loop-indexed private arrays to per-lane gathers/scatters, and ends a shader
+/// invocation's loops after 65 535 iterations in all. The register tile, the weight-tile loads and
+/// the stores come from the matmul's generators ([`register_tile_code`], [`tile_load_calls`]).
+fn im2col_code(t: &Tiles) -> (String, String) {
     use std::fmt::Write as _;
-    let threads = (t.bm / t.tm) * (t.bn / t.tn);
-    let a_loads = t.bm * t.bk / threads;
+    let threads = t.threads();
     let row_step = threads / t.bk;
-    let tn4 = t.tn / 4;
-    use crate::kernels::matmul::{bias_loads_code, tile_bases_code};
-    let (mut rows, mut decl, mut load, mut store) =
-        (String::new(), tile_bases_code(t, uniform_rows), String::new(), bias_loads_code(t));
-    for l in 0..a_loads {
+    let (mut rows, mut load) = (String::new(), String::new());
+    for l in 0..t.bm * t.bk / threads {
         let off = l * row_step;
         let _ = writeln!(rows, "    let gr_{l} = row0 + r_a + {off}u;");
         let _ = writeln!(rows, "    let rb_{l} = (gr_{l} / howo) * hw * p.cin;");
@@ -324,21 +322,7 @@ fn generated_code(t: &Tiles, uniform_rows: bool) -> (String, String, String, Str
         let _ = writeln!(rows, "    let ix_{l} = i32((pix_{l} % p.wo) * STRIDE) - PAD;");
         let _ = writeln!(load, "        set_a(a_col + {off}u, load_a(rb_{l}, iy_{l} + ky, ix_{l} + kx, ci));");
     }
-    for i in 0..t.tm {
-        for j in 0..tn4 {
-            let _ = writeln!(decl, "    var acc_{i}_{j} = vec4<f32>(0.0);");
-            let _ = writeln!(store, "    store4(r0 + {i}u, c0 + {}u, acc_{i}_{j}, bias_{j});", 4 * j);
-        }
-    }
-    let step = crate::kernels::matmul::k_step_code(t);
-    (rows, decl, load, step, store)
-}
-
-/// The weight-tile loads of one K step as straight-line calls (no loop: lavapipe's loop limiter,
-/// see `shaders/conv2d.wgsl`).
-fn b_load_code(t: &Tiles) -> String {
-    let threads = (t.bm / t.tm) * (t.bn / t.tn);
-    (0..t.bn * t.bk / threads).map(|l| format!("        load_b_elem(tid + {}u, col0, k0);\n", l * threads)).collect()
+    (rows, load)
 }
 
 /// FLOPs of a convolution as a GEMM: 2·M·N·K (M = output pixels, N = C_out, K = KH·KW·C_in).
@@ -386,6 +370,14 @@ pub struct RefConv {
     pub input: Layout,
     pub output: Layout,
     pub act: Activation,
+}
+
+impl RefConv {
+    /// One NHWC image in and out, square k×k kernel, stride 1.
+    pub fn nhwc(h: usize, w: usize, cin: usize, cout: usize, k: usize, pad: usize, act: Activation) -> Self {
+        let nhwc = Layout::Nhwc;
+        RefConv { n: 1, h, w, cin, cout, kh: k, kw: k, stride: 1, pad, input: nhwc, output: nhwc, act }
+    }
 }
 
 /// CPU reference of [`conv2d`] (f64 accumulation): `x` in `geo.input` layout, `w` as

@@ -135,8 +135,13 @@ impl Tiles {
         ]
     }
 
+    /// Invocations per workgroup: (BM / TM) · (BN / TN).
+    pub fn threads(&self) -> u32 {
+        (self.bm / self.tm) * (self.bn / self.tn)
+    }
+
     fn validate(&self) -> Result<()> {
-        let threads = (self.bm / self.tm) * (self.bn / self.tn);
+        let threads = self.threads();
         let ok = self.bm % self.tm == 0
             && self.tm % 4 == 0
             && self.bm % 4 == 0
@@ -307,10 +312,12 @@ fn matmul_into(
         Define::Type("C_T", g.dtype(c)),
     ]);
     let key = KernelKey::new("matmul", "main", defines);
-    let (decl, step, store) = register_tile_code(&tiles, g.uniform_rows(&tiles));
+    let (decl, step, store) = register_tile_code(&tiles, g.uniform_rows(&tiles), "c_base, ");
+    let loads = tile_load_calls(&tiles, tiles.bm, "load_a_elem", "row0, k0, a_base")
+        + &tile_load_calls(&tiles, tiles.bn, "load_b_elem", "col0, k0, b_base");
     let key = key
         .with_generated("acc_decl", decl)
-        .with_generated("tile_loads", tile_loads_code(&tiles))
+        .with_generated("tile_loads", loads)
         .with_generated("acc_step", step)
         .with_generated("acc_store", store);
 
@@ -340,33 +347,32 @@ fn matmul_into(
 
 /// Straight-line code for a TM x TN register block held in named vec4 accumulators
 /// (`acc_<i>_<j>` covers row i, columns 4j..4j+3): declarations (with [`tile_bases_code`]), the
-/// FMA block of one whole K step (all BK values of k), and the stores. Shared with the convolution
-/// kernel, which uses the same register tile and workgroup-memory layout.
-pub fn register_tile_code(t: &Tiles, uniform_rows: bool) -> (String, String, String) {
+/// FMA block of one whole K step (all BK values of k), and the stores `store4(<store_args>r, col,
+/// acc, bias)` (the matmul passes its batch base first, the conv nothing). Shared with the
+/// convolution kernel, which uses the same register tile and workgroup-memory layout.
+pub fn register_tile_code(t: &Tiles, uniform_rows: bool, store_args: &str) -> (String, String, String) {
     use std::fmt::Write as _;
     let (mut decl, mut store) = (tile_bases_code(t, uniform_rows), bias_loads_code(t));
     for i in 0..t.tm {
         for j in 0..t.tn / 4 {
             let _ = writeln!(decl, "    var acc_{i}_{j} = vec4<f32>(0.0);");
-            let _ = writeln!(store, "    store4(c_base, r0 + {i}u, c0 + {}u, acc_{i}_{j}, bias_{j});", 4 * j);
+            let _ = writeln!(store, "    store4({store_args}r0 + {i}u, c0 + {}u, acc_{i}_{j}, bias_{j});", 4 * j);
         }
     }
     (decl, k_step_code(t), store)
 }
 
-/// The A- and B-tile loads of one K step as straight-line calls (no loop: lavapipe's loop limiter,
-/// see `shaders/matmul.wgsl`).
-fn tile_loads_code(t: &Tiles) -> String {
-    let threads = (t.bm / t.tm) * (t.bn / t.tn);
-    let a =
-        (0..t.bm * t.bk / threads).map(|l| format!("        load_a_elem(tid + {}u, row0, k0, a_base);\n", l * threads));
-    let b =
-        (0..t.bn * t.bk / threads).map(|l| format!("        load_b_elem(tid + {}u, col0, k0, b_base);\n", l * threads));
-    a.chain(b).collect()
+/// The loads of one K step into a tile of `extent` rows (BM for A, BN for B) as straight-line calls
+/// `call(tid + l·THREADS, args)`, one per element this invocation loads: no loop, because lavapipe
+/// ends a shader invocation's loops after 65 535 iterations in all (see `shaders/matmul.wgsl`).
+/// Shared with the convolution kernel's weight-tile loads.
+pub fn tile_load_calls(t: &Tiles, extent: u32, call: &str, args: &str) -> String {
+    let threads = t.threads();
+    (0..extent * t.bk / threads).map(|l| format!("        {call}(tid + {}u, {args});\n", l * threads)).collect()
 }
 
 /// `bias_<j>`: the bias of the block's columns 4j..4j+3, loaded once for all TM rows.
-pub fn bias_loads_code(t: &Tiles) -> String {
+fn bias_loads_code(t: &Tiles) -> String {
     (0..t.tn / 4).map(|j| format!("    let bias_{j} = bias4(c0 + {}u);\n", 4 * j)).collect()
 }
 
@@ -375,7 +381,7 @@ pub fn bias_loads_code(t: &Tiles) -> String {
 /// is taken through `subgroupBroadcastFirst`, which tells the compiler it is the same for every
 /// lane: lavapipe then reads each A value once for all 8 lanes of its SIMD vector (a scalar load and
 /// a broadcast) instead of one lane at a time (docs/perf.md).
-pub fn tile_bases_code(t: &Tiles, uniform_rows: bool) -> String {
+fn tile_bases_code(t: &Tiles, uniform_rows: bool) -> String {
     let a_r = format!("lid.y * {}u", t.tm / 4);
     let a_r = if uniform_rows { format!("subgroupBroadcastFirst({a_r})") } else { a_r };
     format!("    let a_r = {a_r};\n    let b_r = lid.x * {}u;\n", t.tn / 4)
@@ -388,7 +394,7 @@ pub fn tile_bases_code(t: &Tiles, uniform_rows: bool) -> String {
 /// so results are unchanged): lavapipe keeps loop-carried variables in memory and blends every
 /// write with the execution mask, so one write per accumulator per K step instead of BK writes
 /// removes most of the inner loop's loads, blends and stores (docs/perf.md).
-pub fn k_step_code(t: &Tiles) -> String {
+fn k_step_code(t: &Tiles) -> String {
     use std::fmt::Write as _;
     const LANE: [&str; 4] = ["x", "y", "z", "w"];
     let (tm4, tn4) = (t.tm / 4, t.tn / 4);

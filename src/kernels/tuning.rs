@@ -416,20 +416,7 @@ fn conv_problem(c: ConvClass) -> Problem {
     let pad = kk / 2;
     let kdim = kk * kk * cin;
     let (x, wt, bias) = (data(4, h * w * cin), data(5, cout * kdim), data(6, cout));
-    let geo = RefConv {
-        n: 1,
-        h,
-        w,
-        cin,
-        cout,
-        kh: kk,
-        kw: kk,
-        stride: 1,
-        pad,
-        input: Layout::Nhwc,
-        output: Layout::Nhwc,
-        act: Activation::Relu,
-    };
+    let geo = RefConv::nhwc(h, w, cin, cout, kk, pad, Activation::Relu);
     let reference = conv2d::conv2d_reference(&x, &wt, Some(&bias), None, geo);
     Problem {
         describe: format!("{kk}x{kk} {cin}->{cout} at {h}x{w} (M={} K={kdim})", h * w),
