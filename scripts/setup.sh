@@ -1,23 +1,77 @@
 #!/usr/bin/env bash
-# Installs what ssr-gpu needs on a fresh Debian/Ubuntu machine: Mesa's software Vulkan (lavapipe),
-# used when there is no GPU, and the Python packages of tools/. Idempotent; safe to re-run.
+# Installs what ssr-gpu needs on a fresh Debian/Ubuntu machine. Idempotent; safe to re-run.
+#
+#   bash scripts/setup.sh            what building and running the engine needs: Mesa's software
+#                                    Vulkan (lavapipe, used when there is no GPU), a C toolchain,
+#                                    cmake and nasm (the vendored libjpeg-turbo is built from source)
+#   bash scripts/setup.sh --python   also the Python tools: a virtual environment `.venv` at the
+#                                    repository root with tools/requirements.txt (torch, numpy,
+#                                    OpenCV, ...), and `.venv-devkit` with tools/requirements-devkit.txt
+#                                    (the nuscenes-devkit pins numpy < 2, so it gets its own)
+#
+# Nothing is ever installed into the system Python (PEP 668). The demo needs no Python at all.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-if ! ldconfig -p 2>/dev/null | grep -q 'libvulkan.so.1' || ! ls /usr/share/vulkan/icd.d/lvp_icd*.json >/dev/null 2>&1; then
+python=0
+for a in "$@"; do
+    case "$a" in
+        --python) python=1 ;;
+        *) echo "setup.sh: unknown option $a (use --python)" >&2; exit 2 ;;
+    esac
+done
+
+# --- system packages --------------------------------------------------------------------------
+missing=()
+have_pkg() { dpkg-query -W -f='${Status}' "$1" 2>/dev/null | grep -q 'ok installed'; }
+need() {  # need PACKAGE [COMMAND-OR-FILE-TEST...]: missing when none of the tests passes
+    local pkg="$1"; shift
+    if command -v dpkg-query >/dev/null && have_pkg "$pkg"; then return; fi
+    for t in "$@"; do eval "$t" >/dev/null 2>&1 && return; done
+    missing+=("$pkg")
+}
+need libvulkan1 'ldconfig -p | grep -q libvulkan.so.1'
+need mesa-vulkan-drivers 'ls /usr/share/vulkan/icd.d/lvp_icd*.json'
+need gcc 'command -v cc'
+need g++ 'command -v c++'
+need make 'command -v make'
+need cmake 'command -v cmake'
+need nasm 'command -v nasm'
+need pkg-config 'command -v pkg-config'
+if [ "$python" = 1 ]; then
+    need python3 'command -v python3'
+    # venv + ensurepip: Debian splits them out of python3
+    need python3-venv 'python3 -c "import ensurepip, venv"'
+fi
+if [ "${#missing[@]}" -gt 0 ]; then
     if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+        echo "setup: installing ${missing[*]}" >&2
         export DEBIAN_FRONTEND=noninteractive
         apt-get update -qq
-        apt-get install -y -qq mesa-vulkan-drivers libvulkan1 >/dev/null
+        apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
     else
-        echo "setup: please install Vulkan (Debian: apt-get install mesa-vulkan-drivers libvulkan1)" >&2
+        echo "setup: missing system packages: ${missing[*]}" >&2
+        echo "setup: install them (Debian/Ubuntu: sudo apt-get install ${missing[*]}) and re-run" >&2
+        exit 1
     fi
 fi
 
-# Python tools (reference model, converter, golden generator, their tests).
-if [ -f tools/requirements.txt ] && command -v python3 >/dev/null; then
-    if ! python3 -c 'import torch, numpy, safetensors, pytest' >/dev/null 2>&1; then
-        python3 -m pip install -q -r tools/requirements.txt
+# --- Python tools, in virtual environments -----------------------------------------------------
+# A venv is (re)built when its requirements file changed since it was last installed (stamp file).
+make_venv() {  # make_venv DIR REQUIREMENTS
+    local dir="$1" req="$2" stamp="$1/.requirements.sha256" sum
+    sum="$(sha256sum "$req" | cut -d' ' -f1)"
+    if [ -x "$dir/bin/python" ] && [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$sum" ]; then return; fi
+    echo "setup: creating $dir from $req (torch pulls a few GB the first time)" >&2
+    rm -rf "$dir"
+    python3 -m venv "$dir"
+    "$dir/bin/python" -m pip install -q -r "$req"
+    echo "$sum" > "$stamp"
+}
+if [ "$python" = 1 ]; then
+    make_venv .venv tools/requirements.txt
+    if [ -f tools/requirements-devkit.txt ]; then
+        make_venv .venv-devkit tools/requirements-devkit.txt
     fi
 fi
 

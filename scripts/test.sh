@@ -3,7 +3,9 @@
 # without a GPU; the tests fail if another backend is picked) and the Python tools' tests.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/setup.sh
+bash scripts/setup.sh --python
+# The Python tools and every test that calls Python use the virtual environment setup.sh made.
+export PYTHON="$(pwd)/.venv/bin/python"
 if [ -z "${XDG_RUNTIME_DIR:-}" ] || [ ! -d "${XDG_RUNTIME_DIR}" ]; then
     XDG_RUNTIME_DIR="$(mktemp -d)"; chmod 700 "$XDG_RUNTIME_DIR"; export XDG_RUNTIME_DIR
 fi
@@ -20,5 +22,5 @@ cargo test --locked
 ./target/release/ssr-gpu bench --frames 1 --warmup 0
 cargo bench --locked --no-run
 if [ -d tools/tests ]; then
-    (cd tools && python3 -m pytest -q tests)
+    (cd tools && "$PYTHON" -m pytest -q tests)
 fi
