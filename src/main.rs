@@ -93,6 +93,19 @@ enum Command {
         #[arg(long, default_value = "f32")]
         precision: Precision,
     },
+    /// Turn a scene directory into frame bundles (io.md §2): per frame OUT/<index>_<token>.safetensors
+    /// with exactly what the model is fed (decoded, pre-processed images, lidar2img for the resized
+    /// image, absolute can_bus, command, scene_token), so that `infer --tensors OUT/*.safetensors`
+    /// gives what `infer --scene DIR` gives, bit for bit. Needs no GPU.
+    Export {
+        #[arg(long)]
+        scene: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// No progress lines (the JSON lines are still printed).
+        #[arg(long)]
+        quiet: bool,
+    },
     /// The main job on the bundled default input: `infer --scene assets/demo_scene --png`.
     Demo {
         /// Weights; default: $SSR_GPU_WEIGHTS, else the synthetic seed-7 weights generated from
@@ -229,6 +242,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 None => infer(&cli.device, &weights, &tensors, None, &out, future_bev, dump, precision),
             }
         }
+        Command::Export { scene, out, quiet } => export(&scene, &out, quiet),
         Command::Demo { weights, scene, out, quiet, precision } => {
             demo(&cli.device, weights, scene, &out, quiet, precision)
         }
@@ -289,6 +303,9 @@ fn infer(
     let mut session = engine.session()?;
     for f in tensors {
         let frame = read_frame_bundle(f)?;
+        if let Some(w) = ssr_gpu::io::scene::can_bus_rotation_warning(&f.display().to_string(), &frame.can_bus) {
+            eprintln!("warning: {w}");
+        }
         let t = std::time::Instant::now();
         let o = session.run(&frame).map_err(|e| anyhow::anyhow!("{}: {e}", f.display()))?;
         let path = output_path(out, f);
@@ -518,6 +535,12 @@ fn infer_scene(
     });
     let reports = run_scene(&mut session, &scene, out, png, |r| {
         let line = r.to_json().to_string();
+        if let Some(w) = &r.warning {
+            match &bar {
+                Some(b) => b.suspend(|| eprintln!("warning: {w}")),
+                None => eprintln!("warning: {w}"),
+            }
+        }
         match &bar {
             Some(b) => {
                 b.suspend(|| println!("{line}"));
@@ -548,6 +571,26 @@ fn infer_scene(
             out.display(),
             if png { ", PNGs" } else { "" }
         );
+    }
+    Ok(())
+}
+
+/// `export --scene DIR --out OUT`: scene directory → frame bundles (`ssr_gpu::io::export`).
+fn export(dir: &std::path::Path, out: &std::path::Path, quiet: bool) -> anyhow::Result<()> {
+    use ssr_gpu::io::{export::export_scene, scene::Scene};
+    let scene = Scene::load(dir)?;
+    let n = scene.frames.len();
+    let reports = export_scene(&scene, out, |r| {
+        println!("{}", r.to_json());
+        if let Some(w) = &r.warning {
+            eprintln!("warning: {w}");
+        }
+        if !quiet {
+            eprintln!("frame {}/{n} {}: {:.0} ms", r.index + 1, r.token, r.load_ms + r.write_ms);
+        }
+    })?;
+    if !quiet {
+        eprintln!("{} frame bundles -> {}", reports.len(), out.display());
     }
     Ok(())
 }

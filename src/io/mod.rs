@@ -1,7 +1,9 @@
 //! File formats of io.md: frame bundles, output bundles, scene directories, image pre-processing.
 
 pub mod atomic;
+pub mod export;
 pub mod frame_bundle;
+pub mod image_decode;
 pub mod json_non_finite;
 pub mod preprocess;
 pub mod scene;

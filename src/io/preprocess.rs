@@ -4,7 +4,7 @@
 //! Per camera, for a decoded 8-bit image of W×H pixels:
 //!
 //! 1. **Channels.** The original reads BGR (OpenCV) and converts to RGB before normalising, so the
-//!    model's channel 0 is R. The `image` crate decodes to RGB, which is already that order; a BGR
+//!    model's channel 0 is R. [`decode_image`] decodes to RGB, which is already that order; a BGR
 //!    buffer can be passed with [`ChannelOrder::Bgr`].
 //! 2. **Normalise before resizing**, per channel, in RGB order:
 //!    `out = (in − mean_c) · (1 / std_c)` with mean = (123.675, 116.28, 103.53) and std =
@@ -24,7 +24,6 @@
 //! 5. **HWC → CHW**: the result per camera is f32 [3, 384, 640]; a frame stacks the 6 cameras in
 //!    [`CAMERA_NAMES`](super::scene::CAMERA_NAMES) order into [6, 3, 384, 640].
 
-use std::path::Path;
 
 use image::RgbImage;
 
@@ -161,16 +160,7 @@ pub fn preprocess_rgb(img: &RgbImage) -> Result<Vec<f32>> {
     preprocess_pixels(img.as_raw(), img.width() as usize, img.height() as usize, ChannelOrder::Rgb)
 }
 
-/// Decode a JPEG or PNG to 8-bit RGB (grey and alpha images are converted).
-pub fn decode_image(path: &Path) -> Result<RgbImage> {
-    let img = image::ImageReader::open(path)
-        .map_err(|e| Error::io(format!("opening image {}", path.display()), e))?
-        .with_guessed_format()
-        .map_err(|e| Error::io(format!("reading image {}", path.display()), e))?
-        .decode()
-        .map_err(|e| Error::InvalidInput(format!("image {}: cannot decode: {e}", path.display())))?;
-    Ok(img.to_rgb8())
-}
+pub use super::image_decode::decode_image;
 
 /// A scene frame turned into model input, plus what the pictures need.
 #[derive(Clone, Debug)]

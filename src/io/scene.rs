@@ -92,6 +92,21 @@ impl std::fmt::Display for Command {
     }
 }
 
+/// A warning when `can_bus[3..7]` is not four equal values. The original's dataset code writes the
+/// rotation quaternion there with `can_bus[3:7] = Quaternion(...)`, which numpy fills with
+/// `float(q)` = w in all four slots, so the trained model has only ever seen `[w, w, w, w]`
+/// (io.md §2, ssr-head.md §5.4). A (w, x, y, z) vector, as some exporters write, is an input the
+/// model never saw; the plan is still computed, but the user should know. `what` names the frame.
+pub fn can_bus_rotation_warning(what: &str, can_bus: &[f64; 18]) -> Option<String> {
+    let r = &can_bus[3..7];
+    if r.iter().all(|&v| v == r[0]) {
+        return None;
+    }
+    Some(format!(
+        "{what}: can_bus[3..7] = {r:?} is not [w, w, w, w]; the original model only ever saw the rotation's          w in all four slots (io.md §2, ssr-head.md §5.4), so this plan is computed on an input it was never          trained on. Re-export the scene with tools/export_nuscenes.py, which writes [w, w, w, w]"
+    ))
+}
+
 /// One camera of a frame: image path (as written, relative to the scene directory unless absolute)
 /// and calibration (`p_lidar = R·p_cam + t`).
 #[derive(Clone, Debug, PartialEq)]

@@ -17,7 +17,7 @@ use serde_json::{json, Value};
 use super::atomic::{write_atomic, AtomicFile};
 use super::frame_bundle::write_output_bundle;
 use super::preprocess::load_frame;
-use super::scene::{Command, Scene};
+use super::scene::{can_bus_rotation_warning, Command, Scene};
 use crate::engine::Session;
 use crate::error::{Error, Result};
 use crate::viz;
@@ -41,6 +41,8 @@ pub struct FrameReport {
     pub write_ms: f64,
     pub output: PathBuf,
     pub pngs: Option<viz::FramePngs>,
+    /// A warning about the input (can_bus slots 3–6 not [w, w, w, w]), if any.
+    pub warning: Option<String>,
 }
 
 fn pairs(v: &[f32]) -> Vec<[f32; 2]> {
@@ -123,6 +125,7 @@ pub fn run_scene(
             write_ms: ms(t2, t3),
             output,
             pngs,
+            warning: can_bus_rotation_warning(&format!("frame {i} (token '{}')", sf.token), &sf.can_bus),
         };
         writeln!(jsonl, "{}", report.to_json())
             .map_err(|e| Error::io(format!("writing {}", jsonl_path.display()), e))?;
