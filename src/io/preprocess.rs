@@ -186,8 +186,8 @@ pub fn load_frame(scene: &Scene, index: usize, keep_front: bool) -> Result<Loade
             f.cameras.len()
         )));
     }
-    let ctx =
-        |cam: &str, e: Error| Error::InvalidInput(format!("frame {index} (token '{}'), camera {cam}: {e}", f.token));
+    // Same variant (a missing image stays an I/O error), with frame, token and camera in front.
+    let ctx = |cam: &str, e: Error| e.context(format!("frame {index} (token '{}'), camera {cam}", f.token));
     let mut img = vec![0f32; 6 * CAMERA_LEN];
     let mut lidar2img = [[0f64; 16]; 6];
     let mut image_sizes = [(0u32, 0u32); 6];

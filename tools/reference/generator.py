@@ -356,7 +356,10 @@ def make_can_bus(pos, yaw_rad, vel=5.0, accel=(0.21, -0.08, 9.79), rot_rate=(0.0
     deg = yaw / math.pi * 180.0
     if deg < 0:
         deg += 360.0
-    cb = [float(pos[0]), float(pos[1]), float(pos[2]), *q, *accel, *rot_rate,
+    # can_bus[3:7]: the original's get_data_info assigns the Quaternion to the slice, which numpy
+    # fills with float(q) = w four times; the trained model only ever saw [w, w, w, w] there
+    # (ssr-head.md §5.4, io.md §2).
+    cb = [float(pos[0]), float(pos[1]), float(pos[2]), w, w, w, w, *accel, *rot_rate,
           float(vel), 0.12, 0.0, deg / 180.0 * math.pi, deg]
     return cb
 

@@ -1,0 +1,217 @@
+//! The main job's outputs, checked (not just its exit code), and `ssr-gpu export`:
+//!
+//! * `ssr-gpu demo` (= `infer --scene assets/demo_scene --png`, 3 frames): the JSON lines parse and
+//!   hold the plan, `results.jsonl` and `predictions.json` agree with them and with the output
+//!   bundles, every PNG decodes with its expected size;
+//! * `ssr-gpu export` of the same scene writes exactly what the model is fed (bit for bit what the
+//!   library's `load_frame` builds), and `infer --tensors` on the exported bundles reproduces the
+//!   demo's outputs bit for bit;
+//! * a scene whose frame 2 has a broken image: export fails naming frame, camera and file, and
+//!   leaves `--out` as it was. A can_bus with (w, x, y, z) in slots 3–6 gets a warning.
+//!
+//! The first test runs 6 full frames (~3 min on lavapipe); the others need no GPU.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use safetensors::SafeTensors;
+use serde_json::Value;
+use ssr_gpu::io::export::bundle_name;
+use ssr_gpu::io::preprocess::load_frame;
+use ssr_gpu::io::scene::Scene;
+use ssr_gpu::viz;
+
+fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn bin() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_ssr-gpu"));
+    if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
+        c.env("XDG_RUNTIME_DIR", std::env::temp_dir());
+    }
+    c
+}
+
+fn run_ok(c: &mut Command) -> (String, String) {
+    let o = c.output().expect("run ssr-gpu");
+    let (out, err) = (String::from_utf8_lossy(&o.stdout).into_owned(), String::from_utf8_lossy(&o.stderr).into_owned());
+    assert!(o.status.success(), "{c:?} failed ({}):\n{err}", o.status);
+    (out, err)
+}
+
+/// Tensor name → (dtype, shape, raw bytes).
+fn read_bundle(p: &Path) -> (HashMap<String, (safetensors::Dtype, Vec<usize>, Vec<u8>)>, Option<HashMap<String, String>>) {
+    let bytes = std::fs::read(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+    let (_, meta) = SafeTensors::read_metadata(&bytes).unwrap();
+    let st = SafeTensors::deserialize(&bytes).unwrap();
+    let t = st
+        .tensors()
+        .into_iter()
+        .map(|(n, v)| (n.to_string(), (v.dtype(), v.shape().to_vec(), v.data().to_vec())))
+        .collect();
+    (t, meta.metadata().clone())
+}
+
+fn f32s(b: &[u8]) -> Vec<f32> {
+    b.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect()
+}
+
+fn sorted_files(dir: &Path) -> Vec<PathBuf> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()).collect();
+    v.sort();
+    v
+}
+
+fn names(dir: &Path) -> Vec<String> {
+    sorted_files(dir).iter().map(|p| p.file_name().unwrap().to_string_lossy().into_owned()).collect()
+}
+
+fn json_traj(v: &Value) -> Vec<f32> {
+    v.as_array().unwrap().iter().flat_map(|p| p.as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32)).collect()
+}
+
+#[test]
+fn demo_outputs_are_checked_and_export_then_infer_tensors_reproduces_them_bit_for_bit() {
+    let recipe = ssr_gpu::synthetic::Recipe::load(repo().join("tests/golden/seed7/recipe.json")).unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let weights = tmp.path().join("weights.safetensors");
+    ssr_gpu::synthetic::write_weights_safetensors(&recipe, &weights).unwrap();
+    let scene_dir = repo().join("assets/demo_scene");
+    let scene = Scene::load(&scene_dir).unwrap();
+    let tokens: Vec<String> = scene.frames.iter().map(|f| f.token.clone()).collect();
+    assert_eq!(tokens.len(), 3);
+
+    // 1. the main job
+    let demo = tmp.path().join("demo");
+    let (stdout, stderr) = run_ok(bin().args(["demo", "--quiet", "--weights"]).arg(&weights).arg("--out").arg(&demo));
+    assert!(!stderr.contains("warning"), "the bundled scene must not trigger warnings:\n{stderr}");
+    let lines: Vec<Value> = stdout.lines().map(|l| serde_json::from_str(l).expect("JSON line")).collect();
+    assert_eq!(lines.len(), 3, "one JSON line per frame:\n{stdout}");
+    let jsonl = std::fs::read_to_string(demo.join("results.jsonl")).unwrap();
+    assert_eq!(jsonl.lines().collect::<Vec<_>>(), stdout.lines().collect::<Vec<_>>(), "results.jsonl = stdout");
+    let pred: Value = serde_json::from_str(&std::fs::read_to_string(demo.join("predictions.json")).unwrap()).unwrap();
+    assert_eq!(pred["predictions"].as_object().unwrap().len(), 3);
+    for (i, (line, tok)) in lines.iter().zip(&tokens).enumerate() {
+        assert_eq!(line["frame"], i);
+        assert_eq!(line["token"].as_str().unwrap(), tok);
+        assert_eq!(line["command"], "straight");
+        assert_eq!(line["history"], i > 0, "frames 2 and 3 continue the scene");
+        let traj = json_traj(&line["trajectory"]);
+        assert_eq!(traj.len(), 12);
+        assert!(traj.iter().all(|v| v.is_finite()));
+        assert_eq!(json_traj(&pred["predictions"][tok]), traj, "{tok}: predictions.json = JSON line");
+        let all: Vec<f32> = line["trajectories"].as_array().unwrap().iter().flat_map(json_traj).collect();
+        assert_eq!(&all[24..36], &traj[..], "{tok}: the selected mode is 'straight' (k = 2)");
+        // the output bundle holds the same plan
+        let (b, _) = read_bundle(&demo.join(format!("{tok}.out.safetensors")));
+        assert_eq!(f32s(&b["trajectory"].2), traj, "{tok}: bundle trajectory = JSON line");
+        assert_eq!(b["bev"].1, vec![10000, 256]);
+        // the pictures
+        let dims = |n: &str| image::open(demo.join(format!("{tok}.{n}.png"))).unwrap().to_rgb8().dimensions();
+        assert_eq!(dims("attention"), (viz::ATT_W, viz::ATT_H));
+        assert_eq!(dims("bev"), (viz::PLOT_W, viz::PLOT_H));
+        let (w, h) = image::image_dimensions(scene.image_path(&scene.frames[i].cameras[0])).unwrap();
+        assert_eq!(dims("front"), (w, h), "front overlay at the camera's own size");
+    }
+    eprintln!("demo: 3 JSON lines, predictions.json, 3 bundles and 9 PNGs checked");
+
+    // 2. export: exactly what the model is fed
+    let exported = tmp.path().join("bundles");
+    let (stdout, _) = run_ok(bin().args(["export", "--quiet", "--scene"]).arg(&scene_dir).arg("--out").arg(&exported));
+    assert_eq!(stdout.lines().count(), 3);
+    let want_names: Vec<String> = tokens.iter().enumerate().map(|(i, t)| bundle_name(i, 3, t)).collect();
+    assert_eq!(names(&exported), want_names, "exactly one bundle per frame, in scene order, nothing else");
+    for (i, name) in want_names.iter().enumerate() {
+        let (b, meta) = read_bundle(&exported.join(name));
+        let lf = load_frame(&scene, i, false).unwrap().frame;
+        assert_eq!(b["img"].0, safetensors::Dtype::F32);
+        assert_eq!(b["img"].1, vec![6, 3, 384, 640]);
+        let img_bits: Vec<u32> = f32s(&b["img"].2).iter().map(|v| v.to_bits()).collect();
+        assert!(img_bits == lf.img.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), "{name}: img bits");
+        assert_eq!((b["lidar2img"].0, b["lidar2img"].1.clone()), (safetensors::Dtype::F64, vec![6, 4, 4]));
+        let l2i: Vec<u8> = lf.lidar2img.iter().flatten().flat_map(|v| v.to_le_bytes()).collect();
+        assert_eq!(b["lidar2img"].2, l2i, "{name}: lidar2img bits");
+        let cb: Vec<u8> = lf.can_bus.iter().flat_map(|v| v.to_le_bytes()).collect();
+        assert_eq!((b["can_bus"].0, b["can_bus"].2.clone()), (safetensors::Dtype::F64, cb), "{name}: can_bus");
+        assert_eq!(f32s(&b["command"].2), vec![0.0, 0.0, 1.0]);
+        assert_eq!(meta.unwrap().get("scene_token"), lf.scene_token.as_ref(), "{name}: scene_token");
+    }
+
+    // 3. infer --tensors on the bundles (glob order = scene order) = the demo, bit for bit
+    let inferred = tmp.path().join("inferred");
+    run_ok(bin().args(["infer", "--weights"]).arg(&weights).arg("--tensors").args(sorted_files(&exported)).arg("--out").arg(&inferred));
+    for (name, tok) in want_names.iter().zip(&tokens) {
+        let stem = name.trim_end_matches(".safetensors");
+        let (a, _) = read_bundle(&inferred.join(format!("{stem}.out.safetensors")));
+        let (b, _) = read_bundle(&demo.join(format!("{tok}.out.safetensors")));
+        for t in ["trajectory", "trajectories", "bev", "scene_tokens", "token_attention"] {
+            assert!(a[t].2 == b[t].2, "{tok}: {t} differs between infer --tensors and infer --scene");
+        }
+    }
+    eprintln!("export + infer --tensors = infer --scene bit for bit on 3 frames");
+}
+
+/// A copy of the demo scene in `dir` with image paths made absolute, edited by `edit`.
+fn demo_copy(dir: &Path, edit: impl FnOnce(&mut Value, &Path)) -> PathBuf {
+    let src = repo().join("assets/demo_scene");
+    let mut v: Value = serde_json::from_str(&std::fs::read_to_string(src.join("scene.json")).unwrap()).unwrap();
+    for f in v["frames"].as_array_mut().unwrap() {
+        for cam in f["cameras"].as_array_mut().unwrap() {
+            cam["image"] = Value::from(src.join(cam["image"].as_str().unwrap()).to_str().unwrap());
+        }
+    }
+    let sd = dir.join("scene");
+    std::fs::create_dir_all(&sd).unwrap();
+    edit(&mut v, &sd);
+    std::fs::write(sd.join("scene.json"), v.to_string()).unwrap();
+    sd
+}
+
+#[test]
+fn export_with_a_broken_image_in_frame_2_fails_naming_it_and_leaves_out_as_it_was() {
+    let tmp = tempfile::tempdir().unwrap();
+    let scene = demo_copy(tmp.path(), |v, sd| {
+        // frame index 1, camera CAM_BACK (index 3): a truncated JPEG
+        let cam = &mut v["frames"][1]["cameras"][3];
+        let good = std::fs::read(cam["image"].as_str().unwrap()).unwrap();
+        let bad = sd.join("truncated.jpg");
+        std::fs::write(&bad, &good[..good.len() / 3]).unwrap();
+        cam["image"] = Value::from(bad.to_str().unwrap());
+    });
+    let out = tmp.path().join("out");
+    std::fs::create_dir_all(&out).unwrap();
+    std::fs::write(out.join("keep.txt"), b"a file that was there before").unwrap();
+    let o = bin().args(["export", "--quiet", "--scene"]).arg(&scene).arg("--out").arg(&out).output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+    for part in ["frame 1", "demo-sample-0002", "CAM_BACK", "truncated.jpg"] {
+        assert!(err.contains(part), "error does not name {part}:\n{err}");
+    }
+    assert_eq!(names(&out), vec!["keep.txt"], "frame 0's bundle or the staging directory was left in --out");
+    eprintln!("broken frame 2: {}", err.trim());
+}
+
+#[test]
+fn export_warns_when_can_bus_rotation_slots_are_not_w_w_w_w() {
+    let tmp = tempfile::tempdir().unwrap();
+    let scene = demo_copy(tmp.path(), |v, _| {
+        let frames = v["frames"].as_array_mut().unwrap();
+        frames.truncate(2);
+        // frame 1 as (w, x, y, z): what exporters that ignore the original's quirk write
+        let cb = frames[1]["can_bus"].as_array_mut().unwrap();
+        let w = cb[3].as_f64().unwrap();
+        cb[4] = Value::from(0.0);
+        cb[5] = Value::from(0.0);
+        cb[6] = Value::from((1.0 - w * w).sqrt());
+    });
+    let out = tmp.path().join("out");
+    let (_, err) = run_ok(bin().args(["export", "--quiet", "--scene"]).arg(&scene).arg("--out").arg(&out));
+    let warnings: Vec<&str> = err.lines().filter(|l| l.starts_with("warning:")).collect();
+    assert_eq!(warnings.len(), 1, "one warning, for frame 1 only:\n{err}");
+    assert!(warnings[0].contains("frame 1") && warnings[0].contains("demo-sample-0002"), "{}", warnings[0]);
+    assert!(warnings[0].contains("io.md §2"), "{}", warnings[0]);
+    assert_eq!(names(&out).len(), 2, "the export itself goes ahead");
+}
