@@ -3,25 +3,32 @@
 
 Two sources:
 
-  python tools/export_nuscenes.py --infos vad_nuscenes_infos_temporal_val.pkl --dataroot data/nuscenes --out DIR
-  python tools/export_nuscenes.py --dataroot data/nuscenes --version v1.0-mini --out DIR [--scenes scene-0103 …]
+  .venv/bin/python tools/export_nuscenes.py --infos vad_nuscenes_infos_temporal_val.pkl --dataroot data/nuscenes --out DIR
+  .venv-devkit/bin/python tools/export_nuscenes.py --dataroot data/nuscenes --version v1.0-mini --out DIR \
+      [--can-bus data/can_bus] [--scenes scene-0103 …]
 
 * ``--infos``: VAD's info pickle (``{'infos': [...], 'metadata': ...}`` or a bare list), as written
   by VAD's ``vad_nuscenes_converter.py``. Calibration (``cam_intrinsic``, ``sensor2lidar_*``),
-  ``can_bus`` slots 7–15 and the ground truth come from it unchanged.
-* ``--dataroot`` alone: the official nuscenes-devkit (``pip install nuscenes-devkit``, imported only
-  then). Calibration is built as ssr-head.md §5.3 describes, can_bus slots 7–15 from the CAN bus
-  expansion (``can_bus/`` under the dataroot) as §5.4 describes, and the ego ground truth of §5.5.
-  Agent ground truth (boxes, attributes) is exported only from ``--infos``.
+  ``can_bus`` slots 7–15 and the ground truth come from it unchanged. Image paths are re-rooted at
+  ``--dataroot`` (their ``samples/<CHANNEL>/<file>`` tail kept).
+* ``--dataroot`` alone: the official nuscenes-devkit (imported only then; it pins numpy < 2, so it
+  lives in its own venv, ``.venv-devkit``, made by ``bash scripts/setup.sh --python``). Calibration
+  is built as ssr-head.md §5.3 describes, can_bus slots 7–15 from the CAN bus expansion's ``pose``
+  messages as §5.4 describes, and the ego ground truth of §5.5. The expansion is looked for in
+  ``DATAROOT/can_bus``, then beside the dataroot (``DATAROOT/../can_bus``: SSR's ``data/can_bus``
+  next to ``data/nuscenes``), or given with ``--can-bus DIR``. Agent ground truth (boxes,
+  attributes) is exported only from ``--infos``.
 
 The can_bus written is the **absolute** vector the model sees (the "after get_data_info" column of
-ssr-head.md §5.4): slots 0–2 ``ego2global_translation`` and 3–6 ``ego2global_rotation`` (w, x, y, z)
-of the LIDAR_TOP keyframe, 7–15 as in the info pkl, 16/17 the yaw in radians/degrees in [0, 2π) /
-[0, 360). Image paths are written absolute (default) or the images are copied / symlinked into
-DIR (``--images copy|symlink``).
+ssr-head.md §5.4): slots 0–2 ``ego2global_translation`` of the LIDAR_TOP keyframe, 3–6 the scalar
+part w of its ``ego2global_rotation`` **four times** (the original's quirk, which the trained model
+saw), 7–15 as in the info pkl, 16/17 the yaw in radians/degrees in [0, 2π) / [0, 360). Frames whose
+slots 7–15 are zeros (no CAN data) are counted in a warning on stderr. Every image path is checked:
+a missing image is an error naming the frame and camera (exit 1, nothing written). Image paths are
+written absolute (default) or the images are copied / symlinked into DIR (``--images copy|symlink``).
 
 The pure functions (quaternion_yaw, assemble_can_bus, lidar2img, info_to_frame, …) need only numpy
-and are tested in tools/tests/test_export.py.
+and are tested in tools/tests/test_export.py; the devkit path in tools/tests/test_export_devkit.py.
 """
 from __future__ import annotations
 
@@ -30,6 +37,7 @@ import json
 import math
 import os
 import pickle
+import re
 import shutil
 import sys
 
@@ -42,6 +50,11 @@ CLASSES = ["car", "truck", "construction_vehicle", "bus", "trailer", "barrier",
            "motorcycle", "bicycle", "pedestrian", "traffic_cone"]
 PC_RANGE = (-15.0, -30.0, -2.0, 15.0, 30.0, 2.0)
 MODEL_W, MODEL_H = 640.0, 360.0
+CAN_POSE_KEYS = ("accel", "orientation", "pos", "rotation_rate", "utime", "vel")   # a CAN `pose` message
+
+
+class ExportError(ValueError):
+    """Bad input, reported as `error: …` with exit status 1 (nothing written)."""
 
 
 # ------------------------------------------------------------------------------------------------
@@ -79,7 +92,9 @@ def assemble_can_bus(info_can_bus, ego2global_translation, ego2global_rotation) 
     """The absolute 18-d can_bus the model sees (ssr-head.md §5.4 "after get_data_info").
 
     Slots 7–15 come from ``info_can_bus`` (the info pkl / CAN bus vector; ``None`` → zeros);
-    0–2, 3–6, 16, 17 are overwritten from the LIDAR_TOP keyframe's ego2global pose."""
+    0–2, 3–6, 16, 17 are overwritten from the LIDAR_TOP keyframe's ego2global pose. Slots 3–6 get
+    the rotation's scalar part w four times: the original does ``can_bus[3:7] = Quaternion(…)``,
+    which numpy fills with ``float(q)`` = w (not normalised), and the trained model only saw that."""
     cb = np.zeros(18, dtype=np.float64) if info_can_bus is None else np.array(info_can_bus, dtype=np.float64).copy()
     if cb.shape != (18,):
         raise ValueError(f"can_bus must have 18 values, got {cb.shape}")
@@ -88,7 +103,7 @@ def assemble_can_bus(info_can_bus, ego2global_translation, ego2global_rotation) 
     if t.shape != (3,) or q.shape != (4,):
         raise ValueError("ego2global_translation must be [3] and ego2global_rotation [4] (w, x, y, z)")
     cb[0:3] = t
-    cb[3:7] = q
+    cb[3:7] = q[0]
     deg = patch_angle_deg(q)
     cb[16] = deg / 180.0 * math.pi
     cb[17] = deg
@@ -187,17 +202,30 @@ def gt_from_info(info) -> dict | None:
 
 
 def resolve_image(data_path: str, dataroot: str | None) -> str:
-    """VAD stores paths like './data/nuscenes/samples/CAM_FRONT/x.jpg': with a dataroot, keep the
-    part from 'samples/' (or 'sweeps/') and join it to the dataroot."""
+    """An image path re-rooted at the dataroot. nuScenes names every image
+    ``samples/<CHANNEL>/<file>`` or ``sweeps/<CHANNEL>/<file>`` relative to its dataroot, and VAD
+    stores it behind its own root ('./data/nuscenes/samples/CAM_FRONT/x.jpg'). With a dataroot,
+    those last three components are joined to it; whatever the prefix (or the dataroot's own
+    path, e.g. '…/nuscenes_samples/') contains does not matter. Other relative paths are joined to
+    the dataroot, absolute ones kept. Without a dataroot the path is kept as it is."""
     p = data_path.replace("\\", "/")
     if dataroot:
-        for key in ("samples/", "sweeps/"):
-            i = p.find(key)
-            if i >= 0:
-                return os.path.join(dataroot, p[i:])
+        parts = [c for c in p.split("/") if c]
+        if len(parts) >= 3 and parts[-3] in ("samples", "sweeps"):
+            return os.path.join(dataroot, *parts[-3:])
         if not os.path.isabs(p):
             return os.path.join(dataroot, p)
     return p
+
+
+def check_images(scene: dict):
+    """Every image the scene names must be a file; the missing ones are listed by frame and camera."""
+    missing = [(f["token"], c["name"], c["image"]) for f in scene["frames"] for c in f["cameras"]
+               if not os.path.isfile(c["image"])]
+    if missing:
+        lines = [f"frame {tok} camera {cam}: image not found: {path}" for tok, cam, path in missing[:6]]
+        more = f"\n  … and {len(missing) - 6} more" if len(missing) > 6 else ""
+        raise ExportError(f"{len(missing)} image(s) missing (check --dataroot):\n  " + "\n  ".join(lines) + more)
 
 
 def info_to_frame(info: dict, dataroot: str | None = None) -> dict:
@@ -276,15 +304,18 @@ def _devkit():
     try:
         from nuscenes.nuscenes import NuScenes  # noqa: F401
     except ImportError as e:  # pragma: no cover - depends on the environment
-        raise SystemExit("error: the nuScenes path needs the official devkit: pip install nuscenes-devkit "
+        raise SystemExit("error: the --dataroot path needs the official nuscenes-devkit, which pins numpy < 2 and "
+                         "so has its own venv: run `bash scripts/setup.sh --python`, then "
+                         "`.venv-devkit/bin/python tools/export_nuscenes.py --dataroot …` "
                          f"(or pass --infos FILE.pkl) [{e}]")
     return NuScenes
 
 
 def can_bus_from_messages(pose_msgs, sample_timestamp) -> list:
-    """ssr-head.md §5.4 converter quirk: pos/orientation from the last pose with utime ≤ t,
-    accel/rotation_rate/vel from the loop variable (first message after t, or the last one).
-    Returns the 18-d info-pkl vector (slots 16/17 zero)."""
+    """ssr-head.md §5.4 converter quirk: pos/orientation from the last pose with utime ≤ t (the
+    first message if none is), accel/rotation_rate/vel from the loop variable (the first message
+    after t, or the last one), in the message's key order. Returns the 18-d info-pkl vector (slots
+    16/17 zero); no messages give 18 zeros."""
     if not pose_msgs:
         return [0.0] * 18
     last = pose_msgs[0]
@@ -295,37 +326,91 @@ def can_bus_from_messages(pose_msgs, sample_timestamp) -> list:
         last = m
     loop_var = pose_msgs[i]
     vec = list(last["pos"]) + list(last["orientation"])
-    rest = {k: v for k, v in loop_var.items() if k not in ("utime", "pos", "orientation")}
-    for v in rest.values():
-        vec += list(v)
+    for k in last:                      # keys of `last`, values of the loop variable, as the converter
+        if k not in ("utime", "pos", "orientation"):
+            vec += list(loop_var[k])
     vec += [0.0, 0.0]
     if len(vec) != 18:
         raise ValueError(f"unexpected CAN pose message layout ({len(vec)} values)")
     return [float(v) for v in vec]
 
 
-def infos_from_devkit(dataroot, version, scene_names=None):  # pragma: no cover - needs the dataset
-    NuScenes = _devkit()
-    nusc = NuScenes(version=version, dataroot=dataroot, verbose=False)
+def find_can_bus_dir(dataroot: str, explicit: str | None) -> str | None:
+    """The CAN bus expansion folder: ``--can-bus DIR`` (the ``can_bus`` folder itself, or a folder
+    holding it as VAD's ``--canbus ./data``), else ``DATAROOT/can_bus``, else ``DATAROOT/../can_bus``
+    (SSR's data/can_bus beside data/nuscenes). None when there is none. The devkit reads the
+    expansion from a folder named ``can_bus``, so that is what is returned."""
+    if explicit:
+        for cand in (os.path.join(explicit, "can_bus"), explicit):
+            if os.path.isdir(cand) and os.path.basename(os.path.normpath(cand)) == "can_bus":
+                return os.path.abspath(cand)
+        raise ExportError(f"--can-bus {explicit}: not a folder named can_bus, nor one holding can_bus/ "
+                          "(the nuScenes CAN bus expansion unpacks as can_bus/scene-NNNN_pose.json …)")
+    root = os.path.abspath(dataroot)
+    for cand in (os.path.join(root, "can_bus"), os.path.join(os.path.dirname(root), "can_bus")):
+        if os.path.isdir(cand):
+            return cand
+    return None
+
+
+def scene_pose_messages(can, can_dir: str | None, scene_name: str):
+    """(CAN `pose` messages of a scene, None) or (None, why there are none). Scenes on the devkit's
+    blacklist, scenes the expansion lacks and empty message lists have none (the converter writes
+    zeros for them); a file that is there but unreadable or of another layout is an error."""
+    if can is None:
+        return None, "no CAN bus expansion found"
+    if not re.match(r"^scene-\d{4}$", scene_name):
+        return None, "scene name is not of the form scene-NNNN, which the expansion uses"
+    if int(scene_name[-4:]) in can.can_blacklist:
+        return None, "no CAN data (on the devkit's CAN blacklist)"
+    path = os.path.join(can_dir, f"{scene_name}_pose.json")
+    if not os.path.isfile(path):
+        return None, f"not in the expansion (no {os.path.basename(path)})"
     try:
-        from nuscenes.can_bus.can_bus_api import NuScenesCanBus
-        can = NuScenesCanBus(dataroot=dataroot)
-    except Exception:  # no CAN expansion: zeros (§5.4)
-        can = None
+        msgs = can.get_messages(scene_name, "pose", print_warnings=False)
+    except (ValueError, OSError, AssertionError) as e:
+        raise ExportError(f"{path}: cannot read the CAN pose messages: {e}") from None
+    if not isinstance(msgs, list):
+        raise ExportError(f"{path}: expected a list of pose messages, got {type(msgs).__name__}")
+    for j, m in enumerate(msgs):
+        if not isinstance(m, dict) or set(m) != set(CAN_POSE_KEYS):
+            got = sorted(m) if isinstance(m, dict) else type(m).__name__
+            raise ExportError(f"{path}: message {j}: expected the keys {list(CAN_POSE_KEYS)}, got {got}")
+    if not msgs:
+        return None, "no pose messages"
+    return msgs, None
+
+
+def infos_from_devkit(dataroot, version, scene_names=None, can_bus_option=None):
+    """Info dicts built from the devkit tables (VAD converter semantics, ssr-head.md §5.3–5.5), with
+    the CAN bus expansion that find_can_bus_dir finds (said on stderr). A scene without CAN pose
+    messages gets zeros in slots 7–15 and its info the reason under ``can_bus_missing``."""
+    NuScenes = _devkit()
+    from nuscenes.can_bus.can_bus_api import NuScenesCanBus
+    if not os.path.isdir(os.path.join(dataroot, version)):
+        raise ExportError(f"{os.path.join(dataroot, version)}: no such folder: --dataroot must hold the "
+                          f"tables of --version {version} (v1.0-mini, v1.0-trainval, …)")
+    can_bus = find_can_bus_dir(dataroot, can_bus_option)
+    if can_bus is None:
+        root = os.path.abspath(dataroot)
+        print(f"warning: no CAN bus expansion in {os.path.join(root, 'can_bus')} nor "
+              f"{os.path.join(os.path.dirname(root), 'can_bus')}", file=sys.stderr)
+    else:
+        print(f"CAN bus expansion: {can_bus}", file=sys.stderr)
+    nusc = NuScenes(version=version, dataroot=dataroot, verbose=False)
+    can = NuScenesCanBus(dataroot=os.path.dirname(can_bus)) if can_bus else None
     infos = []
     for scene in nusc.scene:
-        if scene_names and scene["name"] not in scene_names:
+        if scene_names and scene["name"] not in scene_names and scene["token"] not in scene_names:
             continue
-        try:
-            pose_msgs = can.get_messages(scene["name"], "pose") if can else []
-        except Exception:
-            pose_msgs = []
+        pose_msgs, missing = scene_pose_messages(can, can_bus, scene["name"])
         tok = scene["first_sample_token"]
         samples = []
         while tok:
             s = nusc.get("sample", tok)
             samples.append(s)
             tok = s["next"]
+        outside = 0                     # keyframes before the first / after the last CAN message
         for k, s in enumerate(samples):
             lid = nusc.get("sample_data", s["data"]["LIDAR_TOP"])
             l_cs = nusc.get("calibrated_sensor", lid["calibrated_sensor_token"])
@@ -334,6 +419,10 @@ def infos_from_devkit(dataroot, version, scene_names=None):  # pragma: no cover 
                     "timestamp": s["timestamp"], "ego2global_translation": l_pose["translation"],
                     "ego2global_rotation": l_pose["rotation"],
                     "can_bus": can_bus_from_messages(pose_msgs, s["timestamp"]), "cams": {}}
+            if missing:
+                info["can_bus_missing"] = missing
+            elif not pose_msgs[0]["utime"] <= s["timestamp"] <= pose_msgs[-1]["utime"]:
+                outside += 1
             for c in CAMERA_NAMES:
                 sd = nusc.get("sample_data", s["data"][c])
                 cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
@@ -360,12 +449,16 @@ def infos_from_devkit(dataroot, version, scene_names=None):  # pragma: no cover 
                     pos.append(pos[-1])
                     masks.append(0.0)
             pos = np.stack(pos)
-            info["gt_ego_fut_trajs"] = (pos[1:, :2] - pos[:-1, :2])
-            info["gt_ego_fut_masks"] = np.array(masks)
+            # stored as float32, as the converter's info pkl has them (ssr-head.md §5.5)
+            info["gt_ego_fut_trajs"] = (pos[1:, :2] - pos[:-1, :2]).astype(np.float32)
+            info["gt_ego_fut_masks"] = np.array(masks, dtype=np.float32)
             info["fut_valid_flag"] = bool(k + 6 < len(samples))
             cmd = command_from_future(pos[6, 0])
             info["gt_ego_fut_cmd"] = np.eye(3)[COMMANDS.index(cmd)]
             infos.append(info)
+        if outside:
+            print(f"note: {scene['name']}: {outside} keyframe(s) outside the CAN pose messages' time span use the "
+                  "first / last message, as the original converter does", file=sys.stderr)
     return infos
 
 
@@ -392,10 +485,39 @@ def place_images(scene: dict, out_dir: str, mode: str):
             cam["image"] = rel.replace(os.sep, "/")
 
 
+def can_bus_zero_warning(infos, scene: dict) -> str | None:
+    """The warning for the frames whose can_bus slots 7–15 (CAN accel, rotation rate, velocity) are
+    all zeros, counted per scene with the reason; None when there are none."""
+    by_token = {str(i["token"]): i for i in infos}
+    per_scene = {}
+    for f in scene["frames"]:
+        if any(v != 0.0 for v in f["can_bus"][7:16]):
+            continue
+        info = by_token.get(f["token"], {})
+        label = info.get("scene_name") or f["scene_token"]
+        why = info.get("can_bus_missing") or "no CAN values in the info pkl"
+        n, _ = per_scene.get(label, (0, why))
+        per_scene[label] = (n + 1, why)
+    if not per_scene:
+        return None
+    n = sum(c for c, _ in per_scene.values())
+    scenes = "; ".join(f"{label}: {c} frame(s), {why}" for label, (c, why) in per_scene.items())
+    hint = ""
+    if any(why.startswith(("no CAN bus expansion", "not in the expansion")) for _, why in per_scene.values()):
+        hint = "; if the expansion is elsewhere, pass --can-bus DIR"
+    return (f"warning: can_bus slots 7-15 (CAN accel, rotation rate, velocity) are zeros for {n} of "
+            f"{len(scene['frames'])} frames ({scenes}). The model was trained with the real values where "
+            f"the CAN bus expansion has them (ssr-head.md §5.4){hint}.")
+
+
 def write_scene(scene: dict, out_dir: str):
+    """scene.json, written whole or not at all (temporary file, then rename)."""
     os.makedirs(out_dir, exist_ok=True)
-    with open(os.path.join(out_dir, "scene.json"), "w") as fh:
+    path = os.path.join(out_dir, "scene.json")
+    tmp = path + ".tmp"
+    with open(tmp, "w") as fh:
         json.dump(scene, fh, indent=1, allow_nan=False)
+    os.replace(tmp, path)
 
 
 def main(argv=None):
@@ -403,21 +525,36 @@ def main(argv=None):
     ap.add_argument("--infos", help="VAD info pickle")
     ap.add_argument("--dataroot", help="nuScenes dataroot (images; the devkit path without --infos)")
     ap.add_argument("--version", default="v1.0-mini", help="devkit version (default v1.0-mini)")
+    ap.add_argument("--can-bus", metavar="DIR",
+                    help="the CAN bus expansion folder can_bus/ (devkit path; default: DATAROOT/can_bus, "
+                         "then DATAROOT/../can_bus)")
     ap.add_argument("--scenes", nargs="*", help="scene names or tokens to keep")
     ap.add_argument("--max-frames", type=int)
     ap.add_argument("--images", choices=["absolute", "copy", "symlink"], default="absolute")
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
-    if a.infos:
-        infos = load_infos(a.infos)
-    elif a.dataroot:
-        infos = infos_from_devkit(a.dataroot, a.version, a.scenes)
-    else:
-        ap.error("give --infos FILE.pkl or --dataroot DIR")
-    scene = infos_to_scene(infos, a.dataroot, a.scenes, a.max_frames)
+    if a.infos and a.can_bus:
+        ap.error("--can-bus is for the devkit path (--dataroot without --infos); "
+                 "with --infos, slots 7-15 come from the pkl")
+    try:
+        if a.infos:
+            infos = load_infos(a.infos)
+        elif a.dataroot:
+            infos = infos_from_devkit(a.dataroot, a.version, a.scenes, a.can_bus)
+        else:
+            ap.error("give --infos FILE.pkl or --dataroot DIR")
+        scene = infos_to_scene(infos, a.dataroot, a.scenes, a.max_frames)
+        check_images(scene)
+    except (ValueError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    warning = can_bus_zero_warning(infos, scene)
+    if warning:
+        print(warning, file=sys.stderr)
     place_images(scene, a.out, a.images)
     write_scene(scene, a.out)
     print(f"wrote {len(scene['frames'])} frames to {os.path.join(a.out, 'scene.json')}")
+    return 0
 
 
 if __name__ == "__main__":

@@ -1,4 +1,5 @@
-"""Pure functions of tools/export_nuscenes.py (numpy only; no dataset needed)."""
+"""Pure functions of tools/export_nuscenes.py and its --infos path (numpy only; no dataset needed).
+The --dataroot (nuscenes-devkit) path is tested in test_export_devkit.py."""
 import json
 import math
 import os
@@ -45,7 +46,7 @@ def test_can_bus_assembly():
     cb = ex.assemble_can_bus(pkl, t, q)
     assert len(cb) == 18
     assert cb[0:3] == t
-    assert cb[3:7] == pytest.approx(q)
+    assert cb[3:7] == [q[0]] * 4          # the original's quirk: w, four times (ssr-head.md §5.4)
     assert cb[7:16] == pkl[7:16]          # slots 7–15 unchanged
     assert cb[17] == pytest.approx(360.0 - math.degrees(0.5))
     assert cb[16] == pytest.approx(cb[17] / 180.0 * math.pi)
@@ -62,7 +63,16 @@ def test_can_bus_matches_the_reference_generator():
     pos, yaw = (611.835, 1642.291, 0.0), 4.3
     want = make_can_bus(pos, yaw)
     got = ex.assemble_can_bus(want, pos, want[3:7])
-    assert got == pytest.approx(want, abs=1e-9)
+    # the generator's synthetic vector carries (w, x, y, z) in 3–6; the model input has w four times
+    assert got[3:7] == [want[3]] * 4
+    assert got[:3] + got[7:] == pytest.approx(want[:3] + want[7:], abs=1e-9)
+
+
+def test_can_bus_w_is_not_normalised_as_numpy_does_it():
+    # float(Quaternion(q)) is q[0] as stored; pyquaternion normalises only for the rotation matrix
+    q = [0.5, 0.5, 0.5, 0.50001]
+    cb = ex.assemble_can_bus(None, [0.0, 0.0, 0.0], q)
+    assert cb[3:7] == [0.5] * 4
 
 
 def test_can_bus_from_messages_quirk():
@@ -74,6 +84,43 @@ def test_can_bus_from_messages_quirk():
     v = ex.can_bus_from_messages(msgs, 10_000)
     assert v[0] == 40.0 and v[7] == 4.0
     assert ex.can_bus_from_messages([], 0) == [0.0] * 18
+
+
+def test_can_bus_from_messages_takes_the_key_order_of_the_last_message():
+    # slots 7–15 in the order of the message's keys after utime/pos/orientation (ssr-head.md §5.4)
+    m = {"utime": 5, "pos": [1, 2, 3], "orientation": [1, 0, 0, 0], "vel": [7, 8, 9], "accel": [1, 1, 1],
+         "rotation_rate": [4, 5, 6]}
+    assert ex.can_bus_from_messages([m], 10)[7:16] == [7, 8, 9, 1, 1, 1, 4, 5, 6]
+
+
+def test_resolve_image_keeps_the_nuscenes_tail():
+    # a dataroot whose own path contains "samples/" (the old bug: …/samples/samples/…)
+    root = "/data/nuscenes_samples"
+    for vad in ("./data/nuscenes/samples/CAM_FRONT/x.jpg", "/old/nuscenes_samples/samples/CAM_FRONT/x.jpg",
+                "data\\nuscenes\\samples\\CAM_FRONT\\x.jpg", "/data/nuscenes_samples/samples/CAM_FRONT/x.jpg"):
+        assert ex.resolve_image(vad, root) == "/data/nuscenes_samples/samples/CAM_FRONT/x.jpg", vad
+    assert ex.resolve_image("x/sweeps/CAM_BACK/y.jpg", root) == "/data/nuscenes_samples/sweeps/CAM_BACK/y.jpg"
+    assert ex.resolve_image("images/a.jpg", root) == "/data/nuscenes_samples/images/a.jpg"
+    assert ex.resolve_image("/abs/a.jpg", root) == "/abs/a.jpg"
+    assert ex.resolve_image("./data/nuscenes/samples/CAM_FRONT/x.jpg", None) == "./data/nuscenes/samples/CAM_FRONT/x.jpg"
+
+
+def test_find_can_bus_dir(tmp_path):
+    root = tmp_path / "data" / "nuscenes"
+    root.mkdir(parents=True)
+    assert ex.find_can_bus_dir(str(root), None) is None
+    beside = tmp_path / "data" / "can_bus"
+    beside.mkdir()
+    assert ex.find_can_bus_dir(str(root), None) == str(beside)
+    (root / "can_bus").mkdir()
+    assert ex.find_can_bus_dir(str(root), None) == str(root / "can_bus")      # inside first
+    other = tmp_path / "x" / "can_bus"
+    other.mkdir(parents=True)
+    assert ex.find_can_bus_dir(str(root), str(other)) == str(other)
+    assert ex.find_can_bus_dir(str(root), str(other.parent)) == str(other)     # VAD's --canbus ./data
+    (tmp_path / "wrong").mkdir()
+    with pytest.raises(ex.ExportError, match="--can-bus .*wrong"):
+        ex.find_can_bus_dir(str(root), str(tmp_path / "wrong"))
 
 
 def test_lidar2img_hand_case_same_as_rust():
@@ -157,13 +204,29 @@ def synthetic_info(i, scene="scene-tok-a"):
     }
 
 
-def test_info_pickle_to_scene_json(tmp_path):
-    infos = [synthetic_info(i) for i in range(3)] + [synthetic_info(9, scene="other")]
+def write_pkl(tmp_path, infos):
     pkl = tmp_path / "infos.pkl"
     with open(pkl, "wb") as fh:
         pickle.dump({"infos": infos, "metadata": {"version": "v1.0-trainval"}}, fh)
+    return pkl
+
+
+def make_images(root, infos):
+    for info in infos:
+        for name, cam in info["cams"].items():
+            p = root / "samples" / name / os.path.basename(cam["data_path"])
+            p.parent.mkdir(parents=True, exist_ok=True)
+            p.write_bytes(b"jpeg")
+
+
+def test_info_pickle_to_scene_json(tmp_path, capsys):
+    infos = [synthetic_info(i) for i in range(3)] + [synthetic_info(9, scene="other")]
+    pkl = write_pkl(tmp_path, infos)
+    root = tmp_path / "nuscenes_samples"          # contains "samples/": paths must not double it
+    make_images(root, infos)
     out = tmp_path / "scene"
-    ex.main(["--infos", str(pkl), "--dataroot", "/data/nusc", "--scenes", "scene-tok-a", "--out", str(out)])
+    assert ex.main(["--infos", str(pkl), "--dataroot", str(root), "--scenes", "scene-tok-a", "--out", str(out)]) == 0
+    assert "warning" not in capsys.readouterr().err
     scene = json.loads((out / "scene.json").read_text())
     assert scene["version"] == 1 and len(scene["frames"]) == 3
     f = scene["frames"][1]
@@ -171,9 +234,10 @@ def test_info_pickle_to_scene_json(tmp_path):
     assert f["timestamp_us"] == 1533151603547590 + 500000
     assert f["command"] == "left"
     assert [c["name"] for c in f["cameras"]] == ex.CAMERA_NAMES
-    assert f["cameras"][2]["image"] == "/data/nusc/samples/CAM_FRONT_LEFT/n015-1-CAM_FRONT_LEFT.jpg"
+    assert f["cameras"][2]["image"] == str(root / "samples/CAM_FRONT_LEFT/n015-1-CAM_FRONT_LEFT.jpg")
     assert np.allclose(f["cameras"][0]["intrinsic"], infos[1]["cams"]["CAM_FRONT"]["cam_intrinsic"])
     assert f["can_bus"][0:3] == [601.0, 1600.0, 0.0]
+    assert f["can_bus"][3:7] == [math.cos(1.1 / 2)] * 4
     assert f["can_bus"][7:16] == pytest.approx(list(infos[1]["can_bus"][7:16]))
     assert f["can_bus"][17] == pytest.approx(math.degrees(1.1))
     gt = f["gt"]
@@ -202,6 +266,30 @@ def test_non_finite_values_are_rejected():
         ex.infos_to_scene([info])
 
 
+def test_info_pickle_missing_image_is_an_error(tmp_path, capsys):
+    infos = [synthetic_info(i) for i in range(2)]
+    root = tmp_path / "nusc"
+    make_images(root, infos)
+    os.remove(root / "samples" / "CAM_BACK" / "n015-1-CAM_BACK.jpg")
+    out = tmp_path / "scene"
+    assert ex.main(["--infos", str(write_pkl(tmp_path, infos)), "--dataroot", str(root), "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "frame sample-1 camera CAM_BACK: image not found" in err and "1 image(s) missing" in err
+    assert not out.exists()
+
+
+def test_info_pickle_without_can_data_is_counted(tmp_path, capsys):
+    infos = [synthetic_info(i) for i in range(3)]
+    infos[1]["can_bus"] = np.zeros(18)            # VAD writes zeros for scenes without CAN data
+    del infos[2]["can_bus"]
+    root = tmp_path / "nusc"
+    make_images(root, infos)
+    assert ex.main(["--infos", str(write_pkl(tmp_path, infos)), "--dataroot", str(root),
+                    "--out", str(tmp_path / "scene")]) == 0
+    err = capsys.readouterr().err
+    assert "zeros for 2 of 3 frames" in err and "scene-tok-a: 2 frame(s), no CAN values in the info pkl" in err
+
+
 def test_devkit_missing_gives_a_clear_error(tmp_path):
     try:
         import nuscenes  # noqa: F401
@@ -210,4 +298,4 @@ def test_devkit_missing_gives_a_clear_error(tmp_path):
         pass
     r = subprocess.run([sys.executable, os.path.join(TOOLS, "export_nuscenes.py"), "--dataroot", str(tmp_path),
                         "--out", str(tmp_path / "o")], capture_output=True, text=True)
-    assert r.returncode != 0 and "nuscenes-devkit" in r.stderr
+    assert r.returncode != 0 and "nuscenes-devkit" in r.stderr and "scripts/setup.sh --python" in r.stderr
