@@ -84,6 +84,19 @@ def test_fixture_covers_the_cases(data, expected):
     assert [1.0] * 6 in masks and any(0.0 in m and 1.0 in m for m in masks) and [0.0] * 6 in masks
 
 
+def test_fixture_is_deterministic(tmp_path):
+    def tables(seed, sub):
+        paths = make_fixture(str(tmp_path / sub), seed=seed)
+        d = os.path.join(paths["dataroot"], paths["version"])
+        out = {t: open(os.path.join(d, t)).read() for t in sorted(os.listdir(d))}
+        out["can"] = open(os.path.join(paths["can_bus"], "scene-0061_pose.json")).read()
+        return out
+    a = tables(0, "a")
+    assert a == tables(0, "b")
+    c = tables(1, "c")
+    assert a["ego_pose.json"] != c["ego_pose.json"] and a["can"] != c["can"]
+
+
 def test_frames_in_scene_order(expected, exported):
     scene, _ = exported
     assert scene["version"] == 1
