@@ -353,7 +353,7 @@ fn weights_or_synthetic(weights: Option<PathBuf>, quiet: bool) -> anyhow::Result
         eprintln!(
             "no --weights: using SYNTHETIC weights (seed 7, generated in-process), so the plans are meaningless.\n\
              For real plans convert the released checkpoint once:\n\
-             \x20 python tools/convert_checkpoint.py ssr.pth weights/ssr.safetensors\n\
+             \x20 .venv/bin/python tools/convert_checkpoint.py ssr.pth weights/ssr.safetensors\n\
              and pass --weights weights/ssr.safetensors (or set SSR_GPU_WEIGHTS)."
         );
     }
