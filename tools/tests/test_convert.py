@@ -291,10 +291,10 @@ def test_pickle_payload_is_refused(work, sd, payload, global_name):
     assert not marker.exists()
     out = work / "out.safetensors"
     r = _run(pth, out, cli=True)
+    assert not marker.exists(), f"loading the checkpoint ran its payload:\n{r.stderr}"
     assert r.returncode == 1
     assert f"`{global_name}`" in r.stderr, r.stderr
     assert REFUSAL in r.stderr, r.stderr
-    assert not marker.exists(), "the payload ran"
     assert not out.exists()
 
 
