@@ -62,7 +62,7 @@ make_venv() {  # make_venv DIR REQUIREMENTS
     local dir="$1" req="$2" stamp="$1/.requirements.sha256" sum
     sum="$(sha256sum "$req" | cut -d' ' -f1)"
     if [ -x "$dir/bin/python" ] && [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$sum" ]; then return; fi
-    echo "setup: creating $dir from $req (torch pulls a few GB the first time)" >&2
+    echo "setup: creating $dir from $req (the first time this downloads its packages; torch is a few GB)" >&2
     rm -rf "$dir"
     python3 -m venv "$dir"
     "$dir/bin/python" -m pip install -q -r "$req"

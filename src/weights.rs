@@ -26,7 +26,7 @@ use crate::model::keys::{KeyGroup, KeySpec};
 pub use safetensors::Dtype;
 
 /// What the user should do about a bad weights file.
-pub const CONVERT_HINT: &str = "convert the released .pth checkpoint with tools/convert_checkpoint.py";
+pub const CONVERT_HINT: &str = "convert the released .pth checkpoint with `.venv/bin/python tools/convert_checkpoint.py` (`bash scripts/setup.sh --python` makes the venv)";
 
 impl WeightsError {
     /// The message without the advice on converting the checkpoint, for safetensors files that
