@@ -18,6 +18,7 @@ use std::process::Command;
 use safetensors::SafeTensors;
 use serde_json::Value;
 use ssr_gpu::io::export::bundle_name;
+use ssr_gpu::io::image_decode::decode_image;
 use ssr_gpu::io::preprocess::load_frame;
 use ssr_gpu::io::scene::Scene;
 use ssr_gpu::viz;
@@ -112,7 +113,7 @@ fn demo_outputs_are_checked_and_export_then_infer_tensors_reproduces_them_bit_fo
         let dims = |n: &str| image::open(demo.join(format!("{tok}.{n}.png"))).unwrap().to_rgb8().dimensions();
         assert_eq!(dims("attention"), (viz::ATT_W, viz::ATT_H));
         assert_eq!(dims("bev"), (viz::PLOT_W, viz::PLOT_H));
-        let (w, h) = image::image_dimensions(scene.image_path(&scene.frames[i].cameras[0])).unwrap();
+        let (w, h) = decode_image(&scene.image_path(&scene.frames[i].cameras[0])).unwrap().dimensions();
         assert_eq!(dims("front"), (w, h), "front overlay at the camera's own size");
     }
     eprintln!("demo: 3 JSON lines, predictions.json, 3 bundles and 9 PNGs checked");

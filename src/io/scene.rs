@@ -24,6 +24,7 @@
 
 use std::path::{Path, PathBuf};
 
+use nalgebra::{Matrix3, Matrix4, Vector3, Vector4};
 use serde_json::Value;
 
 use crate::error::{Error, Result};
@@ -457,72 +458,51 @@ fn parse_cameras(ctx: &mut Ctx<'_>, v: Option<&Value>) -> Result<Vec<Camera>> {
     Ok(slots.into_iter().map(|s| s.expect("checked above")).collect())
 }
 
-/// Inverse of a 3×3 matrix (adjugate / determinant); `None` if |det| is tiny.
+fn na3(m: &Mat3) -> Matrix3<f64> {
+    Matrix3::from_fn(|i, j| m[i][j])
+}
+
+fn na4(m: &Mat4) -> Matrix4<f64> {
+    Matrix4::from_fn(|i, j| m[i][j])
+}
+
+fn rows4(m: &Matrix4<f64>) -> Mat4 {
+    std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)]))
+}
+
+/// Inverse of a 3×3 matrix; `None` if it is singular relative to its scale
+/// (|det| ≤ 1e-12·max|m|³), so that a degenerate calibration is an error, not a huge inverse.
 pub fn inverse3(m: &Mat3) -> Option<Mat3> {
-    let c00 = m[1][1] * m[2][2] - m[1][2] * m[2][1];
-    let c01 = m[1][2] * m[2][0] - m[1][0] * m[2][2];
-    let c02 = m[1][0] * m[2][1] - m[1][1] * m[2][0];
-    let det = m[0][0] * c00 + m[0][1] * c01 + m[0][2] * c02;
-    let scale = m.iter().flatten().fold(0f64, |a, v| a.max(v.abs()));
+    let a = na3(m);
+    let scale = a.amax();
+    let det = a.determinant();
     if !det.is_finite() || scale == 0.0 || det.abs() <= 1e-12 * scale * scale * scale {
         return None;
     }
-    let inv_det = 1.0 / det;
-    Some([
-        [
-            c00 * inv_det,
-            (m[0][2] * m[2][1] - m[0][1] * m[2][2]) * inv_det,
-            (m[0][1] * m[1][2] - m[0][2] * m[1][1]) * inv_det,
-        ],
-        [
-            c01 * inv_det,
-            (m[0][0] * m[2][2] - m[0][2] * m[2][0]) * inv_det,
-            (m[0][2] * m[1][0] - m[0][0] * m[1][2]) * inv_det,
-        ],
-        [
-            c02 * inv_det,
-            (m[0][1] * m[2][0] - m[0][0] * m[2][1]) * inv_det,
-            (m[0][0] * m[1][1] - m[0][1] * m[1][0]) * inv_det,
-        ],
-    ])
+    let inv = a.try_inverse()?;
+    Some(std::array::from_fn(|i| std::array::from_fn(|j| inv[(i, j)])))
 }
 
 /// lidar2cam = [[R⁻¹, −R⁻¹·t], [0 0 0 1]] from sensor2lidar (R, t); `None` if R is singular.
 pub fn lidar2cam(rot: &Mat3, t: &[f64; 3]) -> Option<Mat4> {
-    let r = inverse3(rot)?;
-    let mut m = [[0f64; 4]; 4];
-    for i in 0..3 {
-        m[i][..3].copy_from_slice(&r[i]);
-        m[i][3] = -(r[i][0] * t[0] + r[i][1] * t[1] + r[i][2] * t[2]);
-    }
-    m[3][3] = 1.0;
-    Some(m)
+    let r = na3(&inverse3(rot)?);
+    let mut m = Matrix4::identity();
+    m.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
+    m.fixed_view_mut::<3, 1>(0, 3).copy_from(&-(r * Vector3::from(*t)));
+    Some(rows4(&m))
 }
 
 /// 4×4 matrix product a·b.
 pub fn matmul4(a: &Mat4, b: &Mat4) -> Mat4 {
-    let mut c = [[0f64; 4]; 4];
-    for i in 0..4 {
-        for j in 0..4 {
-            c[i][j] = (0..4).map(|k| a[i][k] * b[k][j]).sum();
-        }
-    }
-    c
+    rows4(&(na4(a) * na4(b)))
 }
 
 /// S·K4·lidar2cam with K4 = identity with `k` in the top-left and S = diag(sx, sy, 1, 1).
 pub fn compose_lidar2img(k: &Mat3, lidar2cam: &Mat4, sx: f64, sy: f64) -> Mat4 {
-    let mut k4 = [[0f64; 4]; 4];
-    for i in 0..3 {
-        k4[i][..3].copy_from_slice(&k[i]);
-    }
-    k4[3][3] = 1.0;
-    let mut s = [[0f64; 4]; 4];
-    s[0][0] = sx;
-    s[1][1] = sy;
-    s[2][2] = 1.0;
-    s[3][3] = 1.0;
-    matmul4(&s, &matmul4(&k4, lidar2cam))
+    let mut k4 = Matrix4::identity();
+    k4.fixed_view_mut::<3, 3>(0, 0).copy_from(&na3(k));
+    let s = Matrix4::from_diagonal(&Vector4::new(sx, sy, 1.0, 1.0));
+    rows4(&(s * k4 * na4(lidar2cam)))
 }
 
 /// Flatten row-major (the layout of `engine::Frame::lidar2img`).
@@ -536,10 +516,10 @@ pub fn flatten4(m: &Mat4) -> [f64; 16] {
 
 /// Project a LiDAR-frame point: `Some((u, v, depth))` if the depth is positive.
 pub fn project(l2i: &Mat4, p: [f64; 3]) -> Option<(f64, f64, f64)> {
-    let h = |r: usize| l2i[r][0] * p[0] + l2i[r][1] * p[1] + l2i[r][2] * p[2] + l2i[r][3];
-    let d = h(2);
+    let h = na4(l2i) * Vector4::new(p[0], p[1], p[2], 1.0);
+    let d = h[2];
     if !(d > 1e-6) {
         return None;
     }
-    Some((h(0) / d, h(1) / d, d))
+    Some((h[0] / d, h[1] / d, d))
 }
