@@ -183,7 +183,9 @@ pub fn run(engine: &Engine, frames: &[Frame], opts: &BenchOptions, engine_build_
     let median_ms = percentile(&wall, 0.5);
 
     let work: Vec<StageWork> = session.stage_work(true).map(|w| w.to_vec()).unwrap_or_default();
-    let peaks = opts.peaks.clone().or_else(|| Peaks::known(ctx.class));
+    // The device's peaks, whatever class its kernels were forced to (`--adapter-class`).
+    let peaks =
+        opts.peaks.clone().or_else(|| Peaks::known(crate::device::AdapterClass::of(ctx.adapter_info.device_type)));
     let mut stages = Vec::new();
     for w in &work {
         let mut times = per_stage.iter().find(|(n, _)| *n == w.stage).map(|e| e.1.clone()).unwrap_or_default();

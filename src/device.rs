@@ -14,6 +14,8 @@ pub const ADAPTER_ENV: &str = "SSR_GPU_ADAPTER";
 /// Environment variable forcing the backend (`vulkan`, `metal`, `dx12`, `gl`); `WGPU_BACKEND` is
 /// also honoured for compatibility with wgpu tooling.
 pub const BACKEND_ENV: &str = "SSR_GPU_BACKEND";
+/// Environment variable forcing the adapter class (`cpu` or `gpu`), see [`DeviceOptions::class`].
+pub const ADAPTER_CLASS_ENV: &str = "SSR_GPU_ADAPTER_CLASS";
 
 /// How to pick the adapter.
 #[derive(Clone, Debug, Default)]
@@ -28,6 +30,76 @@ pub struct DeviceOptions {
     /// what the engine needs, are an [`Error::AdapterLimit`]; tests use this to force faults and
     /// to stand in for a smaller adapter.
     pub limits: Option<wgpu::Limits>,
+    /// Use this adapter class's tiles and code paths whatever the device type (`None` reads
+    /// [`ADAPTER_CLASS_ENV`], else the class follows the device type: CPU devices are
+    /// [`AdapterClass::Cpu`], everything else [`AdapterClass::Gpu`]). `Gpu` on lavapipe runs the
+    /// configuration a real GPU runs, so it can be exercised (and checked against the goldens)
+    /// on any machine.
+    pub class: Option<AdapterClass>,
+    /// Open no real adapter but wgpu's noop backend standing in for the one described (see
+    /// [`SimulatedAdapter`]): for listing and checking the shaders an engine builds for hardware
+    /// that is not here. The other fields except `class` and `limits`, and the environment, are
+    /// ignored.
+    pub simulate: Option<SimulatedAdapter>,
+}
+
+/// An adapter that is not there, stood in for by wgpu's noop backend. It reports this device type,
+/// these features, subgroup sizes and limits, so an engine opened on it picks exactly the adapter
+/// class, tiles and shader variants it would pick on that hardware. wgpu still validates every
+/// buffer, bind group and pipeline, but nothing executes: a plan refuses to run on it
+/// ([`GpuContext::check_executes`]).
+#[derive(Clone, Debug)]
+pub struct SimulatedAdapter {
+    pub device_type: wgpu::DeviceType,
+    pub features: wgpu::Features,
+    /// Smallest and largest subgroup size (equal: one fixed size).
+    pub subgroup_sizes: (u32, u32),
+    pub limits: wgpu::Limits,
+}
+
+impl SimulatedAdapter {
+    /// Mesa lavapipe 22.3 on x86-64 with AVX2, as measured for this project: a CPU device with
+    /// SHADER_F16 and subgroups of exactly 8 lanes (its 256-bit vectors), 32 KiB of workgroup
+    /// storage and 32 storage buffers per stage.
+    pub fn lavapipe() -> Self {
+        Self {
+            device_type: wgpu::DeviceType::Cpu,
+            features: wgpu::Features::SHADER_F16 | wgpu::Features::SUBGROUP | wgpu::Features::SUBGROUP_BARRIER,
+            subgroup_sizes: (8, 8),
+            limits: Self::engine_limits(32768, 32),
+        }
+    }
+
+    /// A CPU device without subgroups (llvmpipe through GL, WARP): the CPU tiles without the
+    /// subgroup broadcast. With SHADER_F16, so its f16 variants are listed too.
+    pub fn cpu_without_subgroups() -> Self {
+        Self { features: wgpu::Features::SHADER_F16, subgroup_sizes: (4, 128), ..Self::lavapipe() }
+    }
+
+    /// A discrete GPU with SHADER_F16 and subgroups of 32 to 64 lanes (a size that varies, as on
+    /// AMD), at the WebGPU default compute limits raised to what the engine requests.
+    pub fn discrete_gpu() -> Self {
+        Self {
+            device_type: wgpu::DeviceType::DiscreteGpu,
+            features: wgpu::Features::SHADER_F16 | wgpu::Features::SUBGROUP | wgpu::Features::SUBGROUP_BARRIER,
+            subgroup_sizes: (32, 64),
+            limits: Self::engine_limits(32768, 16),
+        }
+    }
+
+    fn engine_limits(workgroup_storage: u32, storage_buffers: u32) -> wgpu::Limits {
+        wgpu::Limits {
+            max_storage_buffer_binding_size: RequiredLimits::STORAGE_BINDING,
+            max_buffer_size: 1 << 31,
+            max_storage_buffers_per_shader_stage: storage_buffers,
+            max_compute_workgroup_storage_size: workgroup_storage,
+            max_compute_invocations_per_workgroup: 1024,
+            max_compute_workgroup_size_x: 1024,
+            max_compute_workgroup_size_y: 1024,
+            max_compute_workgroup_size_z: 64,
+            ..wgpu::Limits::default()
+        }
+    }
 }
 
 /// A backend the user can force.
@@ -91,6 +163,31 @@ pub struct Capabilities {
 pub enum AdapterClass {
     Gpu,
     Cpu,
+}
+
+impl AdapterClass {
+    /// The class of a device type: CPU rasterisers (lavapipe, SwiftShader, WARP) are `Cpu`.
+    pub fn of(device_type: wgpu::DeviceType) -> Self {
+        match device_type {
+            wgpu::DeviceType::Cpu => AdapterClass::Cpu,
+            _ => AdapterClass::Gpu,
+        }
+    }
+
+    pub fn parse(s: &str) -> Result<Self> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "gpu" => Ok(Self::Gpu),
+            "cpu" => Ok(Self::Cpu),
+            other => Err(Error::InvalidArgument(format!("unknown adapter class '{other}': expected gpu or cpu"))),
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            AdapterClass::Gpu => "gpu",
+            AdapterClass::Cpu => "cpu",
+        }
+    }
 }
 
 /// Minimum limits the engine needs; anything below is reported as [`Error::AdapterLimit`].
@@ -219,6 +316,14 @@ impl GpuContext {
     /// backend only the primary backends are tried first; GL is a last resort because it lacks f16
     /// and subgroups (a warning is logged when it is used).
     pub fn new(opts: &DeviceOptions) -> Result<Self> {
+        // A simulated adapter is described by the options alone (no environment).
+        if let Some(sim) = &opts.simulate {
+            return Self::simulated(sim, opts.limits.as_ref(), opts.class);
+        }
+        let class = match opts.class {
+            Some(c) => Some(c),
+            None => env_nonempty(ADAPTER_CLASS_ENV).map(|s| AdapterClass::parse(&s)).transpose()?,
+        };
         let backend = match &opts.backend {
             Some(b) => Some(*b),
             None => match env_nonempty(BACKEND_ENV).or_else(|| env_nonempty("WGPU_BACKEND")) {
@@ -250,7 +355,7 @@ impl GpuContext {
                         adapter.get_info().name
                     );
                 }
-                return Self::open(instance, adapter, opts.limits.as_ref());
+                return Self::open(instance, adapter, opts.limits.as_ref(), class, None);
             }
         }
         let list = if seen.is_empty() {
@@ -272,8 +377,44 @@ impl GpuContext {
         }))
     }
 
-    fn open(instance: wgpu::Instance, adapter: wgpu::Adapter, requested: Option<&wgpu::Limits>) -> Result<Self> {
-        let info = adapter.get_info();
+    /// A context on wgpu's noop backend reporting `sim`'s properties ([`DeviceOptions::simulate`]).
+    fn simulated(
+        sim: &SimulatedAdapter,
+        requested: Option<&wgpu::Limits>,
+        class: Option<AdapterClass>,
+    ) -> Result<Self> {
+        let noop = wgpu::NoopBackendOptions {
+            enable: true,
+            limits: Some(sim.limits.clone()),
+            features: Some(sim.features),
+            device_type: Some(sim.device_type),
+            subgroup_min_size: Some(sim.subgroup_sizes.0),
+            subgroup_max_size: Some(sim.subgroup_sizes.1),
+        };
+        let instance = wgpu::Instance::new(wgpu::InstanceDescriptor {
+            backends: wgpu::Backends::NOOP,
+            backend_options: wgpu::BackendOptions { noop, ..Default::default() },
+            ..wgpu::InstanceDescriptor::new_without_display_handle()
+        });
+        let adapter = pollster::block_on(instance.enumerate_adapters(wgpu::Backends::NOOP))
+            .into_iter()
+            .next()
+            .ok_or_else(|| Error::NoAdapter("wgpu's noop backend has no adapter (built without it?)".into()))?;
+        // wgpu 30's noop adapter reports itself as a CPU whatever NoopBackendOptions::device_type
+        // says (the option is read but not used), so the device type is set here.
+        Self::open(instance, adapter, requested, class, Some(sim.device_type))
+    }
+
+    /// Open a device on `adapter`; `device_type` replaces the adapter's own report of its type.
+    fn open(
+        instance: wgpu::Instance,
+        adapter: wgpu::Adapter,
+        requested: Option<&wgpu::Limits>,
+        class: Option<AdapterClass>,
+        device_type: Option<wgpu::DeviceType>,
+    ) -> Result<Self> {
+        let mut info = adapter.get_info();
+        info.device_type = device_type.unwrap_or(info.device_type);
         let al = adapter.limits();
         let af = adapter.features();
 
@@ -380,11 +521,14 @@ impl GpuContext {
             min_storage_buffer_offset_alignment: dl.min_storage_buffer_offset_alignment,
             timestamp_period_ns: queue.get_timestamp_period(),
         };
-        let class = match info.device_type {
-            wgpu::DeviceType::Cpu => AdapterClass::Cpu,
-            _ => AdapterClass::Gpu,
-        };
-        log::info!("ssr-gpu adapter: {} ({:?}, {:?})", info.name, info.backend, info.device_type);
+        let class = class.unwrap_or(AdapterClass::of(info.device_type));
+        log::info!(
+            "ssr-gpu adapter: {} ({:?}, {:?}), {} class",
+            info.name,
+            info.backend,
+            info.device_type,
+            class.name()
+        );
         Ok(Self {
             device,
             queue,
@@ -460,8 +604,26 @@ impl GpuContext {
         e
     }
 
-    /// Whether this adapter is the software rasteriser (lavapipe/llvmpipe/SwiftShader/WARP).
+    /// Whether this adapter is the software rasteriser (lavapipe/llvmpipe/SwiftShader/WARP),
+    /// whatever class it was given ([`DeviceOptions::class`]).
     pub fn is_software(&self) -> bool {
-        self.class == AdapterClass::Cpu
+        self.adapter_info.device_type == wgpu::DeviceType::Cpu
+    }
+
+    /// Whether the class was forced ([`DeviceOptions::class`]) to other than the device type's.
+    pub fn class_forced(&self) -> bool {
+        self.class != AdapterClass::of(self.adapter_info.device_type)
+    }
+
+    /// An error on a simulated adapter ([`DeviceOptions::simulate`]), where nothing executes and
+    /// every output would read back as zeros.
+    pub fn check_executes(&self) -> Result<()> {
+        if self.adapter_info.backend == wgpu::Backend::Noop {
+            return Err(Error::InvalidArgument(format!(
+                "'{}' is a simulated adapter: it validates shaders and pipelines but runs nothing",
+                self.adapter_info.name
+            )));
+        }
+        Ok(())
     }
 }

@@ -6,7 +6,7 @@ use std::process::ExitCode;
 
 use clap::{Args, Parser, Subcommand};
 
-use ssr_gpu::device::{self, BackendChoice, DeviceOptions, GpuContext};
+use ssr_gpu::device::{self, AdapterClass, BackendChoice, DeviceOptions, GpuContext};
 use ssr_gpu::engine::{Autotune, CacheDir, EngineOptions, Precision};
 use ssr_gpu::model::keys::model_keys;
 use ssr_gpu::weights::{LoadOptions, Weights};
@@ -28,6 +28,11 @@ struct DeviceArgs {
     /// Force a backend: vulkan, metal, dx12 or gl.
     #[arg(long, global = true, env = "SSR_GPU_BACKEND")]
     backend: Option<String>,
+    /// Use the tiles and code paths of this adapter class, gpu or cpu, whatever the device is
+    /// (default: cpu on a CPU rasteriser such as lavapipe, gpu on everything else). `gpu` on
+    /// lavapipe runs the configuration a real GPU runs.
+    #[arg(long, global = true, env = "SSR_GPU_ADAPTER_CLASS")]
+    adapter_class: Option<String>,
     /// Neither read nor write the on-disk caches (driver pipeline cache, tile tuning result).
     /// They live in $SSR_GPU_CACHE_DIR, else $XDG_CACHE_HOME/ssr-gpu, else ~/.cache/ssr-gpu.
     #[arg(long, global = true)]
@@ -43,6 +48,7 @@ impl DeviceArgs {
         Ok(DeviceOptions {
             adapter: self.adapter.clone(),
             backend: self.backend.as_deref().map(BackendChoice::parse).transpose()?,
+            class: self.adapter_class.as_deref().map(AdapterClass::parse).transpose()?,
             ..Default::default()
         })
     }
@@ -608,6 +614,8 @@ fn info(dev: &DeviceArgs, weights: Option<PathBuf>, json: bool) -> anyhow::Resul
         let v = serde_json::json!({
             "adapters": adapters,
             "chosen": device::AdapterSummary::from(&ctx.adapter_info),
+            "class": ctx.class.name(),
+            "class_forced": ctx.class_forced(),
             "features": {
                 "shader_f16": c.shader_f16, "subgroups": c.subgroups, "timestamps": c.timestamps,
                 "timestamps_inside_passes": c.timestamps_inside_passes, "pipeline_cache": c.pipeline_cache,
@@ -633,6 +641,9 @@ fn info(dev: &DeviceArgs, weights: Option<PathBuf>, json: bool) -> anyhow::Resul
         println!("  {} ({}, {}, driver {} {})", a.name, a.backend, a.device_type, a.driver, a.driver_info);
     }
     println!("chosen: {}", ctx.describe());
+    let why =
+        if ctx.class_forced() { "forced by --adapter-class / SSR_GPU_ADAPTER_CLASS" } else { "from the device type" };
+    println!("class: {} ({why}): decides the kernel tiles and code paths", ctx.class.name());
     println!(
         "features: shader_f16={} subgroups={} timestamps={} timestamps_inside_passes={} pipeline_cache={}",
         c.shader_f16, c.subgroups, c.timestamps, c.timestamps_inside_passes, c.pipeline_cache

@@ -30,3 +30,28 @@ fn context_reports_adapter_and_capabilities() {
     assert!(gpu.ctx.caps.max_storage_buffer_binding_size >= 128 << 20);
     gpu.ctx.check_errors().unwrap();
 }
+
+/// `DeviceOptions::class` forces the tiles and code paths of a class on the real adapter; the
+/// device stays what it is.
+#[test]
+fn adapter_class_can_be_forced() {
+    use ssr_gpu::device::AdapterClass;
+    use ssr_gpu::graph::Graph;
+    use ssr_gpu::kernels::tuning::TileTable;
+    let natural = common::gpu().ctx.class;
+    let other = match natural {
+        AdapterClass::Cpu => AdapterClass::Gpu,
+        AdapterClass::Gpu => AdapterClass::Cpu,
+    };
+    let ctx = GpuContext::new(&DeviceOptions { class: Some(other), ..Default::default() }).unwrap();
+    assert_eq!(ctx.class, other);
+    assert!(ctx.class_forced());
+    assert_eq!(ctx.is_software(), common::gpu().ctx.is_software(), "the device type is unchanged");
+    let g = Graph::new(&ctx);
+    assert_eq!(*g.tiles, TileTable::defaults(other));
+    if other == AdapterClass::Gpu {
+        assert_eq!(g.cpu_subgroup_size, None, "no CPU-only subgroup broadcast on the GPU class");
+    }
+    let same = GpuContext::new(&DeviceOptions { class: Some(natural), ..Default::default() }).unwrap();
+    assert!(!same.class_forced());
+}

@@ -303,6 +303,7 @@ impl Plan {
     /// Run once. `inputs` are f32 values per input name (converted to each input's dtype); every
     /// input must be given.
     pub fn run(&self, ctx: &GpuContext, inputs: &[(&str, &[f32])]) -> Result<RunOutputs> {
+        ctx.check_executes()?;
         if inputs.len() != self.inputs.len() {
             let missing: Vec<&String> = self.inputs.keys().filter(|k| !inputs.iter().any(|(n, _)| n == k)).collect();
             if !missing.is_empty() {

@@ -136,7 +136,12 @@ impl Graph {
             tiles: std::sync::Arc::new(crate::kernels::tuning::TileTable::defaults(ctx.class)),
             shader_f16: ctx.caps.shader_f16,
             max_workgroups_per_dim: ctx.caps.max_compute_workgroups_per_dimension,
-            cpu_subgroup_size: ctx.caps.fixed_subgroup_size.filter(|_| ctx.class == AdapterClass::Cpu),
+            // The CPU class on a CPU device only: forcing the class on a GPU does not make its
+            // subgroups SIMD vectors of consecutive invocations.
+            cpu_subgroup_size: ctx
+                .caps
+                .fixed_subgroup_size
+                .filter(|_| ctx.class == AdapterClass::Cpu && ctx.is_software()),
         }
     }
 
@@ -229,6 +234,15 @@ impl Graph {
 
     pub fn tensors(&self) -> &[TensorInfo] {
         &self.tensors
+    }
+
+    /// The kernel variant of every dispatch, in op order (repeats included): what compiling this
+    /// graph asks the registry for.
+    pub fn kernel_keys(&self) -> impl Iterator<Item = &KernelKey> {
+        self.ops.iter().filter_map(|op| match &op.kind {
+            OpKind::Dispatch(d) => Some(&d.key),
+            OpKind::Copy { .. } => None,
+        })
     }
 
     /// Add a compute dispatch.
