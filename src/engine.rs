@@ -23,8 +23,8 @@ use crate::device::{DeviceOptions, GpuContext};
 use crate::error::{Error, Result};
 use crate::graph::{Graph, Plan, TensorId};
 use crate::kernels::non_finite::count_non_finite;
-use crate::kernels::registry::{default_cache_dir, KernelRegistry};
-use crate::kernels::tuning::{load_or_tune, TileTable, TuneOptions, TuneReport};
+use crate::kernels::registry::{default_cache_dir, KernelKey, KernelRegistry};
+use crate::kernels::tuning::{candidate_variants, load_or_tune, TileTable, TuneOptions, TuneReport};
 pub use crate::kernels::tuning::{Autotune, TileSource};
 use crate::model::backbone::{build_backbone, BackboneWeights};
 use crate::model::bev_encoder::{build_bev_encoder, EncoderFrameInputs, EncoderWeights};
@@ -267,6 +267,36 @@ impl Engine {
         self.inner.ffp.is_some()
     }
 
+    /// Every kernel variant this engine can compile, with nothing compiled or run: the frame
+    /// graphs of both history modes under the engine's tile table and, with `tuner`, also under
+    /// every table the autotuner could pick
+    /// ([`Candidates::tables`](crate::kernels::tuning::Candidates::tables)) plus the tuner's own timing
+    /// problems ([`candidate_variants`]). Distinct keys, sorted by label; [`KernelKey::source`]
+    /// gives each one's final WGSL. tests/portability.rs puts every one through naga's validator
+    /// and its Metal, HLSL and SPIR-V back ends, on simulated adapters
+    /// ([`crate::device::SimulatedAdapter`]) of each class.
+    pub fn kernel_variants(&self, tuner: bool) -> Result<Vec<KernelKey>> {
+        let e = &*self.inner;
+        let session = self.session()?;
+        let mut tables = vec![e.tiles.clone()];
+        let opts = TuneOptions::for_class(e.ctx.class);
+        if tuner {
+            tables.extend(opts.candidates.tables(&TileTable::defaults(e.ctx.class)).into_iter().map(Arc::new));
+        }
+        let mut keys = std::collections::HashSet::new();
+        for table in tables {
+            for history in [false, true] {
+                keys.extend(session.frame_graph(history, table.clone())?.graph.kernel_keys().cloned());
+            }
+        }
+        if tuner {
+            keys.extend(candidate_variants(&e.ctx, &opts));
+        }
+        let mut keys: Vec<KernelKey> = keys.into_iter().collect();
+        keys.sort_by_cached_key(|k| k.label());
+        Ok(keys)
+    }
+
     /// A new session with its own temporal state (starts without history).
     pub fn session(&self) -> Result<Session> {
         let prev_bev = GpuTensor::empty(&self.inner.ctx, "session prev_bev", &[head::N_BEV, head::C], DType::F32)?;
@@ -278,6 +308,13 @@ impl Engine {
             profiling: false,
         })
     }
+}
+
+/// A frame graph before compiling, and where its outputs are.
+struct FrameGraph {
+    graph: Graph,
+    dumps: Vec<(String, String, Vec<usize>)>,
+    names: OutputNames,
 }
 
 /// A compiled frame graph (one per history mode) and where its outputs are.
@@ -350,8 +387,24 @@ impl Session {
 
     fn build(&self, history: bool) -> Result<FramePlan> {
         let e = &*self.engine;
+        let FrameGraph { graph, dumps, names } = self.frame_graph(history, e.tiles.clone())?;
+        let mut plan = graph.compile(&e.ctx, &e.registry)?;
+        // The next start can skip these compiles; a cache that cannot be written costs only that.
+        if let Err(err) = e.registry.save_cache() {
+            let file = e.registry.cache_file().map_or_else(String::new, |f| format!(" to {}", f.display()));
+            eprintln!("warning: could not save the pipeline cache{file}: {err}");
+        }
+        if self.profiling {
+            plan.enable_profiling(&e.ctx);
+        }
+        Ok(FramePlan { plan, dumps, names })
+    }
+
+    /// The whole frame graph of one history mode, with `tiles` for its matmuls and convs.
+    fn frame_graph(&self, history: bool, tiles: Arc<TileTable>) -> Result<FrameGraph> {
+        let e = &*self.engine;
         let mut g = Graph::new(&e.ctx);
-        g.set_tile_table(e.tiles.clone());
+        g.set_tile_table(tiles);
         g.set_stage("backbone");
         let img = g.input(IMG_INPUT, &IMG_SHAPE, DType::F32);
         let feats = build_backbone(&mut g, &e.backbone, img)?;
@@ -408,16 +461,7 @@ impl Session {
             let shape = if d == "ego_fut_preds" { vec![3, 6, 2] } else { g.shape(t).to_vec() };
             dumps.push((mark(&mut g, t)?, d.clone(), shape));
         }
-        let mut plan = g.compile(&e.ctx, &e.registry)?;
-        // The next start can skip these compiles; a cache that cannot be written costs only that.
-        if let Err(err) = e.registry.save_cache() {
-            let file = e.registry.cache_file().map_or_else(String::new, |f| format!(" to {}", f.display()));
-            eprintln!("warning: could not save the pipeline cache{file}: {err}");
-        }
-        if self.profiling {
-            plan.enable_profiling(&e.ctx);
-        }
-        Ok(FramePlan { plan, dumps, names })
+        Ok(FrameGraph { graph: g, dumps, names })
     }
 
     /// Run one frame: validate, update the temporal state, run the whole model in one submit.

@@ -205,6 +205,24 @@ impl Candidates {
         Self { matmul: list.clone(), conv: list }
     }
 
+    /// One tile table per candidate, with every shape class set to it: between them these hold
+    /// every (shape class, candidate) pair a tuning can pick, and each kernel's variant depends only
+    /// on its own class's tiles, so the model built under each of them uses every variant a tuned
+    /// engine can compile ([`crate::engine::Engine::kernel_variants`]). A family without
+    /// candidates keeps `defaults` (the tuner tries only the default then). Whatever else the
+    /// tuner comes to choose must be added here.
+    pub fn tables(&self, defaults: &TileTable) -> Vec<TileTable> {
+        let pick = |list: &[Tiles], i: usize, default: [Tiles; 4]| {
+            list.get(i % list.len().max(1)).map_or(default, |&t| [t; 4])
+        };
+        (0..self.matmul.len().max(self.conv.len()))
+            .map(|i| TileTable {
+                matmul: pick(&self.matmul, i, defaults.matmul),
+                conv: pick(&self.conv, i, defaults.conv),
+            })
+            .collect()
+    }
+
     /// Stable hash (FNV-1a) of the lists and the tuning problems: a change to either invalidates
     /// cached results.
     pub fn hash(&self) -> String {
@@ -380,12 +398,15 @@ fn data(seed: u64, n: usize) -> Vec<f32> {
 
 /// Adds a problem's op with the given tiles to a graph.
 type BuildFn = dyn Fn(&mut Graph, Tiles) -> Result<()>;
+/// Computes a problem's reference output from its inputs.
+type ReferenceFn = dyn Fn(&[(&'static str, Vec<f32>)]) -> Vec<f32>;
 
 /// One class's problem: builds the graph for some tiles, and knows its inputs, reference, FLOPs.
 struct Problem {
     describe: String,
     inputs: Vec<(&'static str, Vec<f32>)>,
-    reference: Vec<f32>,
+    /// The CPU reference of the output, computed only when candidates are timed.
+    reference: Box<ReferenceFn>,
     flops: f64,
     build: Box<BuildFn>,
 }
@@ -393,11 +414,12 @@ struct Problem {
 fn matmul_problem(c: MatmulClass) -> Problem {
     let (m, n, k) = c.problem();
     let (a, b, bias) = (data(1, m * k), data(2, n * k), data(3, n));
-    let reference = matmul::matmul_reference(&a, &b, Some(&bias), None, 1, m, n, k, BLayout::NK, Activation::Relu);
     Problem {
         describe: format!("M={m} N={n} K={k}"),
         inputs: vec![("a", a), ("b", b), ("bias", bias)],
-        reference,
+        reference: Box::new(move |i| {
+            matmul::matmul_reference(&i[0].1, &i[1].1, Some(&i[2].1), None, 1, m, n, k, BLayout::NK, Activation::Relu)
+        }),
         flops: 2.0 * (m * n * k) as f64,
         // The canonical epilogue (bias + ReLU, NK weight), so each candidate compiles once.
         build: Box::new(move |g, tiles| {
@@ -417,11 +439,10 @@ fn conv_problem(c: ConvClass) -> Problem {
     let kdim = kk * kk * cin;
     let (x, wt, bias) = (data(4, h * w * cin), data(5, cout * kdim), data(6, cout));
     let geo = RefConv::nhwc(h, w, cin, cout, kk, pad, Activation::Relu);
-    let reference = conv2d::conv2d_reference(&x, &wt, Some(&bias), None, geo);
     Problem {
         describe: format!("{kk}x{kk} {cin}->{cout} at {h}x{w} (M={} K={kdim})", h * w),
         inputs: vec![("x", x), ("w", wt), ("bias", bias)],
-        reference,
+        reference: Box::new(move |i| conv2d::conv2d_reference(&i[0].1, &i[1].1, Some(&i[2].1), None, geo)),
         flops: conv2d::conv_flops(h * w, cout, kdim) as f64,
         build: Box::new(move |g, tiles| {
             let xid = g.input("x", &[h * w, cin], DType::F32);
@@ -440,6 +461,7 @@ fn time_candidate(
     ctx: &GpuContext,
     registry: &KernelRegistry,
     p: &Problem,
+    reference: &[f32],
     tiles: Tiles,
     opts: &TuneOptions,
 ) -> CandidateResult {
@@ -464,7 +486,7 @@ fn time_candidate(
             *v += 1.0;
         }
     }
-    let err = rel_error(&out, &p.reference);
+    let err = rel_error(&out, reference);
     // rel_error is never NaN (NaN elements make it infinite), so this also rejects those.
     if err >= MAX_REL_ERROR {
         return CandidateResult {
@@ -494,15 +516,11 @@ pub enum ShapeClass {
 
 /// Time the candidates of one class (its default first) and pick the fastest correct one.
 pub fn tune_class(ctx: &GpuContext, registry: &KernelRegistry, class: ShapeClass, opts: &TuneOptions) -> ClassResult {
-    let defaults = TileTable::defaults(ctx.class);
-    let (name, p, default, list) = match class {
-        ShapeClass::Matmul(c) => (c.name(), matmul_problem(c), defaults.matmul[c.index()], &opts.candidates.matmul),
-        ShapeClass::Conv(c) => (c.name(), conv_problem(c), defaults.conv[c.index()], &opts.candidates.conv),
-    };
-    let mut tiles_list = vec![default];
-    tiles_list.extend(list.iter().copied().filter(|t| *t != default));
+    let (name, p, tiles_list) = class_candidates(ctx.class, class, opts);
+    let default = tiles_list[0];
+    let reference = (p.reference)(&p.inputs);
     let candidates: Vec<CandidateResult> =
-        tiles_list.iter().map(|&t| time_candidate(ctx, registry, &p, t, opts)).collect();
+        tiles_list.iter().map(|&t| time_candidate(ctx, registry, &p, &reference, t, opts)).collect();
     // If even the default is rejected the default still runs (the untuned behaviour) and the
     // report says why.
     let speed = |c: &CandidateResult| if c.rejected.is_none() { c.gflops.unwrap_or(0.0) } else { 0.0 };
@@ -514,6 +532,41 @@ pub fn tune_class(ctx: &GpuContext, registry: &KernelRegistry, class: ShapeClass
         .filter(|c| default_speed == 0.0 || speed(c) >= default_speed * opts.min_gain)
         .map_or(default, |c| c.tiles);
     ClassResult { class: name.to_string(), problem: p.describe.clone(), default, winner, candidates }
+}
+
+/// A class's name, problem and the tiles its tuning tries: the class default first, then the
+/// other candidates.
+fn class_candidates(
+    adapter: AdapterClass,
+    class: ShapeClass,
+    opts: &TuneOptions,
+) -> (&'static str, Problem, Vec<Tiles>) {
+    let defaults = TileTable::defaults(adapter);
+    let (name, p, default, list) = match class {
+        ShapeClass::Matmul(c) => (c.name(), matmul_problem(c), defaults.matmul[c.index()], &opts.candidates.matmul),
+        ShapeClass::Conv(c) => (c.name(), conv_problem(c), defaults.conv[c.index()], &opts.candidates.conv),
+    };
+    let mut tiles = vec![default];
+    tiles.extend(list.iter().copied().filter(|t| *t != default));
+    (name, p, tiles)
+}
+
+/// The kernel variants a [`tune`] with `opts` compiles on this adapter (its timing problems, every
+/// candidate of every class), with nothing compiled, run or timed. Candidates whose graph cannot
+/// be built are left out: the tuner rejects those before compiling anything.
+pub fn candidate_variants(ctx: &GpuContext, opts: &TuneOptions) -> Vec<crate::kernels::registry::KernelKey> {
+    let classes = MatmulClass::ALL.map(ShapeClass::Matmul).into_iter().chain(ConvClass::ALL.map(ShapeClass::Conv));
+    let mut keys = Vec::new();
+    for class in classes {
+        let (_, p, tiles) = class_candidates(ctx.class, class, opts);
+        for t in tiles {
+            let mut g = Graph::new(ctx);
+            if (p.build)(&mut g, t).is_ok() {
+                keys.extend(g.kernel_keys().cloned());
+            }
+        }
+    }
+    keys
 }
 
 /// Tune every class on this adapter. Pipelines go through `registry` (and so into its cache).
