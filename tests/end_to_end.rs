@@ -125,6 +125,21 @@ fn check_frame(
     check_frame_within(g, session, case, name, want_history, FP32_BOUNDS)
 }
 
+/// (name, values) of every output of a frame of the case engine: the returned tensors (with
+/// `future_bev`) and the dumps.
+fn output_tensors(out: &ssr_gpu::engine::Outputs) -> Vec<(&str, &[f32])> {
+    let mut tensors: Vec<(&str, &[f32])> = vec![
+        ("bev", &out.bev),
+        ("scene_tokens", &out.scene_tokens),
+        ("token_attention", &out.token_attention),
+        ("trajectories", &out.trajectories),
+        ("trajectory", &out.trajectory),
+        ("future_bev", out.future_bev.as_deref().unwrap()),
+    ];
+    tensors.extend(out.dumps.iter().map(|(d, (_, v))| (d.as_str(), v.as_slice())));
+    tensors
+}
+
 /// Run frame `name` and compare every output the goldens have; fails on any bound.
 fn check_frame_within(
     g: &Goldens,
@@ -147,19 +162,8 @@ fn check_frame_within(
         }
     }
     eprintln!("{name}: wall {:.1} s; GPU by stage (s): {split:?}", wall.as_secs_f64());
-    let mut tensors: Vec<(&str, &[f32])> = vec![
-        ("bev", &out.bev),
-        ("scene_tokens", &out.scene_tokens),
-        ("token_attention", &out.token_attention),
-        ("trajectories", &out.trajectories),
-        ("trajectory", &out.trajectory),
-        ("future_bev", out.future_bev.as_deref().unwrap()),
-    ];
-    for (d, (_, v)) in &out.dumps {
-        tensors.push((d.as_str(), v));
-    }
     let mut failures = Vec::new();
-    for (t, full) in tensors {
+    for (t, full) in output_tensors(&out) {
         if let Some((got, want)) = g.pair(name, t, full) {
             let e = rel_error(&got, &want);
             let max_abs = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
@@ -358,4 +362,59 @@ fn cli_infer_two_frames() {
             assert!(e < 1e-4, "cli {name}.{t}: {e}");
         }
     }
+}
+
+/// The discrete-GPU configuration run through the whole model (issue 19): the GPU class forced on
+/// this adapter ([`DeviceOptions::class`]: the GPU tile table, no CPU-only subgroup broadcast, the
+/// GPU workgroup sizes of the element-wise, norm and sampling kernels), frames 1 and 2 (history)
+/// against the goldens. Every golden tensor within 2e-5 relative, both as ‖err‖/‖ref‖ and as
+/// max|err| / max|ref|. Two full frames.
+#[test]
+fn seed7_gpu_class_matches_goldens() {
+    use ssr_gpu::device::{AdapterClass, DeviceOptions};
+    use ssr_gpu::kernels::tuning::TileTable;
+    const BOUND: f64 = 2e-5;
+    let case = case();
+    let g = Goldens::load();
+    let opts = EngineOptions {
+        device: DeviceOptions { class: Some(AdapterClass::Gpu), ..Default::default() },
+        cache: CacheDir::Off,
+        ..case_options(case.dir.path(), CASE_DUMPS.map(String::from).to_vec())
+    };
+    let engine = Engine::new(&case.weights_path(), opts).unwrap();
+    let ctx = engine.context();
+    eprintln!("GPU class on {} (forced: {})", ctx.describe(), ctx.class_forced());
+    assert_eq!(ctx.class, AdapterClass::Gpu);
+    assert_eq!(*engine.tile_table(), TileTable::defaults(AdapterClass::Gpu));
+    let mut s = engine.session().unwrap();
+    let mut failures = Vec::new();
+    for (name, history) in [("frame1", false), ("frame2", true)] {
+        let t0 = std::time::Instant::now();
+        let out = s.run(&case.frame(name)).unwrap();
+        eprintln!("GPU class {name}: wall {:.1} s", t0.elapsed().as_secs_f64());
+        assert_eq!(out.history, history, "{name}: history");
+        let mut compared = 0;
+        for (t, full) in output_tensors(&out) {
+            let Some((got, want)) = g.pair(name, t, full) else { continue };
+            compared += 1;
+            let l2 = rel_error(&got, &want);
+            // NaN-safe: a NaN difference makes the ratio NaN, which fails the bound below.
+            let max_err = got.iter().zip(&want).map(|(a, b)| (*a as f64 - *b as f64).abs()).fold(0f64, |m, d| {
+                if d.is_nan() || m.is_nan() {
+                    f64::NAN
+                } else {
+                    m.max(d)
+                }
+            });
+            let max_ref = want.iter().fold(0f64, |m, v| m.max((*v as f64).abs()));
+            let max_rel = max_err / max_ref;
+            eprintln!("GPU class {name}.{t}: ‖err‖/‖ref‖ {l2:.3e}, max|err|/max|ref| {max_rel:.3e}");
+            if !(l2 <= BOUND && max_rel <= BOUND) {
+                failures
+                    .push(format!("{name}.{t}: ‖err‖/‖ref‖ {l2:e}, max|err|/max|ref| {max_rel:e} (bound {BOUND:e})"));
+            }
+        }
+        assert!(compared >= 10, "{name}: only {compared} golden tensors compared");
+    }
+    assert!(failures.is_empty(), "{failures:#?}");
 }
