@@ -25,7 +25,7 @@ use crate::graph::{Graph, Plan, TensorId};
 use crate::kernels::non_finite::count_non_finite;
 use crate::kernels::registry::{default_cache_dir, KernelRegistry};
 use crate::kernels::tuning::{load_or_tune, TileTable, TuneOptions, TuneReport};
-pub use crate::kernels::tuning::{Autotune, TileSource};
+pub use crate::kernels::tuning::{Autotune, TileSource, AUTOTUNE_ENV};
 use crate::model::backbone::{build_backbone, BackboneWeights};
 use crate::model::bev_encoder::{build_bev_encoder, EncoderFrameInputs, EncoderWeights};
 use crate::model::future_predictor::{build_future_predictor, command_onehot, FfpWeights, COMMAND_ONEHOT_INPUT};
@@ -330,6 +330,12 @@ impl Session {
     /// False at the start, after [`Session::reset`] and after any failed frame.
     pub fn has_history(&self) -> bool {
         self.state.has_prev_bev
+    }
+
+    /// The scene token of the last frame: `Some("")` after a frame without one, None at the start
+    /// and whenever the history was dropped ([`Session::reset`], a frame that failed on the device).
+    pub fn scene_token(&self) -> Option<&str> {
+        self.state.scene_token.as_deref()
     }
 
     /// Number of queue submits made by this session's plans (one per frame).

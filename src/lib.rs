@@ -4,9 +4,11 @@
 //! Data flows one way: weights + frame → device buffers → graph of kernels → outputs.
 //! [`device`] picks the adapter, [`tensor`] holds GPU buffers, [`kernels`] owns the shaders and
 //! their CPU references, [`graph`] plans and executes a static graph, [`weights`] loads the
-//! checkpoint strictly, [`model`] describes the network.
+//! checkpoint strictly, [`model`] describes the network. [`engine`] is the Rust API; [`capi`] is the
+//! same as a C ABI (`include/ssr_gpu.h`).
 
 pub mod bench;
+pub mod capi;
 pub mod device;
 pub mod engine;
 pub mod error;

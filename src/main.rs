@@ -34,7 +34,7 @@ struct DeviceArgs {
     no_cache: bool,
     /// Kernel tiles: off (hand-picked defaults), cached (tune once per adapter and driver, then
     /// reuse the cached result; ~15-20 s on lavapipe the first time) or force (tune again).
-    #[arg(long, global = true, env = "SSR_GPU_AUTOTUNE", default_value = "off")]
+    #[arg(long, global = true, env = ssr_gpu::engine::AUTOTUNE_ENV, default_value = "off")]
     autotune: Autotune,
 }
 

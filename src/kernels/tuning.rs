@@ -222,6 +222,9 @@ impl Candidates {
     }
 }
 
+/// Environment variable the command line and the C ABI read the [`Autotune`] mode from.
+pub const AUTOTUNE_ENV: &str = "SSR_GPU_AUTOTUNE";
+
 /// How the engine gets its tile table.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum Autotune {
