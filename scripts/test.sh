@@ -15,6 +15,9 @@ export SSR_GPU_CACHE_DIR="${SSR_GPU_CACHE_DIR:-$(mktemp -d)}"
 export SSR_GPU_REQUIRE_BACKEND="${SSR_GPU_REQUIRE_BACKEND:-Vulkan}"
 cargo build --release --locked
 ./target/release/ssr-gpu info
+# The C++ embedding example against the release libssr_gpu.so and libssr_gpu.a, as README builds it
+# (tests/capi.rs builds it again against the test build's library and runs it on frames).
+make -C examples/c all static BUILD="$(mktemp -d)"
 cargo test --locked
 # The main job on the bundled scene (3 full frames, synthetic weights), as README's demo command.
 ./target/release/ssr-gpu demo --quiet --out "$(mktemp -d)/demo" > /dev/null
