@@ -282,7 +282,6 @@ unsafe fn free_boxed<T>(p: *mut T) {
 
 /// The model input of one call. `scene_token` None continues the session's current scene.
 fn frame_from_c(
-    session: &Session,
     img: &[f32],
     lidar2img: &[f64],
     can_bus: &[f64],
@@ -301,9 +300,8 @@ fn frame_from_c(
     for (m, src) in l2i.iter_mut().zip(lidar2img.chunks_exact(16)) {
         m.copy_from_slice(src);
     }
-    // The engine reads a missing token as "" (io.md §2: bundles without one are one scene), so
-    // "continue" means: pass the current scene's token on.
-    let scene_token = scene_token.map(str::to_owned).or_else(|| session.scene_token().map(str::to_owned));
+    // None: the session continues its current scene (Session::run, io.md §2).
+    let scene_token = scene_token.map(str::to_owned);
     Ok(Frame {
         img: img.to_vec(),
         lidar2img: l2i,
@@ -342,7 +340,7 @@ pub unsafe extern "C" fn ssr_session_run(
         if !trajectories.is_null() {
             check_ptr(trajectories, "trajectories")?;
         }
-        let frame = frame_from_c(&s.session, img, lidar2img, can_bus, command, token)?;
+        let frame = frame_from_c(img, lidar2img, can_bus, command, token)?;
         let out = match catch_unwind(AssertUnwindSafe(|| s.session.run(&frame))) {
             Ok(r) => r?,
             Err(payload) => {

@@ -473,7 +473,11 @@ impl Session {
     /// Run one frame: validate, update the temporal state, run the whole model in one submit.
     pub fn run(&mut self, frame: &Frame) -> Result<Outputs> {
         let k_cmd = validate(frame)?;
-        let token = frame.scene_token.clone().unwrap_or_default();
+        // No token: the frame continues whatever scene the session is in (io.md §2).
+        let token = match &frame.scene_token {
+            Some(t) => t.clone(),
+            None => self.state.scene_token.clone().unwrap_or_default(),
+        };
         let saved = self.state.clone();
         let step = self.state.begin_frame(&token, &frame.can_bus);
         let result = self.run_step(frame, k_cmd, step.history, &step.can_bus);

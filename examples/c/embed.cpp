@@ -395,9 +395,9 @@ int main(int argc, char **argv) {
             status = 1;
             break;
         }
-        // As `ssr-gpu infer`: a bundle without a scene_token has the token "", so such bundles are
-        // one scene (io.md section 2). NULL would continue whatever scene the session is in.
-        const char *token = b.has_token ? b.scene_token.c_str() : "";
+        // As `ssr-gpu infer`: a bundle without a scene_token continues the current scene (NULL;
+        // io.md section 2), one with a token resets the history when the token changes.
+        const char *token = b.has_token ? b.scene_token.c_str() : nullptr;
         float trajectory[6 * 2], trajectories[3 * 6 * 2];
         if (ssr_session_run(session, d.img.data(), d.lidar2img.data(), d.can_bus.data(), d.command, token,
                             trajectory, trajectories) != SSR_OK) {
