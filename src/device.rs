@@ -4,7 +4,7 @@
 //! rest of the engine only sees a [`GpuContext`] with a [`Capabilities`] summary.
 
 use std::fmt;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
 use crate::error::{Error, Result};
@@ -14,6 +14,10 @@ pub const ADAPTER_ENV: &str = "SSR_GPU_ADAPTER";
 /// Environment variable forcing the backend (`vulkan`, `metal`, `dx12`, `gl`); `WGPU_BACKEND` is
 /// also honoured for compatibility with wgpu tooling.
 pub const BACKEND_ENV: &str = "SSR_GPU_BACKEND";
+/// Environment variable naming the backend the picked adapter must be on (`Vulkan`, `Metal`,
+/// `Dx12`, `Gl`, case-insensitive): any other is an [`Error::NoAdapter`] instead of a run on it.
+/// The test suite sets it so that no test runs on a fallback backend unnoticed.
+pub const REQUIRE_BACKEND_ENV: &str = "SSR_GPU_REQUIRE_BACKEND";
 
 /// How to pick the adapter.
 #[derive(Clone, Debug, Default)]
@@ -147,6 +151,8 @@ pub struct GpuContext {
     errors: Arc<Mutex<Vec<String>>>,
     lost: Arc<Mutex<Option<String>>>,
     lost_flag: Arc<AtomicBool>,
+    /// Queue submits so far ([`GpuContext::submit`] is the only place that submits).
+    submits: AtomicU64,
     // Keep the instance and adapter alive for the device's lifetime.
     _adapter: wgpu::Adapter,
     _instance: wgpu::Instance,
@@ -211,6 +217,23 @@ pub fn enumerate_adapters(backend: Option<BackendChoice>) -> Vec<AdapterSummary>
         .collect()
 }
 
+/// [`REQUIRE_BACKEND_ENV`], when set: the adapter must be on that backend.
+fn check_required_backend(info: &wgpu::AdapterInfo) -> Result<()> {
+    let Some(want) = env_nonempty(REQUIRE_BACKEND_ENV) else {
+        return Ok(());
+    };
+    let have = format!("{:?}", info.backend);
+    if have.eq_ignore_ascii_case(want.trim()) {
+        return Ok(());
+    }
+    Err(Error::NoAdapter(format!(
+        "{REQUIRE_BACKEND_ENV}={want}, but the adapter picked is '{}' on {have}; install a {want} driver \
+         (without a GPU: Mesa's lavapipe, apt-get install -y mesa-vulkan-drivers libvulkan1) or unset \
+         {REQUIRE_BACKEND_ENV}",
+        info.name
+    )))
+}
+
 impl GpuContext {
     /// Pick an adapter and open a device on it.
     ///
@@ -243,6 +266,7 @@ impl GpuContext {
             }
             adapters.sort_by_key(|a| type_rank(a.get_info().device_type));
             if let Some(adapter) = adapters.into_iter().next() {
+                check_required_backend(&adapter.get_info())?;
                 if adapter.get_info().backend == wgpu::Backend::Gl && backend.is_none() {
                     log::warn!(
                         "no Vulkan/Metal/DX12 adapter found; falling back to GL ({}), which has no f16 \
@@ -394,6 +418,7 @@ impl GpuContext {
             errors,
             lost,
             lost_flag,
+            submits: AtomicU64::new(0),
             _adapter: adapter,
             _instance: instance,
         })
@@ -436,6 +461,19 @@ impl GpuContext {
         }
         self.check_errors()?;
         Ok(out)
+    }
+
+    /// Submit `commands` to the queue. Every submit of the crate goes through here (clippy.toml
+    /// disallows `Queue::submit` elsewhere), so that [`submits`](Self::submits) counts them all.
+    #[allow(clippy::disallowed_methods)]
+    pub fn submit(&self, commands: wgpu::CommandBuffer) -> wgpu::SubmissionIndex {
+        self.submits.fetch_add(1, Ordering::SeqCst);
+        self.queue.submit([commands])
+    }
+
+    /// Queue submits made on this device so far (by every plan, read-back and session).
+    pub fn submits(&self) -> u64 {
+        self.submits.load(Ordering::SeqCst)
     }
 
     /// Wait for all submitted work; device loss and errors become [`Error`]s.

@@ -216,7 +216,7 @@ pub fn read_back(ctx: &GpuContext, tensors: &[&GpuTensor]) -> Result<Vec<Vec<f32
         enc.copy_buffer_to_buffer(buf, 0, &staging, off, *size);
         off += size;
     }
-    let idx = ctx.queue.submit([enc.finish()]);
+    let idx = ctx.submit(enc.finish());
     ctx.wait(Some(idx))?;
     let bytes = map_read(ctx, &staging, total)?;
     let mut out = Vec::with_capacity(tensors.len());

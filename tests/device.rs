@@ -30,3 +30,25 @@ fn context_reports_adapter_and_capabilities() {
     assert!(gpu.ctx.caps.max_storage_buffer_binding_size >= 128 << 20);
     gpu.ctx.check_errors().unwrap();
 }
+
+/// SSR_GPU_REQUIRE_BACKEND holds for every context the process opens (engines and command-line
+/// runs included, not only the tests' shared one): `ssr-gpu info` passes with the backend in use
+/// and fails, naming both, with another.
+#[test]
+fn required_backend_is_enforced_for_every_context() {
+    let have = format!("{:?}", common::gpu().ctx.adapter_info.backend);
+    let other = if have == "Vulkan" { "Metal" } else { "Vulkan" };
+    let info = |want: &str| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_ssr-gpu"))
+            .arg("info")
+            .env(ssr_gpu::device::REQUIRE_BACKEND_ENV, want)
+            .output()
+            .unwrap()
+    };
+    let ok = info(&have.to_lowercase());
+    assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
+    let bad = info(other);
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert_eq!(bad.status.code(), Some(1), "{err}");
+    assert!(err.contains(&format!("SSR_GPU_REQUIRE_BACKEND={other}")) && err.contains(&have), "{err}");
+}

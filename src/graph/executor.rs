@@ -360,7 +360,7 @@ impl Plan {
                 enc.copy_buffer_to_buffer(&p.resolve, 0, &p.readback, 0, used as u64 * 8);
             }
         }
-        let idx = ctx.queue.submit([enc.finish()]);
+        let idx = ctx.submit(enc.finish());
         self.submits.fetch_add(1, Ordering::SeqCst);
         ctx.wait(Some(idx))?;
 

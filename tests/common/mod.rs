@@ -17,12 +17,11 @@ pub struct Gpu {
 pub fn gpu() -> &'static Gpu {
     static GPU: OnceLock<Gpu> = OnceLock::new();
     GPU.get_or_init(|| {
-        let ctx = GpuContext::new(&DeviceOptions::default()).expect("no GPU adapter for the tests");
+        // GpuContext::new refuses an adapter on another backend than SSR_GPU_REQUIRE_BACKEND (set
+        // by scripts/test.sh), here as in every engine and CLI run of the tests.
+        let ctx =
+            GpuContext::new(&DeviceOptions::default()).unwrap_or_else(|e| panic!("no GPU adapter for the tests: {e}"));
         eprintln!("[ssr-gpu tests] adapter: {}", ctx.describe());
-        if let Ok(want) = std::env::var("SSR_GPU_REQUIRE_BACKEND") {
-            let have = format!("{:?}", ctx.adapter_info.backend);
-            assert!(have.eq_ignore_ascii_case(&want), "tests require backend {want}, got {have}");
-        }
         let registry = KernelRegistry::new(&ctx);
         Gpu { ctx, registry }
     })
