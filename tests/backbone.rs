@@ -209,9 +209,7 @@ fn full_size_matches_python_golden() {
 
     let golden = Weights::open_unchecked(&root.join("golden.safetensors")).expect("golden");
     let want = golden.get_f32("frame1.img_feats").expect("frame1.img_feats");
-    let e = rel_error(&got, &want);
-    let max_abs = want.iter().fold(0f32, |m, v| m.max(v.abs()));
-    let max_err = got.iter().zip(want.iter()).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
-    eprintln!("img_feats vs golden: rel error {e:e}, max |err| / max |ref| {:e}", max_err / max_abs);
-    assert_close("img_feats (full size, golden seed7 frame1)", &got, &want, 1e-4);
+    eprintln!("img_feats vs golden: {}", errors(&got, &want));
+    // About 3x the measured 2.1e-6 (tests/end_to_end.rs checks the same tensor by default).
+    assert_close("img_feats (full size, golden seed7 frame1)", &got, &want, 6e-6);
 }

@@ -89,13 +89,14 @@ fn subsample_rows(full: &[f32], c: usize) -> Vec<f32> {
     (0..NUM_QUERIES).step_by(query_stride()).flat_map(|q| full[q * c..(q + 1) * c].iter().copied()).collect()
 }
 
-fn compare(what: &str, got: &[f32], want: &[f32]) -> f64 {
-    let e = rel_error(got, want);
-    let max_abs = want.iter().fold(0f32, |m, v| m.max(v.abs()));
-    let max_err = got.iter().zip(want).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
-    eprintln!("  {what:<28} rel error {e:.3e}   max|err|/max|ref| {:.3e}", max_err / max_abs);
-    assert_close(what, got, want, 1e-4);
-    e
+/// Both relative measures of `common::Errors` against the float64 golden, about 3x the largest
+/// measured on lavapipe: ≤ 1.2e-6 for the encoder alone (layer0_tsa_out), ≤ 2.1e-6 with the
+/// backbone (frame1.img_feats, in the ignored test).
+const BOUND: f64 = 6e-6;
+
+fn compare(what: &str, got: &[f32], want: &[f32]) -> Errors {
+    eprintln!("  {what:<28} {}", errors(got, want));
+    assert_close(what, got, want, BOUND)
 }
 
 #[test]
@@ -143,6 +144,7 @@ fn geometry_and_state_match_golden() {
     // Behind-camera anchors reach ~1e7 and the golden's f32 run may round them differently; the
     // bulk comparison is on the relative error.
     let e = rel_error(&got_rpc, &want_rpc);
+    // (printed only; the bound is on `e`, which is infinite for a NaN)
     let max_in =
         got_rpc.iter().zip(&want_rpc).filter(|(_, w)| w.abs() < 2.0).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
     eprintln!("reference_points_cam: rel error {e:e}, max |err| over |ref| < 2: {max_in:e}");

@@ -3,7 +3,8 @@
 //! awkward sizes (odd H/W, channel counts that are not tile multiples, batch 1 and 3), with and
 //! without residual and ReLU, NCHW output, every tile configuration; NaN-poisoned outputs. The
 //! f16 storage variants (input, weight, residual, output each f32 or f16; max-pool in f16) against
-//! the references on the f16-rounded inputs, bound 1e-2.
+//! the references on the f16-rounded inputs: f32 rounding is all that is left for an f32 output,
+//! half an f16 ulp more for an f16 one.
 
 mod common;
 use common::*;
@@ -45,12 +46,6 @@ struct Types {
 const ALL_F32: Types = Types { x: DType::F32, w: DType::F32, r: DType::F32, y: DType::F32 };
 const ALL_F16: Types = Types { x: DType::F16, w: DType::F16, r: DType::F16, y: DType::F16 };
 
-impl Types {
-    fn any_f16(&self) -> bool {
-        [self.x, self.w, self.r, self.y].contains(&DType::F16)
-    }
-}
-
 fn case(n: usize, h: usize, w: usize, cin: usize, cout: usize, k: usize, stride: usize, pad: usize) -> Case {
     Case {
         n,
@@ -71,9 +66,17 @@ fn case(n: usize, h: usize, w: usize, cin: usize, cout: usize, k: usize, stride:
     }
 }
 
-/// Run case `c` and compare with the reference; bound 1e-4 (f32) or 1e-2 (any f16 storage).
-/// Returns the relative error.
-fn check(seed: u64, c: Case) -> f64 {
+/// Both relative measures of `common::Errors` must stay below this with an f32 output: f32 sums of
+/// exactly the values the reference sums (f16 operands are rounded in the reference too), so what
+/// is left is f32 rounding: measured on lavapipe ≤ 1.9e-6 (K = 4608).
+const F32_OUTPUT_BOUND: f64 = 1e-5;
+/// With an f16 output: its rounding, half an f16 ulp (2^-11 ≈ 4.9e-4) of each value at most;
+/// measured ≤ 4.7e-4.
+const F16_OUTPUT_BOUND: f64 = 1e-3;
+
+/// Run case `c` and compare with the reference on the stored (f16-rounded) inputs:
+/// [`F32_OUTPUT_BOUND`] or [`F16_OUTPUT_BOUND`] by the output type. Returns the measured errors.
+fn check(seed: u64, c: Case) -> Errors {
     let gpu = gpu();
     let mut rng = Rng::new(seed);
     let kk = c.k * c.k * c.cin;
@@ -126,11 +129,9 @@ fn check(seed: u64, c: Case) -> f64 {
         "conv n{} {}x{} {}->{} k{} s{} p{} {:?}->{:?} {:?} bias={} res={} tiles={:?} {:?}",
         c.n, c.h, c.w, c.cin, c.cout, c.k, c.stride, c.pad, c.input, c.output, c.act, c.bias, c.residual, c.tiles, ty
     );
-    assert_close(&what, &out.tensors["y"], &want, if ty.any_f16() { 1e-2 } else { 1e-4 });
-    let e = rel_error(&out.tensors["y"], &want);
-    if ty.any_f16() {
-        eprintln!("{what}: rel error {e:.2e}");
-    }
+    let bound = if ty.y == DType::F16 { F16_OUTPUT_BOUND } else { F32_OUTPUT_BOUND };
+    let e = assert_close(&what, &out.tensors["y"], &want, bound);
+    eprintln!("{what}: {e}");
     e
 }
 
@@ -305,12 +306,11 @@ fn long_k_is_split() {
         act: Activation::Relu,
     };
     let want = conv2d_reference(&x, &wv, Some(&b), Some(&r), geo);
-    assert_close("conv with forced K split", &out.tensors["y"], &want, 1e-4);
+    assert_close("conv with forced K split", &out.tensors["y"], &want, F32_OUTPUT_BOUND);
 }
 
 #[test]
 fn f16_storage_every_conv_class() {
-    let mut worst: f64 = 0.0;
     // Stem: f32 NCHW images, f16 weights, f16 output (as the F16 engine runs it).
     let stem = Types { x: DType::F32, ..ALL_F16 };
     for (i, &(n, h, w, cout)) in [(1, 37, 29, 64), (3, 21, 18, 10)].iter().enumerate() {
@@ -318,7 +318,7 @@ fn f16_storage_every_conv_class() {
         c.input = Layout::Nchw;
         c.act = Activation::Relu;
         c.types = stem;
-        worst = worst.max(check(600 + i as u64, c));
+        check(600 + i as u64, c);
     }
     // 3x3 and 1x1, stride 1 and 2, every operand f16, with and without residual.
     let mut seed = 610;
@@ -330,7 +330,7 @@ fn f16_storage_every_conv_class() {
             c.act = Activation::Relu;
             c.residual = res;
             c.types = ALL_F16;
-            worst = worst.max(check(seed, c));
+            check(seed, c);
             seed += 1;
         }
     }
@@ -345,13 +345,13 @@ fn f16_storage_every_conv_class() {
         let mut c = case(2, 9, 7, 33, 65, 3, 1, 1);
         c.residual = true;
         c.types = ty;
-        worst = worst.max(check(630 + i as u64, c));
+        check(630 + i as u64, c);
     }
     // FPN output conv: f16 map and weights, f32 NCHW img_feats.
     let mut c = case(3, 5, 7, 40, 33, 3, 1, 1);
     c.output = Layout::Nchw;
     c.types = Types { y: DType::F32, ..ALL_F16 };
-    worst = worst.max(check(640, c));
+    check(640, c);
     // Every tile configuration.
     let tiles = [
         Tiles { bm: 128, bn: 128, bk: 8, tm: 16, tn: 16 },
@@ -365,7 +365,7 @@ fn f16_storage_every_conv_class() {
         c.residual = true;
         c.act = Activation::Relu;
         c.types = ALL_F16;
-        worst = worst.max(check(650 + i as u64, c));
+        check(650 + i as u64, c);
     }
     // K split: the f16 residual enters the first chunk, partial sums stay f32, the last chunk
     // writes f16.
@@ -373,8 +373,7 @@ fn f16_storage_every_conv_class() {
     c.residual = true;
     c.act = Activation::Relu;
     c.types = ALL_F16;
-    worst = worst.max(check(660, c));
-    eprintln!("conv2d f16 storage: worst rel error {worst:.2e}");
+    check(660, c);
 }
 
 #[test]

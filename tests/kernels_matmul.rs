@@ -40,7 +40,16 @@ const ALL_F16: Types = Types { a: DType::F16, b: DType::F16, r: DType::F16, c: D
 /// What the encoder runs: f16 weights, f32 activations.
 const F16_WEIGHTS: Types = Types { a: DType::F32, b: DType::F16, r: DType::F32, c: DType::F32 };
 
-/// Bound of the relative error: f32 1e-4, any f16 storage 1e-2. Returns the measured error.
+/// Both relative measures of `common::Errors` must stay below this with an f32 C: f32 sums of
+/// exactly the values the reference sums (f16 operands are rounded in the reference too), so what
+/// is left is f32 rounding: measured on lavapipe ≤ 3.7e-6 (K = 10000), 2.6e-6 with f16 weights.
+const F32_OUTPUT_BOUND: f64 = 1e-5;
+/// With an f16 C: its rounding, half an f16 ulp (2^-11 ≈ 4.9e-4) of each value at most; measured
+/// ≤ 4.0e-4.
+const F16_OUTPUT_BOUND: f64 = 1e-3;
+
+/// Run one case against the reference on the stored (f16-rounded) inputs: [`F32_OUTPUT_BOUND`] or
+/// [`F16_OUTPUT_BOUND`] by the type of C. Returns the measured errors.
 #[allow(clippy::too_many_arguments)]
 fn check_typed(
     seed: u64,
@@ -55,7 +64,7 @@ fn check_typed(
     b_batched: bool,
     tiles: Option<Tiles>,
     ty: Types,
-) -> f64 {
+) -> Errors {
     let gpu = gpu();
     let mut rng = Rng::new(seed);
     let a = rng.vec(batch * m * k, -1.0, 1.0);
@@ -104,12 +113,9 @@ fn check_typed(
     );
     let what =
         format!("matmul b{batch} {m}x{n}x{k} {layout:?} {act:?} bias={bias} res={residual} tiles={tiles:?} {ty:?}");
-    let f16 = [ty.a, ty.b, ty.r, ty.c].contains(&DType::F16);
-    assert_close(&what, &out.tensors["c"], &want, if f16 { 1e-2 } else { 1e-4 });
-    let e = rel_error(&out.tensors["c"], &want);
-    if f16 {
-        eprintln!("{what}: rel error {e:.2e}");
-    }
+    let bound = if ty.c == DType::F16 { F16_OUTPUT_BOUND } else { F32_OUTPUT_BOUND };
+    let e = assert_close(&what, &out.tensors["c"], &want, bound);
+    eprintln!("{what}: {e}");
     e
 }
 
@@ -183,10 +189,10 @@ fn long_k() {
 
 /// f16 storage: every operand f16, f16 weights only (the encoder's linears), each other operand
 /// alone; awkward sizes, epilogues, both layouts, a batch, long K, every tile configuration. The
-/// reference sums the f16-rounded inputs exactly, so what is left is the f16 rounding of C.
+/// reference sums the f16-rounded inputs exactly, so what is left is f32 rounding, and with an
+/// f16 C the rounding of C.
 #[test]
 fn f16_storage() {
-    let mut worst: f64 = 0.0;
     let mut seed = 500;
     let a16 = Types { a: DType::F16, ..ALL_F32 };
     let r16 = Types { r: DType::F16, ..ALL_F32 };
@@ -198,31 +204,18 @@ fn f16_storage() {
             (130, 129, 31, BLayout::NK),
             (200, 70, 257, BLayout::KN),
         ] {
-            worst = worst.max(check_typed(seed, 1, m, n, k, layout, Activation::Gelu, true, true, false, None, ty));
+            check_typed(seed, 1, m, n, k, layout, Activation::Gelu, true, true, false, None, ty);
             seed += 1;
         }
     }
     for act in [Activation::None, Activation::Relu, Activation::Sigmoid] {
-        worst = worst.max(check_typed(seed, 1, 37, 45, 29, BLayout::NK, act, true, false, false, None, ALL_F16));
+        check_typed(seed, 1, 37, 45, 29, BLayout::NK, act, true, false, false, None, ALL_F16);
         seed += 1;
     }
-    worst = worst.max(check_typed(seed, 3, 19, 23, 11, BLayout::NK, Activation::Relu, true, true, true, None, ALL_F16));
-    worst = worst.max(check_typed(
-        seed + 1,
-        1,
-        130,
-        70,
-        4608,
-        BLayout::NK,
-        Activation::Relu,
-        true,
-        true,
-        false,
-        None,
-        F16_WEIGHTS,
-    ));
+    check_typed(seed, 3, 19, 23, 11, BLayout::NK, Activation::Relu, true, true, true, None, ALL_F16);
+    check_typed(seed + 1, 1, 130, 70, 4608, BLayout::NK, Activation::Relu, true, true, false, None, F16_WEIGHTS);
     for (i, t) in [CPU_TILES, GPU_TILES, SMALL_TILES].into_iter().enumerate() {
-        worst = worst.max(check_typed(
+        check_typed(
             seed + 2 + i as u64,
             1,
             150,
@@ -235,7 +228,6 @@ fn f16_storage() {
             false,
             Some(t),
             ALL_F16,
-        ));
+        );
     }
-    eprintln!("matmul f16 storage: worst rel error {worst:.2e}");
 }

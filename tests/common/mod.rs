@@ -1,5 +1,5 @@
 //! Shared helpers of the integration tests: one GPU context per test binary, seeded random data,
-//! and the relative-error check of DEVELOPERS.md (NaN never passes).
+//! and the error measures every comparison uses (NaN never passes).
 #![allow(dead_code)]
 
 use std::sync::OnceLock;
@@ -62,36 +62,73 @@ impl Rng {
 
 /// ‖a − b‖ / ‖b‖ in f64; infinite if any value is non-finite or the lengths differ.
 pub fn rel_error(a: &[f32], b: &[f32]) -> f64 {
-    if a.len() != b.len() {
-        return f64::INFINITY;
+    errors(a, b).l2
+}
+
+/// How far `got` is from `want`, in f64. Every field is infinite when the lengths differ or any
+/// value of either is non-finite, so that NaN can never pass a bound (a `max` fold would drop it).
+#[derive(Clone, Copy, Debug)]
+pub struct Errors {
+    /// ‖got − want‖₂ / ‖want‖₂ over the whole tensor.
+    pub l2: f64,
+    /// max|got − want| / max|want|: one bad region cannot hide in a big norm.
+    pub max: f64,
+    /// max|got − want| (in the tensor's own unit, e.g. metres for trajectories).
+    pub max_abs: f64,
+}
+
+impl Errors {
+    /// Whether both relative measures are below `bound` (false for NaN, as for every comparison).
+    pub fn within(&self, bound: f64) -> bool {
+        self.l2 < bound && self.max < bound
     }
-    let mut num = 0f64;
-    let mut den = 0f64;
-    for (&x, &y) in a.iter().zip(b) {
+}
+
+impl std::fmt::Display for Errors {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "rel L2 {:.3e}, max|err|/max|ref| {:.3e}, max|err| {:.3e}", self.l2, self.max, self.max_abs)
+    }
+}
+
+pub fn errors(got: &[f32], want: &[f32]) -> Errors {
+    const BAD: Errors = Errors { l2: f64::INFINITY, max: f64::INFINITY, max_abs: f64::INFINITY };
+    if got.len() != want.len() {
+        return BAD;
+    }
+    let (mut num, mut den, mut max_err, mut max_ref) = (0f64, 0f64, 0f64, 0f64);
+    for (&x, &y) in got.iter().zip(want) {
         if !x.is_finite() || !y.is_finite() {
-            return f64::INFINITY;
+            return BAD;
         }
-        num += (x as f64 - y as f64).powi(2);
+        let d = (x as f64 - y as f64).abs();
+        num += d * d;
         den += (y as f64).powi(2);
+        max_err = max_err.max(d);
+        max_ref = max_ref.max((y as f64).abs());
     }
-    if den == 0.0 {
-        if num == 0.0 {
+    // 0/0 (both all zeros) is exact; anything else over a zero reference is infinitely wrong.
+    let ratio = |n: f64, d: f64| {
+        if d > 0.0 {
+            n / d
+        } else if n == 0.0 {
             0.0
         } else {
             f64::INFINITY
         }
-    } else {
-        (num / den).sqrt()
-    }
+    };
+    Errors { l2: ratio(num, den).sqrt(), max: ratio(max_err, max_ref), max_abs: max_err }
 }
 
-/// Assert the fp32 bound (1e-4) and that every element is finite.
+/// Assert that every element is finite and that both relative measures of [`Errors`] are below
+/// `bound`. Returns the measures (for printing a worst case).
 #[track_caller]
-pub fn assert_close(what: &str, got: &[f32], want: &[f32], bound: f64) {
+pub fn assert_close(what: &str, got: &[f32], want: &[f32], bound: f64) -> Errors {
     let bad = got.iter().position(|v| !v.is_finite());
     assert!(bad.is_none(), "{what}: element {} is {} (unwritten or overflow)", bad.unwrap(), got[bad.unwrap()]);
-    let e = rel_error(got, want);
-    assert!(e < bound, "{what}: relative error {e:e} >= {bound:e}");
+    assert_eq!(got.len(), want.len(), "{what}: length");
+    let e = errors(got, want);
+    assert!(e.within(bound), "{what}: {e} (bound {bound:e} on both relative measures)");
+    e
 }
 
 /// `v` as a tensor of `dtype` holds it: rounded to f16 (round to nearest even) for F16, as is for
