@@ -83,10 +83,11 @@ impl Check {
     pub fn verify(&self, values: &[f32]) -> Result<(), String> {
         let got = checksum(values);
         let tol = 1e-9 * self.sum.abs().max(self.abs_sum).max(f64::MIN_POSITIVE);
-        if (got.sum - self.sum).abs() > tol {
+        // `!(d <= tol)`, not `d > tol`: a NaN value makes the sums NaN, which must fail.
+        if !((got.sum - self.sum).abs() <= tol) {
             return Err(format!("sum {} != expected {} (tol {tol:e})", got.sum, self.sum));
         }
-        if (got.abs_sum - self.abs_sum).abs() > tol {
+        if !((got.abs_sum - self.abs_sum).abs() <= tol) {
             return Err(format!("abs_sum {} != expected {}", got.abs_sum, self.abs_sum));
         }
         if got.first.len() != self.first.len() || got.first.iter().zip(&self.first).any(|(a, b)| a != b) {
@@ -504,9 +505,15 @@ mod tests {
         let mut w = v.clone();
         w[4] = 8.5;
         assert!(c.verify(&w).is_err());
-        let mut w = v;
+        let mut w = v.clone();
         w[0] = 1.5;
         w[4] = 7.5;
         assert!(c.verify(&w).is_err(), "first values must be exact even when the sum matches");
+        // A NaN or infinity past the first values makes the sums non-finite: never a match.
+        for bad in [f32::NAN, f32::INFINITY] {
+            let mut w = v.clone();
+            w[4] = bad;
+            assert!(c.verify(&w).is_err(), "{bad} passed the checksum");
+        }
     }
 }

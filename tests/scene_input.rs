@@ -67,9 +67,13 @@ fn reference_preprocess(px: &[u8], w: usize, h: usize) -> Vec<f64> {
     out
 }
 
+/// max |a − b|; infinite when any value is not finite (a plain `f64::max` fold would drop NaN).
 fn max_abs_diff(a: &[f32], b: &[f64]) -> f64 {
     assert_eq!(a.len(), b.len());
-    a.iter().zip(b).map(|(x, y)| (*x as f64 - y).abs()).fold(0.0, f64::max)
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| if x.is_finite() && y.is_finite() { (*x as f64 - y).abs() } else { f64::INFINITY })
+        .fold(0.0, f64::max)
 }
 
 #[test]
@@ -183,15 +187,13 @@ fn repo() -> PathBuf {
 /// 1600×900 with S = 0.4).
 #[test]
 fn demo_scene_lidar2img_matches_the_reference_rig() {
+    // Both are committed: a missing one is a failure, not a skip.
     let dir = repo().join("assets/demo_scene");
     let recipe = repo().join("tests/golden/seed7/recipe.json");
-    if !dir.join("scene.json").is_file() || !recipe.is_file() {
-        eprintln!("skipped: assets/demo_scene or the seed7 recipe is missing");
-        return;
-    }
-    let s = Scene::load(&dir).unwrap();
+    let s = Scene::load(&dir).unwrap_or_else(|e| panic!("the bundled demo scene: {e}"));
     assert_eq!(s.frames.len(), 3);
-    let r: Value = serde_json::from_str(&std::fs::read_to_string(recipe).unwrap()).unwrap();
+    let text = std::fs::read_to_string(&recipe).unwrap_or_else(|e| panic!("{}: {e}", recipe.display()));
+    let r: Value = serde_json::from_str(&text).unwrap();
     let want = &r["frames"][0]["lidar2img"];
     for f in &s.frames {
         for (c, cam) in f.cameras.iter().enumerate() {

@@ -46,6 +46,8 @@ fn every_frame_image_matches_its_checksum() {
         for plane in 0..18 {
             let p = &d.img[plane * 384 * 640..(plane + 1) * 384 * 640];
             assert!(p[360 * 640..].iter().all(|&v| v == 0.0), "{}: padding", f.name);
+            // (min/max folds drop NaN: finiteness first)
+            assert!(p.iter().all(|v| v.is_finite()), "{}: image plane {plane} not finite", f.name);
             let (mn, mx) = p[..360 * 640].iter().fold((f32::MAX, f32::MIN), |(a, b), &v| (a.min(v), b.max(v)));
             assert!(mx - mn > 1.0, "{}: image plane {plane} nearly constant", f.name);
         }

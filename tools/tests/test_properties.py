@@ -86,6 +86,8 @@ def test_tsa_without_history_uses_current_queries_twice():
         b = tsa(x, pos, torch.stack([x, x]), slots, H, W)
         other = tsa(x, pos, torch.stack([x * 0.5, x]), slots, H, W)
     assert torch.equal(a, b)
+    # "differs" checks must not pass on NaN (allclose is False for NaN): finiteness first
+    assert torch.isfinite(a).all() and torch.isfinite(other).all()
     assert not torch.allclose(a, other)
 
 
@@ -152,6 +154,7 @@ def test_scene_change_resets_state(small_model, small_frames, run3):
         assert torch.equal(fresh[k], run3[2][k]), k
     f2 = small_frames[1]
     fresh2 = SSRRunner(small_model).step(f2["img"], f2["lidar2img"], f2["can_bus"], f2["command"], f2["scene_token"])
+    assert torch.isfinite(fresh2["bev"]).all() and torch.isfinite(run3[1]["bev"]).all()
     assert not torch.allclose(fresh2["bev"], run3[1]["bev"]), "history must change frame 2"
 
 
