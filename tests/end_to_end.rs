@@ -4,11 +4,16 @@
 //! typed errors, and the `ssr-gpu infer` command line; frames 1 and 2 through an f16 engine
 //! (`Precision::F16`) against the same goldens with the f16 bounds.
 //!
+//! Every tensor of a golden frame is compared (the engine dumps the encoder intermediates too), or
+//! the test fails: only the CPU-side geometry keys are left to tests/bev_encoder.rs. Bounds are a
+//! small factor above the measured errors (README: fp32 ≤ 5.4e-6, f16 ≤ 1.3e-3), on both the
+//! whole-tensor L2 ratio and max|err| / max|ref|.
+//!
 //! Cost: the tests run 8 full frames (~286 GFLOP each; 30–90 s per frame on lavapipe): 4 through
 //! the library, 2 through the `infer --tensors` command line, 2 through the f16 engine.
 
 mod common;
-use common::rel_error;
+use common::{errors, Errors};
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -38,7 +43,36 @@ impl Case {
     }
 }
 
-const CASE_DUMPS: [&str; 5] = ["img_feats", "bev_layer0", "bev_layer1", "scene_tokens_decoded", "ego_fut_preds"];
+/// Every intermediate the goldens hold: with these, each golden tensor of frames 1–3 has an engine
+/// output to be compared with (frames 2–3 `can_bus_mlp` included, which no other default test
+/// checks).
+const CASE_DUMPS: [&str; 9] = [
+    "img_feats",
+    "bev_layer0",
+    "bev_layer1",
+    "scene_tokens_decoded",
+    "ego_fut_preds",
+    "can_bus_mlp",
+    "q0",
+    "layer0_tsa_out",
+    "layer0_sca_out",
+];
+
+/// Golden keys that are not engine outputs: the CPU-side state machine and point sampling, compared
+/// by tests/bev_encoder.rs (`geometry_and_state_match_golden`).
+const CPU_SIDE_KEYS: [&str; 5] = ["can_bus_modified", "shift", "reference_points_cam", "bev_mask", "hit_count"];
+
+/// What every golden frame must hold (a regenerated golden without one of them fails here).
+const REQUIRED_KEYS: [&str; 8] = [
+    "bev",
+    "scene_tokens",
+    "token_attention",
+    "trajectories",
+    "trajectory",
+    "future_bev",
+    "ego_fut_preds",
+    "scene_tokens_decoded",
+];
 
 /// Weights written once per test binary from the recipe; one engine with the FFP and the dumps.
 fn case() -> &'static Case {
@@ -48,16 +82,22 @@ fn case() -> &'static Case {
         let dir = tempfile::tempdir().unwrap();
         let wp = dir.path().join("weights.safetensors");
         write_weights_safetensors(&recipe, &wp).unwrap();
-        let dumps = CASE_DUMPS.map(String::from).to_vec();
-        let engine = Engine::new(&wp, case_options(dir.path(), dumps)).unwrap();
+        let engine = Engine::new(&wp, case_options(dir.path(), Precision::F32)).unwrap();
         eprintln!("engine: {engine:?}");
         Case { dir, recipe, engine }
     })
 }
 
-/// The case engine's options: FFP, `dumps`, and its own pipeline cache in `dir`/cache.
-fn case_options(dir: &Path, dumps: Vec<String>) -> EngineOptions {
-    EngineOptions { future_bev: true, dumps, cache: CacheDir::Dir(dir.join("cache")), ..Default::default() }
+/// The case engine's options: FFP, every dump, `precision`, and its own pipeline cache in
+/// `dir`/cache.
+fn case_options(dir: &Path, precision: Precision) -> EngineOptions {
+    EngineOptions {
+        future_bev: true,
+        dumps: CASE_DUMPS.map(String::from).to_vec(),
+        precision,
+        cache: CacheDir::Dir(dir.join("cache")),
+        ..Default::default()
+    }
 }
 
 /// The golden file: (subsampled tensor, full shape, axis/stride of the subsample).
@@ -72,19 +112,29 @@ impl Goldens {
         let index = serde_json::from_str(&w.metadata()["index"]).unwrap();
         Goldens { w, index }
     }
-    /// Golden `frame.name` (if stored) and the same subsample of `full`.
-    fn pair(&self, frame: &str, name: &str, full: &[f32]) -> Option<(Vec<f32>, Vec<f32>)> {
+    /// The tensor names the golden holds for `frame`, sorted.
+    fn names(&self, frame: &str) -> Vec<String> {
+        let prefix = format!("{frame}.");
+        let mut v: Vec<String> =
+            self.index.as_object().unwrap().keys().filter_map(|k| k.strip_prefix(&prefix).map(String::from)).collect();
+        v.sort();
+        v
+    }
+    /// Golden `frame.name` and the same subsample of `full`; a name the golden lacks is an error.
+    fn pair(&self, frame: &str, name: &str, full: &[f32]) -> Result<(Vec<f32>, Vec<f32>), String> {
         let key = format!("{frame}.{name}");
-        let want = self.w.get_f32(&key).ok()?.into_owned();
+        let want = self.w.get_f32(&key).map_err(|e| format!("{key}: not in the golden ({e})"))?.into_owned();
         let e = &self.index[&key];
         let shape: Vec<usize> =
             e["full_shape"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as usize).collect();
-        assert_eq!(full.len(), shape.iter().product::<usize>(), "{key}: full shape {shape:?}");
+        if full.len() != shape.iter().product::<usize>() {
+            return Err(format!("{key}: {} values, the golden's full shape is {shape:?}", full.len()));
+        }
         let got = match (e.get("axis").and_then(|a| a.as_u64()), e.get("stride").and_then(|s| s.as_u64())) {
             (Some(axis), Some(stride)) => take_strided(full, &shape, axis as usize, stride as usize),
             _ => full.to_vec(),
         };
-        Some((got, want))
+        Ok((got, want))
     }
 }
 
@@ -103,17 +153,35 @@ fn take_strided(x: &[f32], shape: &[usize], axis: usize, stride: usize) -> Vec<f
     out
 }
 
-/// Largest relative error of any output tensor and largest |error| of a trajectory way-point (m).
+/// Largest relative errors of any tensor (the two measures of [`Errors`]) and largest |error| of a
+/// trajectory way-point (m).
 #[derive(Clone, Copy, Debug)]
 struct Bounds {
-    rel: f64,
-    trajectory_m: f32,
+    l2: f64,
+    max: f64,
+    trajectory_m: f64,
 }
 
-/// The f32 engine: a few 1e-6 relative from the float64 goldens, trajectories under 1 mm.
-const FP32_BOUNDS: Bounds = Bounds { rel: 1e-4, trajectory_m: 1e-3 };
-/// The f16 engine (issue 8): 1e-2 relative, trajectories within 5 cm.
-const F16_BOUNDS: Bounds = Bounds { rel: 1e-2, trajectory_m: 0.05 };
+/// The f32 engine: measured on lavapipe ≤ 5.4e-6 L2 (README), ≤ 1.9e-5 max|err|/max|ref|
+/// (frame2.scene_tokens) and ≤ 0.95 µm; asserted at about 3x that.
+const FP32_BOUNDS: Bounds = Bounds { l2: 2e-5, max: 5e-5, trajectory_m: 3e-6 };
+/// The f16 engine (issue 8): measured on lavapipe ≤ 1.3e-3 L2, ≤ 2.4e-3 max|err|/max|ref|
+/// (token_attention) and ≤ 0.35 mm; asserted at about 3x that.
+const F16_BOUNDS: Bounds = Bounds { l2: 5e-3, max: 7.5e-3, trajectory_m: 1e-3 };
+
+/// Compare one output tensor with its golden: the measured errors, or why it fails.
+fn compare(g: &Goldens, frame: &str, name: &str, full: &[f32], bounds: Bounds) -> Result<Errors, String> {
+    let (got, want) = g.pair(frame, name, full)?;
+    let e = errors(&got, &want);
+    eprintln!("{frame}.{name}: {e} ({} values)", got.len());
+    if !(e.l2 < bounds.l2 && e.max < bounds.max) {
+        return Err(format!("{frame}.{name}: {e}; bounds {:e} (L2), {:e} (max)", bounds.l2, bounds.max));
+    }
+    if name.starts_with("trajector") && !(e.max_abs < bounds.trajectory_m) {
+        return Err(format!("{frame}.{name}: max error {:e} m, bound {:e} m", e.max_abs, bounds.trajectory_m));
+    }
+    Ok(e)
+}
 
 fn check_frame(
     g: &Goldens,
@@ -122,21 +190,29 @@ fn check_frame(
     name: &str,
     want_history: bool,
 ) -> ssr_gpu::engine::Outputs {
-    check_frame_within(g, session, case, name, want_history, FP32_BOUNDS)
+    check_frame_within(g, &case.engine, session, case, name, want_history, FP32_BOUNDS)
 }
 
-/// Run frame `name` and compare every output the goldens have; fails on any bound.
+/// Run frame `name` (exactly one queue submit on the device) and compare every tensor the golden
+/// has for it; fails on any bound, on a golden tensor without an engine output and on a required
+/// tensor missing from the golden.
 fn check_frame_within(
     g: &Goldens,
+    engine: &Engine,
     session: &mut Session,
     case: &Case,
     name: &str,
     want_history: bool,
     bounds: Bounds,
 ) -> ssr_gpu::engine::Outputs {
+    let ctx = engine.context();
+    let submits = ctx.submits();
     let t0 = std::time::Instant::now();
     let out = session.run(&case.frame(name)).unwrap();
     let wall = t0.elapsed();
+    // Counted at the device: a submit anywhere in the crate during the frame shows here. (The
+    // other tests of this binary that share the case engine's device submit nothing.)
+    let frame_submits = ctx.submits() - submits;
     assert_eq!(out.history, want_history, "{name}: history");
     let mut split: Vec<(String, f64)> = Vec::new();
     for (s, ns) in &out.stage_ns {
@@ -158,18 +234,19 @@ fn check_frame_within(
     for (d, (_, v)) in &out.dumps {
         tensors.push((d.as_str(), v));
     }
-    let mut failures = Vec::new();
-    for (t, full) in tensors {
-        if let Some((got, want)) = g.pair(name, t, full) {
-            let e = rel_error(&got, &want);
-            let max_abs = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
-            eprintln!("{name}.{t}: rel error {e:.3e} (max |diff| {max_abs:.3e}, {} values)", got.len());
-            if e.is_nan() || e >= bounds.rel {
-                failures.push(format!("{name}.{t}: rel error {e:e} >= {:e}", bounds.rel));
-            }
-            if (t == "trajectory" || t == "trajectories") && (max_abs.is_nan() || max_abs >= bounds.trajectory_m) {
-                failures.push(format!("{name}.{t}: max error {max_abs} m >= {} m", bounds.trajectory_m));
-            }
+    let golden = g.names(name);
+    let mut failures: Vec<String> = REQUIRED_KEYS
+        .iter()
+        .filter(|k| !golden.iter().any(|n| n == *k))
+        .map(|k| format!("{name}.{k}: missing from the golden (regenerate it: tests/README.md)"))
+        .collect();
+    if frame_submits != 1 {
+        failures.push(format!("{name}: {frame_submits} queue submits on the device, one per frame expected"));
+    }
+    for t in golden.iter().filter(|t| !CPU_SIDE_KEYS.contains(&t.as_str())) {
+        match tensors.iter().find(|(n, _)| n == t) {
+            Some((_, full)) => failures.extend(compare(g, name, t, full, bounds).err()),
+            None => failures.push(format!("{name}.{t}: in the golden, but the engine returned no such tensor")),
         }
     }
     assert!(failures.is_empty(), "{failures:#?}");
@@ -196,25 +273,29 @@ fn seed7_one_session_matches_goldens_and_sessions_are_independent() {
     assert_eq!(a3.trajectories, b3.trajectories, "frame3 trajectories differ between sessions");
     assert_eq!(a3.token_attention, b3.token_attention);
     assert_eq!(a3.future_bev, b3.future_bev);
-    // One submit per frame.
+    // The sessions' own counters agree with the device's (checked per frame in check_frame).
     assert_eq!(a.submits(), 3);
     assert_eq!(b.submits(), 1);
 
     // The sessions saved the engine's pipeline cache; a second engine start loads it. A corrupt
-    // file gives a working engine with the cold engine's outputs.
+    // file gives a working engine with the cold engine's outputs. wgpu has a pipeline cache on
+    // every Vulkan adapter and on no other backend: there, the engine must have no cache file.
+    let ctx = case.engine.context();
+    let vulkan = ctx.adapter_info.backend == wgpu::Backend::Vulkan;
+    assert_eq!(ctx.caps.pipeline_cache, vulkan, "PIPELINE_CACHE on {:?}", ctx.adapter_info.backend);
     let Some(file) = case.engine.pipeline_cache_file().map(|f| f.to_path_buf()) else {
-        eprintln!("adapter without a pipeline cache: disk cache not checked");
+        assert!(!vulkan, "a Vulkan engine with a cache directory has no pipeline cache file");
+        eprintln!("{:?} has no pipeline cache (wgpu): nothing on disk to check", ctx.adapter_info.backend);
         return;
     };
     let saved = std::fs::read(&file).expect("the session saved the pipeline cache");
     assert!(!saved.is_empty());
     assert_eq!(case.engine.pipeline_cache_loaded_bytes(), 0, "the case engine started cold");
-    let dumps = CASE_DUMPS.map(String::from).to_vec();
-    let warm = Engine::new(&case.weights_path(), case_options(case.dir.path(), dumps.clone())).unwrap();
+    let warm = Engine::new(&case.weights_path(), case_options(case.dir.path(), Precision::F32)).unwrap();
     assert_eq!(warm.pipeline_cache_loaded_bytes(), saved.len());
     drop(warm);
     std::fs::write(&file, b"not a pipeline cache").unwrap();
-    let corrupt = Engine::new(&case.weights_path(), case_options(case.dir.path(), dumps)).unwrap();
+    let corrupt = Engine::new(&case.weights_path(), case_options(case.dir.path(), Precision::F32)).unwrap();
     let c3 = corrupt.session().unwrap().run(&case.frame("frame3")).unwrap();
     assert_eq!(c3.bev, a3.bev, "corrupt-cache engine: bev differs from the cold engine's");
     assert_eq!(c3.trajectories, a3.trajectories);
@@ -223,20 +304,19 @@ fn seed7_one_session_matches_goldens_and_sessions_are_independent() {
 }
 
 /// The f16 path: frame 1 (no history) and frame 2 (history: frame 1's f16-path BEV) through one
-/// session of an f16 engine, every golden tensor within 1e-2 relative and the trajectories within
-/// 5 cm of the float64 reference. Two full frames.
+/// session of an f16 engine, every golden tensor within [`F16_BOUNDS`] of the float64 reference.
+/// Two full frames.
 #[test]
 fn seed7_f16_engine_within_f16_bounds() {
     let case = case();
     let g = Goldens::load();
-    let dumps =
-        ["img_feats", "bev_layer0", "bev_layer1", "scene_tokens_decoded", "ego_fut_preds"].map(String::from).to_vec();
-    let opts = EngineOptions { future_bev: true, dumps, precision: Precision::F16, ..Default::default() };
+    // The default cache directory, not the case engine's: the other test checks what that holds.
+    let opts = EngineOptions { cache: CacheDir::Default, ..case_options(case.dir.path(), Precision::F16) };
     let engine = Engine::new(&case.weights_path(), opts).unwrap();
     assert_eq!(engine.precision(), Precision::F16);
     let mut s = engine.session().unwrap();
-    check_frame_within(&g, &mut s, case, "frame1", false, F16_BOUNDS);
-    check_frame_within(&g, &mut s, case, "frame2", true, F16_BOUNDS);
+    check_frame_within(&g, &engine, &mut s, case, "frame1", false, F16_BOUNDS);
+    check_frame_within(&g, &engine, &mut s, case, "frame2", true, F16_BOUNDS);
 }
 
 /// Without SHADER_F16 an f16 engine is refused with a typed error that says what to do.
@@ -351,11 +431,10 @@ fn cli_infer_two_frames() {
             "bev_layer0",
             "scene_tokens_decoded",
         ] {
-            let full = w.get_f32(t).unwrap().into_owned();
-            let (got, want) = g.pair(name, t, &full).unwrap();
-            let e = rel_error(&got, &want);
-            eprintln!("cli {name}.{t}: rel error {e:.3e}");
-            assert!(e < 1e-4, "cli {name}.{t}: {e}");
+            let full = w.get_f32(t).unwrap_or_else(|e| panic!("cli {name}: {t} not in the bundle: {e}")).into_owned();
+            if let Err(why) = compare(&g, name, t, &full, FP32_BOUNDS) {
+                panic!("cli {why}");
+            }
         }
     }
 }

@@ -145,6 +145,15 @@ fn shader_compile_error_is_typed() {
     assert_eq!(t.to_f32(&gpu.ctx).unwrap(), vec![1.0, 2.0]);
 }
 
+/// Whether the tests' adapter has a driver pipeline cache. wgpu 30 has one on every Vulkan adapter
+/// and on no other backend, so where it is missing on Vulkan the test fails instead of skipping.
+fn has_pipeline_cache() -> bool {
+    let ctx = &gpu().ctx;
+    let vulkan = ctx.adapter_info.backend == wgpu::Backend::Vulkan;
+    assert_eq!(ctx.caps.pipeline_cache, vulkan, "PIPELINE_CACHE on {:?}", ctx.adapter_info.backend);
+    vulkan
+}
+
 /// The driver pipeline cache is persisted to disk and a second registry starts from it.
 #[test]
 fn pipeline_cache_persists_to_disk() {
@@ -163,9 +172,12 @@ fn pipeline_cache_persists_to_disk() {
     let r1 = KernelRegistry::with_disk_cache(&gpu.ctx, dir.path());
     let out1 = build(&r1);
     let written = r1.save_cache().unwrap();
-    if gpu.ctx.caps.pipeline_cache && gpu.ctx.adapter_info.backend == wgpu::Backend::Vulkan {
+    let files = std::fs::read_dir(dir.path()).unwrap().count();
+    if has_pipeline_cache() {
         assert!(written > 0, "Vulkan with PIPELINE_CACHE must persist something");
-        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+        assert_eq!(files, 1, "one cache file");
+    } else {
+        assert_eq!((written, files), (0, 0), "nothing to persist without PIPELINE_CACHE");
     }
     let r2 = KernelRegistry::with_disk_cache(&gpu.ctx, dir.path());
     assert_eq!(r2.loaded_cache_bytes(), written, "the second registry starts from the saved file");
@@ -194,7 +206,8 @@ fn corrupt_pipeline_cache_is_a_cold_start() {
     let cold = build(&KernelRegistry::new(&gpu.ctx));
     let r1 = KernelRegistry::with_disk_cache(&gpu.ctx, dir.path());
     let Some(file) = r1.cache_file().map(|f| f.to_path_buf()) else {
-        eprintln!("adapter without a pipeline cache: nothing to corrupt");
+        assert!(!has_pipeline_cache(), "a Vulkan registry with a cache directory has no cache file");
+        eprintln!("{:?} has no pipeline cache (wgpu): nothing to corrupt", gpu.ctx.adapter_info.backend);
         return;
     };
     build(&r1);
