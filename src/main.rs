@@ -468,7 +468,7 @@ fn soak(
     let base = synthetic_frames(&["frame1", "frame2", "frame3"])?;
     let engine = Engine::new(&weights, dev.engine_options()?)?;
     eprintln!("soak: {} frames, {} scenes on {}", opts.frames, opts.scenes, engine.context().describe());
-    let report = ssr_gpu::soak::run(&engine, &base, opts, |s| eprintln!("{}", s.line()))?;
+    let report = ssr_gpu::soak::run(&engine, &base, opts, |s| eprintln!("{}", s.line()), |_, _| {})?;
     println!(
         "soak passed: {} frames ({} scene changes) in {:.0} s, median {:.0} ms/frame; {} bit-identity checks; \
          host RSS growth after warm-up {:+.1} MiB, GPU allocation growth {}",

@@ -113,12 +113,14 @@ fn same_bits(a: &Outputs, b: &Outputs) -> bool {
 }
 
 /// Run the soak. `base` frames are cycled within each scene (their scene tokens are replaced);
-/// `on_sample` sees every memory sample as it is taken.
+/// `on_sample` sees every memory sample as it is taken, `on_frame` every frame's outputs (frame
+/// index, the repeat after the reset last, as frame `opts.frames`).
 pub fn run(
     engine: &Engine,
     base: &[Frame],
     opts: &SoakOptions,
     mut on_sample: impl FnMut(&MemorySample),
+    mut on_frame: impl FnMut(usize, &Outputs),
 ) -> Result<SoakReport> {
     if base.is_empty() || opts.frames == 0 || opts.scenes == 0 || opts.scenes > opts.frames {
         return Err(Error::InvalidArgument(format!(
@@ -129,9 +131,16 @@ pub fn run(
         )));
     }
     let per_scene = opts.frames / opts.scenes;
-    // Both plans (no history, history) are compiled by the end of the second frame of a scene;
-    // growth is measured from there.
-    let warm = 2.min(opts.frames);
+    // Frame i: (scene, index within the scene); the last scene takes the remainder.
+    let place = |i: usize| {
+        let scene = (i / per_scene).min(opts.scenes - 1);
+        (scene, i - scene * per_scene)
+    };
+    // Growth is measured from the warm-up sample, taken once both plans (no history, history) are
+    // compiled: after the first frame with history, which is frame 2 unless the first scenes have
+    // one frame each (3 frames over 2 scenes: frame 3). Without any history frame there is one
+    // plan, compiled by frame 1.
+    let warm = (0..opts.frames).find(|&i| place(i).1 > 0).map_or(1, |i| i + 1);
     let mut session = engine.session()?;
     let mut samples = vec![sample(engine, 0)];
     on_sample(&samples[0]);
@@ -141,13 +150,13 @@ pub fn run(
     let mut scene_changes = 0;
     let t0 = Instant::now();
     for i in 0..opts.frames {
-        let scene = (i / per_scene).min(opts.scenes - 1);
-        let j = i - scene * per_scene;
+        let (scene, j) = place(i);
         let mut frame = base[j % base.len()].clone();
         frame.scene_token = Some(format!("soak-scene-{scene}"));
         let t = Instant::now();
         let out = session.run(&frame).map_err(|e| e.context(format!("soak frame {i} (scene {scene})")))?;
         times.push(t.elapsed().as_secs_f64() * 1e3);
+        on_frame(i, &out);
         if j == 0 {
             if i > 0 {
                 scene_changes += 1;
@@ -176,6 +185,7 @@ pub fn run(
     let mut frame = base[0].clone();
     frame.scene_token = Some("soak-scene-0".into());
     let again = session.run(&frame)?;
+    on_frame(opts.frames, &again);
     if !same_bits(&again, first.as_ref().expect("at least one frame ran")) {
         return Err(Error::Graph("soak: frame 0 repeated after a reset is not bit-identical to frame 0".into()));
     }

@@ -210,6 +210,12 @@ fn atomic_files_are_whole_or_absent() {
     let views: Vec<(&str, &[usize], Dtype, &[u8])> = vec![("a", &[2], Dtype::F32, &[0u8; 4])];
     assert!(write_safetensors(&dir.path().join("bad.safetensors"), &views, None).is_err());
     assert_eq!(listing(dir.path()), vec!["out.json", "taken"]);
+    // ...and one whose file was written whole but cannot be renamed into place (the target is a
+    // directory): its temporary is removed.
+    let views: Vec<(&str, &[usize], Dtype, &[u8])> = vec![("a", &[2], Dtype::F32, &[0u8; 8])];
+    assert!(write_safetensors(&dir.path().join("taken"), &views, None).is_err());
+    assert_eq!(listing(dir.path()), vec!["out.json", "taken"]);
+    assert_eq!(listing(&dir.path().join("taken")), vec!["keep"]);
 }
 
 // ------------------------------------------------------------------------------------------------

@@ -1,6 +1,10 @@
 //! Issue 9 on the whole engine (full-size seed-7 frames, tests/README.md):
 //! * device loss: a first engine's device is destroyed, its session reports `Error::DeviceLost`, it
 //!   is dropped, and a second engine built in the same process runs frame 1 correctly;
+//! * soak (`ssr_gpu::soak`, as `ssr-gpu soak`): 3 frames over 2 scenes and frame 1 again after a
+//!   reset on the second engine, with its bit-identity checks and memory report. It runs while the
+//!   shared state is built, before any other test of this binary can start, so that its memory
+//!   samples see no other test's allocations; its first frame is the reference of the others;
 //! * concurrency: two sessions of one shared engine on two threads give bit-identical results to
 //!   the single-threaded run;
 //! * determinism: the same frame in new sessions of the same engine is bit-identical (the threads);
@@ -8,14 +12,17 @@
 //!   it) makes the frame `Error::NonFiniteOutput`, never `Outputs`;
 //! * limits too small for the engine: a typed error at engine build.
 //!
-//! Cost: 4 full frames (about 30 s each on lavapipe, the two threaded ones side by side) and 3
-//! engine builds with their pipeline compiles (two of them run frames).
+//! Cost: 7 full frames (about 30 s each on lavapipe: 4 in the soak, the two threaded ones side by
+//! side, the NaN one) and 3 engine builds with their pipeline compiles (two of them run frames).
+
+mod common;
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 use std::time::Instant;
 
 use ssr_gpu::engine::{Engine, EngineOptions, Frame, Outputs};
+use ssr_gpu::soak::{SoakOptions, SoakReport};
 use ssr_gpu::synthetic::{generate_frame, write_weights_safetensors, Recipe};
 use ssr_gpu::weights::Weights;
 use ssr_gpu::{DeviceOptions, Error};
@@ -23,6 +30,11 @@ use ssr_gpu::{DeviceOptions, Error};
 fn case_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/golden/seed7")
 }
+
+/// What the soak run is asked for: 3 frames over 2 scenes (scene 0: frame 1; scene 1: frame 1,
+/// then frame 2 with history), the tolerances of `ssr-gpu soak`'s defaults.
+const SOAK: SoakOptions =
+    SoakOptions { frames: 3, scenes: 2, every: 0, host_tolerance: 64 << 20, gpu_tolerance: 1 << 20 };
 
 struct Shared {
     _dir: tempfile::TempDir,
@@ -32,14 +44,19 @@ struct Shared {
     engine: Engine,
     /// What the first engine's session returned after `device.destroy()`.
     lost: Result<Outputs, Error>,
-    /// Frame 1 through `engine`, single-threaded.
-    reference: Outputs,
+    /// The soak on `engine`.
+    soak: Result<SoakReport, Error>,
+    /// Frame 1 through `engine`, single-threaded: the soak's first frame.
+    reference: Option<Outputs>,
 }
 
 impl Shared {
     fn frame(&self, name: &str) -> Frame {
         let f = generate_frame(self.recipe.frame(name).unwrap(), self.recipe.seed).unwrap();
         Frame::from(f)
+    }
+    fn reference(&self) -> &Outputs {
+        self.reference.as_ref().unwrap_or_else(|| panic!("the soak's first frame failed: {:?}", self.soak))
     }
 }
 
@@ -50,8 +67,8 @@ fn shared() -> &'static Shared {
         let dir = tempfile::tempdir().unwrap();
         let weights = dir.path().join("weights.safetensors");
         write_weights_safetensors(&recipe, &weights).unwrap();
-        let f = generate_frame(recipe.frame("frame1").unwrap(), recipe.seed).unwrap();
-        let frame1 = Frame::from(f);
+        let frame = |name: &str| Frame::from(generate_frame(recipe.frame(name).unwrap(), recipe.seed).unwrap());
+        let frame1 = frame("frame1");
 
         let t = Instant::now();
         let first = Engine::new(&weights, EngineOptions::default()).unwrap();
@@ -64,9 +81,20 @@ fn shared() -> &'static Shared {
 
         let t = Instant::now();
         let engine = Engine::new(&weights, EngineOptions::default()).unwrap();
-        let reference = engine.session().unwrap().run(&frame1).unwrap();
-        eprintln!("second engine built and frame 1 run in {:.1} s", t.elapsed().as_secs_f64());
-        Shared { _dir: dir, weights, recipe, engine, lost, reference }
+        let mut reference = None;
+        let soak = ssr_gpu::soak::run(
+            &engine,
+            &[frame1, frame("frame2")],
+            &SOAK,
+            |s| eprintln!("soak: {}", s.line()),
+            |i, o| {
+                if i == 0 {
+                    reference = Some(o.clone());
+                }
+            },
+        );
+        eprintln!("second engine built and the soak run in {:.1} s", t.elapsed().as_secs_f64());
+        Shared { _dir: dir, weights, recipe, engine, lost, soak, reference }
     })
 }
 
@@ -88,11 +116,39 @@ fn engine_rebuilds_after_device_loss() {
         Err(other) => panic!("expected DeviceLost from the destroyed engine, got {other:?}"),
         Ok(_) => panic!("a destroyed device returned outputs"),
     }
-    // The rebuilt engine's frame 1 matches the float64 reference plan.
+    // The rebuilt engine's frame 1 matches the float64 reference plan (the f32 bounds of
+    // end_to_end.rs; NaN never passes).
     let g = Weights::open_unchecked(&case_dir().join("golden.safetensors")).unwrap();
     let want = g.get_f32("frame1.trajectory").unwrap();
-    let err = s.reference.trajectory.iter().zip(want.iter()).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
-    assert!(err < 1e-3, "rebuilt engine: frame1 trajectory off by {err} m");
+    let e = common::errors(&s.reference().trajectory, &want);
+    eprintln!("rebuilt engine, frame1 trajectory: {e}");
+    assert!(e.l2 < 2e-5 && e.max < 5e-5 && e.max_abs < 3e-6, "rebuilt engine: frame1 trajectory {e}");
+}
+
+/// `ssr-gpu soak`'s library run, 3 frames over 2 scenes: both bit-identity checks (scene 1's first
+/// frame and the repeat after the reset, each equal to frame 0 in every bit) passed, the memory
+/// report has a sample at the start, after frame 1, at warm-up (after frame 3, the first frame
+/// with history) and at the end, each with host and (on Vulkan) GPU figures, and nothing grew
+/// beyond the tolerances after warm-up.
+#[test]
+fn soak_three_frames_over_two_scenes() {
+    let s = shared();
+    let r = s.soak.as_ref().unwrap_or_else(|e| panic!("soak failed: {e}"));
+    eprintln!("soak report: {}", serde_json::to_string(r).unwrap());
+    assert_eq!((r.frames, r.scene_changes, r.identical_checks), (4, 1, 2), "{r:?}");
+    let done: Vec<usize> = r.samples.iter().map(|m| m.frames_done).collect();
+    assert_eq!(done, [0, 1, 3, 4], "memory samples");
+    let vulkan = s.engine.context().adapter_info.backend == wgpu::Backend::Vulkan;
+    for m in &r.samples {
+        assert!(m.host_rss_bytes.is_some_and(|b| b > 0) && m.host_hwm_bytes.is_some(), "{m:?}");
+        if vulkan {
+            assert!(m.gpu_allocated_bytes.is_some_and(|b| b > 0) && m.gpu_reserved_bytes.is_some(), "{m:?}");
+        }
+    }
+    assert!(r.host_growth_bytes <= SOAK.host_tolerance as i64, "{r:?}");
+    assert_eq!(r.gpu_growth_bytes.is_some(), vulkan, "{r:?}");
+    assert!(r.gpu_growth_bytes.unwrap_or(0) <= SOAK.gpu_tolerance as i64, "{r:?}");
+    assert!(r.median_frame_ms > 0.0 && r.wall_s > 0.0, "{r:?}");
 }
 
 #[test]
@@ -112,7 +168,7 @@ fn two_sessions_on_two_threads_match_single_threaded_bit_for_bit() {
     });
     eprintln!("two threaded frames in {:.1} s", t.elapsed().as_secs_f64());
     for (i, o) in outs.iter().enumerate() {
-        assert_bit_identical(&format!("thread {i}"), o, &s.reference);
+        assert_bit_identical(&format!("thread {i}"), o, s.reference());
     }
 }
 

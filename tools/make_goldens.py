@@ -27,6 +27,51 @@ def _np(x):
     return x.detach().cpu().numpy() if torch.is_tensor(x) else np.asarray(x)
 
 
+def golden_entries(p, o):
+    """What the golden stores of frame `p` from the reference's outputs `o` (SSRRunner.step; frame 1
+    with record=True): (key, value, axis, stride, dtype) each, in file order. Every frame: head
+    outputs in full, BEV-sized tensors subsampled; frames 1 and 2 also the encoder layers, frame 1
+    the encoder intermediates and the geometry."""
+    e = [
+        (f"{p}.can_bus_modified", o["can_bus_modified"], None, 1, np.float64),
+        (f"{p}.can_bus_mlp", o["can_bus_mlp"], None, 1, np.float32),
+        (f"{p}.shift", o["shift"], None, 1, np.float32),
+        (f"{p}.bev", o["bev"], 0, BEV_STRIDE, np.float32),
+        (f"{p}.scene_tokens", o["scene_tokens"], None, 1, np.float32),
+        (f"{p}.scene_tokens_decoded", o["scene_tokens_decoded"], None, 1, np.float32),
+        (f"{p}.token_attention", o["token_attention"], 1, 4, np.float32),
+        (f"{p}.ego_fut_preds", o["ego_fut_preds"], None, 1, np.float32),
+        (f"{p}.trajectories", o["trajectories"], None, 1, np.float32),
+        (f"{p}.trajectory", o["trajectory"], None, 1, np.float32),
+        (f"{p}.future_bev", o["future_bev"], 0, BEV_STRIDE, np.float32),
+    ]
+    if p in ("frame1", "frame2"):
+        e += [(f"{p}.bev_layer0", o["bev_layer0"], 0, BEV_STRIDE, np.float32),
+              (f"{p}.bev_layer1", o["bev_layer1"], 0, BEV_STRIDE, np.float32)]
+    if p == "frame1":
+        e += [(f"{p}.img_feats", o["img_feats"], None, 1, np.float32),                    # full [6,256,12,20]
+              (f"{p}.q0", o["q0"], 0, BEV_STRIDE, np.float32),
+              (f"{p}.layer0_tsa_out", o["layer0_a"], 0, BEV_STRIDE, np.float32),
+              (f"{p}.layer0_sca_out", o["layer0_b"], 0, BEV_STRIDE, np.float32),
+              (f"{p}.reference_points_cam", o["reference_points_cam"], 1, BEV_STRIDE, np.float32),
+              (f"{p}.bev_mask", o["bev_mask"], 1, BEV_STRIDE, np.uint8),
+              (f"{p}.hit_count", _np(o["bev_mask"]).any(-1).sum(0), None, 1, np.int64)]  # full [10000]
+    if p == "frame2":
+        e.append((f"{p}.img_feats", o["img_feats"], 1, 4, np.float32))
+    return e
+
+
+def subsample(value, axis=None, stride=1):
+    """(the kept part of `value` as float64 / its own integer type, the index entry without dtype):
+    np.take(value, range(0, n, stride), axis) when subsampled."""
+    v = _np(value)
+    ent = {"full_shape": list(v.shape)}
+    if axis is not None and stride > 1:
+        v = np.take(v, np.arange(0, v.shape[axis], stride), axis=axis)
+        ent.update(axis=axis, stride=stride)
+    return v, ent
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seed", type=int, default=7)
@@ -59,18 +104,6 @@ def main(argv=None):
     runner = SSRRunner(model)
 
     tensors, index = {}, {}
-
-    def put(key, value, axis=None, stride=1, dtype=np.float32):
-        v = _np(value)
-        full_shape = list(v.shape)
-        if axis is not None and stride > 1:
-            v = np.take(v, np.arange(0, v.shape[axis], stride), axis=axis)
-        tensors[key] = np.ascontiguousarray(v.astype(dtype))
-        ent = {"full_shape": full_shape, "dtype": np.dtype(dtype).name}
-        if axis is not None and stride > 1:
-            ent.update(axis=axis, stride=stride)
-        index[key] = ent
-
     frame_times, outs = [], []
     for f in recipe["frames"]:
         arr = case.frame_arrays(recipe, f)
@@ -79,33 +112,11 @@ def main(argv=None):
                         record=(f["name"] == "frame1"))
         frame_times.append(round(time.time() - t0, 2))
         outs.append(o)
-        p = f["name"]
-        # every frame: head outputs in full, BEV-sized tensors subsampled
-        put(f"{p}.can_bus_modified", o["can_bus_modified"], dtype=np.float64)
-        put(f"{p}.can_bus_mlp", o["can_bus_mlp"])
-        put(f"{p}.shift", o["shift"])
-        put(f"{p}.bev", o["bev"], axis=0, stride=BEV_STRIDE)
-        put(f"{p}.scene_tokens", o["scene_tokens"])
-        put(f"{p}.scene_tokens_decoded", o["scene_tokens_decoded"])
-        put(f"{p}.token_attention", o["token_attention"], axis=1, stride=4)
-        put(f"{p}.ego_fut_preds", o["ego_fut_preds"])
-        put(f"{p}.trajectories", o["trajectories"])
-        put(f"{p}.trajectory", o["trajectory"])
-        put(f"{p}.future_bev", o["future_bev"], axis=0, stride=BEV_STRIDE)
-        if p in ("frame1", "frame2"):
-            put(f"{p}.bev_layer0", o["bev_layer0"], axis=0, stride=BEV_STRIDE)
-            put(f"{p}.bev_layer1", o["bev_layer1"], axis=0, stride=BEV_STRIDE)
-        if p == "frame1":
-            put(f"{p}.img_feats", o["img_feats"])                           # full [6,256,12,20]
-            put(f"{p}.q0", o["q0"], axis=0, stride=BEV_STRIDE)
-            put(f"{p}.layer0_tsa_out", o["layer0_a"], axis=0, stride=BEV_STRIDE)
-            put(f"{p}.layer0_sca_out", o["layer0_b"], axis=0, stride=BEV_STRIDE)
-            put(f"{p}.reference_points_cam", o["reference_points_cam"], axis=1, stride=BEV_STRIDE)
-            put(f"{p}.bev_mask", o["bev_mask"], axis=1, stride=BEV_STRIDE, dtype=np.uint8)
-            put(f"{p}.hit_count", o["bev_mask"].any(-1).sum(0), dtype=np.int64)   # full [10000]
-        if p == "frame2":
-            put(f"{p}.img_feats", o["img_feats"], axis=1, stride=4)
-        print(f"{p}: {frame_times[-1]} s, history={o['had_history']}", flush=True)
+        for key, value, axis, stride, dtype in golden_entries(f["name"], o):
+            v, ent = subsample(value, axis, stride)
+            tensors[key] = np.ascontiguousarray(v.astype(dtype))
+            index[key] = {**ent, "dtype": np.dtype(dtype).name}
+        print(f"{f['name']}: {frame_times[-1]} s, history={o['had_history']}", flush=True)
 
     # float32 CPU run of frame 1 (no history): expected f32-vs-f64 error, for choosing tolerances
     f32_err = {}

@@ -3,6 +3,11 @@
 //! and is renamed into place only when complete, so a failed or killed run never leaves half a
 //! file under the real name; on error (or drop without [`AtomicFile::commit`]) the temporary is
 //! removed. Same directory, because a rename is only atomic within one file system.
+//!
+//! The temporary is synced (`fsync`) before the rename and the directory after it, so that after a
+//! crash or power loss the target is the complete new file or the old one, never an empty or
+//! partial file under the real name (a rename alone orders nothing on disk). The cost is measured
+//! in docs/reliability.md (about 40 ms per 21 MB output bundle on the dev machine).
 
 use std::fs::File;
 use std::io::{self, BufWriter, Write};
@@ -16,12 +21,25 @@ pub fn temp_path(path: &Path) -> io::Result<PathBuf> {
     let name = path
         .file_name()
         .ok_or_else(|| io::Error::new(io::ErrorKind::InvalidInput, format!("{} has no file name", path.display())))?;
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
     let n = COUNTER.fetch_add(1, Ordering::Relaxed);
-    Ok(dir.join(format!(".{}.{}.{n}.tmp", name.to_string_lossy(), std::process::id())))
+    Ok(dir_of(path).join(format!(".{}.{}.{n}.tmp", name.to_string_lossy(), std::process::id())))
+}
+
+/// The directory `path` is in (`.` for a bare file name).
+fn dir_of(path: &Path) -> &Path {
+    match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    }
+}
+
+/// Rename the (synced) temporary onto the target, then sync the directory so the rename itself is
+/// on disk. Where a directory cannot be opened for syncing (not Unix), the rename is all there is.
+fn rename_durably(tmp: &Path, target: &Path) -> io::Result<()> {
+    std::fs::rename(tmp, target)?;
+    #[cfg(unix)]
+    File::open(dir_of(target))?.sync_all()?;
+    Ok(())
 }
 
 /// A file being written under a temporary name; [`commit`](Self::commit) renames it to its target.
@@ -29,44 +47,62 @@ pub struct AtomicFile {
     target: PathBuf,
     tmp: PathBuf,
     file: Option<BufWriter<File>>,
+    /// A write or flush failed: part of the data may be missing, so the file is never committed.
+    failed: bool,
 }
 
 impl AtomicFile {
     pub fn create(target: &Path) -> io::Result<Self> {
         let tmp = temp_path(target)?;
         let file = File::create(&tmp)?;
-        Ok(Self { target: target.to_path_buf(), tmp, file: Some(BufWriter::new(file)) })
+        Ok(Self { target: target.to_path_buf(), tmp, file: Some(BufWriter::new(file)), failed: false })
     }
 
-    /// Flush, sync and rename into place. On failure the temporary is removed.
+    /// Flush, sync and rename into place. On failure, or after any failed write (even one the
+    /// caller ignored), the temporary is removed and the target left as it was.
     pub fn commit(mut self) -> io::Result<()> {
         let Some(w) = self.file.take() else {
             return Err(io::Error::other("atomic file already committed"));
         };
+        if self.failed {
+            drop(w);
+            let _ = std::fs::remove_file(&self.tmp);
+            return Err(io::Error::other(format!("{}: an earlier write failed, not committed", self.target.display())));
+        }
         let res = w
             .into_inner()
             .map_err(|e| e.into_error())
             .and_then(|f| f.sync_all())
-            .and_then(|()| std::fs::rename(&self.tmp, &self.target));
+            .and_then(|()| rename_durably(&self.tmp, &self.target));
         if res.is_err() {
             let _ = std::fs::remove_file(&self.tmp);
         }
         res
     }
+
+    /// `r`, remembering a failure (other than an interrupted call, which is retried).
+    fn note<T>(&mut self, r: io::Result<T>) -> io::Result<T> {
+        if r.as_ref().is_err_and(|e| e.kind() != io::ErrorKind::Interrupted) {
+            self.failed = true;
+        }
+        r
+    }
 }
 
 impl Write for AtomicFile {
     fn write(&mut self, buf: &[u8]) -> io::Result<usize> {
-        match &mut self.file {
+        let r = match &mut self.file {
             Some(f) => f.write(buf),
             None => Err(io::Error::other("atomic file already committed")),
-        }
+        };
+        self.note(r)
     }
     fn flush(&mut self) -> io::Result<()> {
-        match &mut self.file {
+        let r = match &mut self.file {
             Some(f) => f.flush(),
             None => Ok(()),
-        }
+        };
+        self.note(r)
     }
 }
 
@@ -87,8 +123,9 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> io::Result<()> {
 }
 
 /// For writers that insist on a path (e.g. `safetensors::serialize_to_file`): `write` creates the
-/// file at a temporary path, which is then renamed to `path`; on any error the temporary is
-/// removed. `io_err` turns the rename's I/O error into the writer's error type.
+/// file at a temporary path, which is then synced and renamed to `path`; on any error the
+/// temporary is removed. `io_err` turns the sync's or rename's I/O error into the writer's error
+/// type.
 pub fn write_atomic_with<E>(
     path: &Path,
     write: impl FnOnce(&Path) -> Result<(), E>,
@@ -98,7 +135,9 @@ pub fn write_atomic_with<E>(
         Ok(t) => t,
         Err(e) => return Err(io_err(e)),
     };
-    let res = write(&tmp).and_then(|()| std::fs::rename(&tmp, path).map_err(io_err));
+    // Opened for writing: Windows syncs only through a handle with write access.
+    let sync = || std::fs::OpenOptions::new().write(true).open(&tmp)?.sync_all();
+    let res = write(&tmp).and_then(|()| sync().and_then(|()| rename_durably(&tmp, path)).map_err(io_err));
     if res.is_err() {
         let _ = std::fs::remove_file(&tmp);
     }

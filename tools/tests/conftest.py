@@ -20,6 +20,19 @@ def spec_dir():
     return None
 
 
+def require_spec():
+    """The spec directory, for the tests that check the code against it. Without it they are
+    reported as skipped (pytest -rs prints why, see pytest.ini), never passed; with
+    SSR_REQUIRE_SPEC=1 (a run that must check the spec) a missing spec fails them."""
+    d = spec_dir()
+    if d is None:
+        why = "spec not found: set SSR_SPEC_DIR to the directory holding bev-encoder.md and ssr-head.md"
+        if os.environ.get("SSR_REQUIRE_SPEC") == "1":
+            pytest.fail(why + " (SSR_REQUIRE_SPEC=1)")
+        pytest.skip(why)
+    return d
+
+
 SMALL_BEV = (10, 10)
 SMALL_IMG = (64, 96)   # padded H, W of the small test images -> 2 x 3 feature map
 

@@ -46,6 +46,8 @@ def test_index_matches_tensors():
 def test_golden_is_non_degenerate():
     with _open() as f:
         g = {k: f.get_tensor(k).astype(np.float64) for k in f.keys()}
+    # the "differs" checks below (not allclose) would pass on NaN
+    assert all(np.isfinite(v).all() for v in g.values())
     for p in ("frame1", "frame2", "frame3"):
         assert 0.5 < g[f"{p}.bev"].std() < 5 and np.abs(g[f"{p}.bev"]).max() < 50
         assert g[f"{p}.scene_tokens_decoded"].std() > 0.3
@@ -72,30 +74,69 @@ def test_recipe_is_what_the_generator_writes():
     assert committed == case.build_recipe(committed["seed"], 3, with_checks=True)
 
 
-@pytest.mark.slow
-def test_regenerate_frames_1_2_match_golden():
-    """Full-size float64 run of frames 1 and 2 (about a minute on 2 cores)."""
+def _recompute_and_compare(n_frames):
+    """Run the first `n_frames` frames of the committed case through the float64 reference, built
+    from what the generator writes now (recipe, weights, images), and compare every tensor the
+    generator would store with the committed golden: the same keys, index entries and dtypes, and
+    values equal to the committed ones up to their float32 rounding.
+
+    Tolerance: the committed float32 value c is the rounding of the float64 result v, so
+    |v - c| <= spacing(c) / 2 holds exactly for a recomputation that reproduces v. The float64 run
+    may differ between machines in summation order (BLAS kernels, threads): those differences are
+    ~1e-16 relative per operation (the f32 run's error, amplified ~30x over f32's eps, bounds their
+    growth through the model), so 1e-12 * max|c| is allowed on top, 100x above that and still
+    ~4 orders below the f32 rounding itself (6e-8 relative): any change to the reference or the
+    generator that moves a value by a float32 ulp fails. Integer tensors (bev_mask, hit_count) must
+    be equal."""
     import torch
+    from make_goldens import golden_entries, subsample
     from reference import case
     from reference.model import SSR, SSRRunner
-    with open(os.path.join(GOLDEN, "recipe.json")) as fh:
-        recipe = json.load(fh)
-    m = SSR()
-    m.load_state_dict(case.state_dict_torch(recipe), strict=True)
-    r = SSRRunner(m.double().eval())
     with _open() as f:
         index = json.loads(f.metadata()["index"])
-        for fr in recipe["frames"][:2]:
+        recipe = case.build_recipe(int(f.metadata()["seed"]), 3, with_checks=False)
+        m = SSR()
+        m.load_state_dict(case.state_dict_torch(recipe), strict=True)
+        r = SSRRunner(m.double().eval())
+        failures = []
+        for fr in recipe["frames"][:n_frames]:
             a = case.frame_arrays(recipe, fr)
-            o = r.step(a["img"], a["lidar2img"], a["can_bus"], a["command"], fr["scene_token"], record=True)
-            for k, e in index.items():
-                p, n = k.split(".", 1)
-                if p != fr["name"] or n in ("hit_count", "can_bus_modified"):
-                    continue
-                src = {"layer0_tsa_out": "layer0_a", "layer0_sca_out": "layer0_b"}.get(n, n)
-                v = o[src]
-                v = v.detach().numpy() if torch.is_tensor(v) else np.asarray(v)
-                if "stride" in e:
-                    v = np.take(v, np.arange(0, v.shape[e["axis"]], e["stride"]), axis=e["axis"])
-                want = f.get_tensor(k).astype(np.float64)
-                assert np.allclose(v.astype(np.float32).astype(np.float64), want, rtol=0, atol=1e-6 * max(1, np.abs(want).max())), k
+            o = r.step(a["img"], a["lidar2img"], a["can_bus"], a["command"], fr["scene_token"],
+                       record=(fr["name"] == "frame1"))
+            entries = golden_entries(fr["name"], o)
+            committed = sorted(k for k in index if k.split(".", 1)[0] == fr["name"])
+            assert sorted(e[0] for e in entries) == committed, fr["name"]
+            for key, value, axis, stride, dtype in entries:
+                v, ent = subsample(value, axis, stride)
+                assert index[key] == {**ent, "dtype": np.dtype(dtype).name}, key
+                c = f.get_tensor(key)
+                assert c.dtype == dtype and c.shape == v.shape, key
+                same = int(np.count_nonzero(v.astype(dtype) == c))
+                if np.issubdtype(dtype, np.integer):
+                    bad = v.size - same
+                    worst = float(bad)
+                else:
+                    c64 = c.astype(np.float64)
+                    v = v.astype(np.float64)
+                    tol = 0.5 * np.spacing(np.abs(c)).astype(np.float64) + 1e-12 * np.abs(c64).max()
+                    excess = np.abs(v - c64) - tol
+                    # NaN anywhere fails: `not (x <= 0)` is true for NaN
+                    bad = int(np.count_nonzero(~(excess <= 0)))
+                    worst = float(np.nanmax(np.abs(v - c64) / np.maximum(np.abs(c64).max(), 1e-30)))
+                print(f"{key}: {v.size} values, {same} with the committed bits, {bad} outside the tolerance, "
+                      f"max |v - c| / max|c| {worst:.2e}")
+                if bad:
+                    failures.append(f"{key}: {bad} of {v.size} values")
+        assert not failures, failures
+
+
+def test_recomputed_frame1_matches_golden():
+    """Frame 1 (every stage: backbone, FPN, both SCA paths, TSA without history, head, FFP; about
+    30 s in float64 on 2 cores) recomputed in the default run."""
+    _recompute_and_compare(1)
+
+
+@pytest.mark.slow
+def test_recomputed_frames_1_2_3_match_golden():
+    """All three frames: history (frame 2) and the scene reset (frame 3) too (about 1.5 min)."""
+    _recompute_and_compare(3)

@@ -5,7 +5,7 @@ import re
 import pytest
 import torch
 
-from conftest import spec_dir
+from conftest import require_spec
 from reference.model import SSR
 import convert_checkpoint
 
@@ -24,10 +24,21 @@ def test_key_counts(full_sd):
     assert len(wm) == 42
 
 
+def test_missing_spec_is_a_reported_skip_or_a_failure(monkeypatch):
+    """Without the spec its checks are skipped (listed by -rs), never passed; SSR_REQUIRE_SPEC=1
+    makes them fail."""
+    import conftest
+    monkeypatch.setattr(conftest, "spec_dir", lambda: None)
+    monkeypatch.delenv("SSR_REQUIRE_SPEC", raising=False)
+    with pytest.raises(pytest.skip.Exception, match="SSR_SPEC_DIR"):
+        conftest.require_spec()
+    monkeypatch.setenv("SSR_REQUIRE_SPEC", "1")
+    with pytest.raises(pytest.fail.Exception, match="SSR_REQUIRE_SPEC=1"):
+        conftest.require_spec()
+
+
 def test_appendix_a_keys_and_shapes(full_sd):
-    d = spec_dir()
-    if d is None:
-        pytest.skip("spec not found (set SSR_SPEC_DIR)")
+    d = require_spec()
     txt = open(os.path.join(d, "bev-encoder.md")).read()
     app = txt[txt.index("## Appendix A"):]
     want = {}
@@ -43,9 +54,7 @@ def test_appendix_a_keys_and_shapes(full_sd):
 
 def test_head_spec_table_keys_present(full_sd):
     """Every literal key named in ssr-head.md §7 exists (with its shape where the row gives one)."""
-    d = spec_dir()
-    if d is None:
-        pytest.skip("spec not found (set SSR_SPEC_DIR)")
+    d = require_spec()
     txt = open(os.path.join(d, "ssr-head.md")).read()
     sec = txt[txt.index("## 7. State dict"):txt.index("## 8. Reference inference")]
     n = 0
