@@ -15,6 +15,7 @@ use crate::error::{Error, Result};
 use crate::graph::{Access, Binding, Dispatch, Graph, Params, TensorId};
 use crate::kernels::matmul::{register_tile_code, tile_load_calls, Activation, Tiles};
 use crate::kernels::registry::{Define, KernelKey};
+use crate::kernels::winograd::{self, WinogradTile};
 use crate::tensor::DType;
 
 /// Memory layout of a feature map.
@@ -97,6 +98,9 @@ pub struct Conv2dOptions {
     pub max_k_per_dispatch: usize,
     /// Element type of the output (input, weight and residual types come from their tensors).
     pub out_dtype: DType,
+    /// Run this 3×3 stride-1 conv by Winograd with this tile ([`crate::kernels::winograd`]); the
+    /// weight is then the transformed `[α², C_out, C_in]`. None: implicit GEMM.
+    pub winograd: Option<WinogradTile>,
 }
 
 impl Conv2dOptions {
@@ -112,6 +116,7 @@ impl Conv2dOptions {
             tiles: None,
             max_k_per_dispatch: MAX_K_PER_DISPATCH,
             out_dtype: DType::F32,
+            winograd: None,
         }
     }
 
@@ -132,6 +137,11 @@ impl Conv2dOptions {
 
     pub fn tiles(mut self, tiles: Tiles) -> Self {
         self.tiles = Some(tiles);
+        self
+    }
+
+    pub fn winograd(mut self, tile: Option<WinogradTile>) -> Self {
+        self.winograd = tile;
         self
     }
 }
@@ -187,7 +197,8 @@ fn validate_tiles(t: &Tiles) -> Result<()> {
 /// `w` is `[C_out, KH·KW·C_in]` (the [`relayout_oihw_to_ohwi`] layout), `bias` `[C_out]`, the
 /// residual a tensor of the output's graph shape. Zero padding. Returns the output map.
 /// Input, weight and residual may each be f32 or f16 (`opts.out_dtype` sets the output's); the
-/// bias is f32 and the sums are f32.
+/// bias is f32 and the sums are f32. With `opts.winograd` the conv runs as a Winograd F(m×m, 3×3)
+/// ([`winograd::conv3x3`]) and `w` is the transformed weight.
 #[allow(clippy::too_many_arguments)]
 pub fn conv2d(
     g: &mut Graph,
@@ -198,6 +209,9 @@ pub fn conv2d(
     residual: Option<TensorId>,
     opts: Conv2dOptions,
 ) -> Result<FeatureMap> {
+    if let Some(tile) = opts.winograd {
+        return winograd::conv3x3(g, label, x, w, bias, residual, &opts, tile);
+    }
     let ho = out_size(x.h, opts.kh, opts.stride, opts.pad).map_err(|e| Error::Graph(format!("{label}: {e}")))?;
     let wo = out_size(x.w, opts.kw, opts.stride, opts.pad).map_err(|e| Error::Graph(format!("{label}: {e}")))?;
     let k = opts.kh * opts.kw * x.c;

@@ -13,5 +13,6 @@ pub mod pool;
 pub mod registry;
 pub mod softmax;
 pub mod tuning;
+pub mod winograd;
 
 pub use matmul::Activation;

@@ -25,6 +25,8 @@ fn shader_source(name: &str) -> Option<&'static str> {
         "deformable_sampling" => include_str!("../../shaders/deformable_sampling.wgsl"),
         "attention" => include_str!("../../shaders/attention.wgsl"),
         "non_finite" => include_str!("../../shaders/non_finite.wgsl"),
+        "winograd_input" => include_str!("../../shaders/winograd_input.wgsl"),
+        "winograd_output" => include_str!("../../shaders/winograd_output.wgsl"),
         _ => return None,
     })
 }
