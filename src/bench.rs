@@ -74,6 +74,8 @@ pub struct BenchReport {
     pub backend: String,
     /// The engine's numeric precision ("f32" or "f16").
     pub precision: &'static str,
+    /// The 3×3 stride-1 conv algorithm (`--conv-algo`).
+    pub conv_algo: &'static str,
     pub timing: &'static str,
     pub engine_build_ms: f64,
     /// First frame, including the graph compilation of the session (pipelines, bind groups).
@@ -199,6 +201,7 @@ pub fn run(engine: &Engine, frames: &[Frame], opts: &BenchOptions, engine_build_
         adapter: ctx.adapter_info.name.clone(),
         backend: format!("{:?}", ctx.adapter_info.backend),
         precision: engine.precision().name(),
+        conv_algo: engine.conv_algo().name(),
         timing: if timestamps {
             "GPU timestamps per stage; wall clock per frame"
         } else {
@@ -234,7 +237,11 @@ impl BenchReport {
     pub fn table(&self) -> String {
         use std::fmt::Write as _;
         let mut s = String::new();
-        let _ = writeln!(s, "adapter: {} ({}), precision {}", self.adapter, self.backend, self.precision);
+        let _ = writeln!(
+            s,
+            "adapter: {} ({}), precision {}, conv algorithm {}",
+            self.adapter, self.backend, self.precision, self.conv_algo
+        );
         let _ = writeln!(
             s,
             "engine build {:.0} ms, first frame (incl. graph compile) {:.0} ms",
@@ -330,6 +337,7 @@ mod tests {
             adapter: "test".into(),
             backend: "Vulkan".into(),
             precision: "f32",
+            conv_algo: "auto",
             timing: "wall",
             engine_build_ms: 1.0,
             first_frame_ms: 2.0,

@@ -26,6 +26,7 @@ use crate::kernels::non_finite::count_non_finite;
 use crate::kernels::registry::{default_cache_dir, KernelRegistry};
 use crate::kernels::tuning::{load_or_tune, TileTable, TuneOptions, TuneReport};
 pub use crate::kernels::tuning::{Autotune, TileSource};
+pub use crate::kernels::winograd::{ConvAlgo, WinogradTile};
 use crate::model::backbone::{build_backbone, BackboneWeights};
 use crate::model::bev_encoder::{build_bev_encoder, EncoderFrameInputs, EncoderWeights};
 use crate::model::future_predictor::{build_future_predictor, command_onehot, FfpWeights, COMMAND_ONEHOT_INPUT};
@@ -72,6 +73,9 @@ pub struct EngineOptions {
     pub cache: CacheDir,
     /// Tile table: hand-picked defaults (default), cached tuning result, or a fresh tune.
     pub autotune: Autotune,
+    /// Algorithm of the backbone's 3×3 stride-1 convs: the measured default per layer (auto),
+    /// implicit GEMM, or Winograd F(2×2,3×3) / F(4×4,3×3) ([`ConvAlgo`]).
+    pub conv_algo: ConvAlgo,
 }
 
 /// Location of the engine's on-disk caches.
@@ -147,6 +151,7 @@ struct Inner {
     ffp: Option<FfpWeights>,
     dumps: Vec<String>,
     precision: Precision,
+    conv_algo: ConvAlgo,
     tiles: Arc<TileTable>,
     tile_source: TileSource,
     tune_report: Option<TuneReport>,
@@ -194,7 +199,7 @@ impl Engine {
         };
         let (tiles, tile_source, tune_report) =
             load_or_tune(&ctx, &registry, opts.autotune, cache_dir.as_deref(), &TuneOptions::for_class(ctx.class))?;
-        let backbone = BackboneWeights::load_as(&ctx, w, opts.precision)?;
+        let backbone = BackboneWeights::load_with(&ctx, w, opts.precision, opts.conv_algo)?;
         let encoder = EncoderWeights::load_as(&ctx, w, opts.precision)?;
         let head = HeadWeights::load(&ctx, w)?;
         let ffp = if opts.future_bev { Some(FfpWeights::load(&ctx, w)?) } else { None };
@@ -211,6 +216,7 @@ impl Engine {
             ffp,
             dumps,
             precision,
+            conv_algo: opts.conv_algo,
             tiles: Arc::new(tiles),
             tile_source,
             tune_report,
@@ -261,6 +267,11 @@ impl Engine {
 
     pub fn precision(&self) -> Precision {
         self.inner.precision
+    }
+
+    /// The 3×3 stride-1 conv algorithm this engine was built with.
+    pub fn conv_algo(&self) -> ConvAlgo {
+        self.inner.conv_algo
     }
 
     pub fn future_bev(&self) -> bool {

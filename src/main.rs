@@ -7,7 +7,7 @@ use std::process::ExitCode;
 use clap::{Args, Parser, Subcommand};
 
 use ssr_gpu::device::{self, BackendChoice, DeviceOptions, GpuContext};
-use ssr_gpu::engine::{Autotune, CacheDir, EngineOptions, Precision};
+use ssr_gpu::engine::{Autotune, CacheDir, ConvAlgo, EngineOptions, Precision};
 use ssr_gpu::model::keys::model_keys;
 use ssr_gpu::weights::{LoadOptions, Weights};
 
@@ -36,6 +36,11 @@ struct DeviceArgs {
     /// reuse the cached result; ~15-20 s on lavapipe the first time) or force (tune again).
     #[arg(long, global = true, env = "SSR_GPU_AUTOTUNE", default_value = "off")]
     autotune: Autotune,
+    /// Algorithm of the backbone's 3x3 stride-1 convs: auto (the measured default), implicit-gemm,
+    /// winograd-f2 (F(2x2,3x3)) or winograd-f4 (F(4x4,3x3); `winograd` is the same). The other
+    /// convs are implicit GEMMs whatever the choice.
+    #[arg(long, global = true, env = "SSR_GPU_CONV_ALGO", default_value = "auto")]
+    conv_algo: ConvAlgo,
 }
 
 impl DeviceArgs {
@@ -47,10 +52,17 @@ impl DeviceArgs {
         })
     }
 
-    /// Engine options with this device, cache and autotune choice (the rest default).
+    /// Engine options with this device, cache, autotune and conv algorithm choice (the rest
+    /// default).
     fn engine_options(&self) -> anyhow::Result<EngineOptions> {
         let cache = if self.no_cache { CacheDir::Off } else { CacheDir::Default };
-        Ok(EngineOptions { device: self.options()?, cache, autotune: self.autotune, ..Default::default() })
+        Ok(EngineOptions {
+            device: self.options()?,
+            cache,
+            autotune: self.autotune,
+            conv_algo: self.conv_algo,
+            ..Default::default()
+        })
     }
 }
 

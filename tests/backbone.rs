@@ -1,7 +1,8 @@
 //! The whole image backbone (ResNet-50) + FPN on the GPU against the Rust CPU reference
 //! (`ssr_gpu::model::backbone::backbone_reference`: NCHW, original weight layout, BatchNorm
 //! unfolded in f64), with full-size-shaped weights written as a complete 583-key safetensors file
-//! and loaded strictly, on a small input with sizes that are not multiples of 32.
+//! and loaded strictly, on a small input with sizes that are not multiples of 32, with each
+//! algorithm of the 3×3 stride-1 convs (implicit GEMM, Winograd F(2×2,3×3) and F(4×4,3×3)).
 //!
 //! The full-size comparison with the Python golden (frame1.img_feats of tests/golden/seed7) is
 //! `#[ignore]`d because of its runtime (~243 GFLOP: about 30 s of GPU work on lavapipe plus
@@ -14,6 +15,7 @@ use common::*;
 
 use std::path::Path;
 
+use ssr_gpu::engine::{ConvAlgo, Precision, WinogradTile};
 use ssr_gpu::graph::Graph;
 use ssr_gpu::model::backbone::{backbone_reference, build_backbone, build_resnet, resnet_reference, BackboneWeights};
 use ssr_gpu::model::keys::{model_keys, KeyGroup};
@@ -69,9 +71,19 @@ fn write_test_weights(path: &Path, seed: u64) {
     write_safetensors(path, &views, None).expect("write test weights");
 }
 
-fn run_backbone(weights: &Weights, img: &[f32], shape: [usize; 4]) -> (Vec<f32>, Vec<usize>, Vec<(String, u64)>) {
+/// Every algorithm of the 3×3 stride-1 convs.
+const ALGOS: [ConvAlgo; 3] =
+    [ConvAlgo::ImplicitGemm, ConvAlgo::Winograd(WinogradTile::F2), ConvAlgo::Winograd(WinogradTile::F4)];
+
+fn run_backbone(
+    weights: &Weights,
+    img: &[f32],
+    shape: [usize; 4],
+    algo: ConvAlgo,
+) -> (Vec<f32>, Vec<usize>, Vec<(String, u64)>) {
     let gpu = gpu();
-    let bw = BackboneWeights::load(&gpu.ctx, weights).expect("fold + upload backbone weights");
+    let bw =
+        BackboneWeights::load_with(&gpu.ctx, weights, Precision::F32, algo).expect("fold + upload backbone weights");
     let mut g = Graph::new(&gpu.ctx);
     let x = g.input("img", &shape, DType::F32);
     let feats = build_backbone(&mut g, &bw, x).expect("build backbone");
@@ -94,14 +106,16 @@ fn backbone_and_fpn_match_cpu_reference_small_input() {
     // Batch 2, 70 x 98: no size is a multiple of 32 (stem 35x49, pool 18x25, ... C5 3x4).
     let (n, h, w) = (2, 70, 98);
     let img = Rng::new(5).vec(n * 3 * h * w, -2.0, 2.0);
-    let (got, shape, _) = run_backbone(&weights, &img, [n, 3, h, w]);
     let (want, want_shape) = backbone_reference(&weights, &img, n, h, w).unwrap();
-    assert_eq!(shape, want_shape.to_vec());
-    assert_eq!(shape, vec![2, 256, 3, 4]);
     let rms = (want.iter().map(|&v| (v as f64).powi(2)).sum::<f64>() / want.len() as f64).sqrt();
     assert!(rms > 0.05 && rms < 100.0, "degenerate test activations: rms {rms}");
-    eprintln!("img_feats rms {rms:.3}, rel error {:e}", rel_error(&got, &want));
-    assert_close("img_feats (2x3x70x98)", &got, &want, 1e-4);
+    for algo in ALGOS {
+        let (got, shape, _) = run_backbone(&weights, &img, [n, 3, h, w], algo);
+        assert_eq!(shape, want_shape.to_vec());
+        assert_eq!(shape, vec![2, 256, 3, 4]);
+        eprintln!("{algo}: img_feats rms {rms:.3}, rel error {:e}", rel_error(&got, &want));
+        assert_close(&format!("img_feats (2x3x70x98), {algo}"), &got, &want, 1e-5);
+    }
 }
 
 /// NHWC `[n·h·w, c]` → NCHW.
@@ -126,21 +140,23 @@ fn every_resnet_stage_matches_cpu_reference() {
     write_test_weights(&path, 6);
     let weights = Weights::open(&path, &model_keys(), &LoadOptions::default()).expect("strict load");
     let gpu = gpu();
-    let bw = BackboneWeights::load(&gpu.ctx, &weights).unwrap();
     let (n, h, w) = (1, 45, 51);
     let img = Rng::new(7).vec(n * 3 * h * w, -2.0, 2.0);
-    for stages in 0..=4 {
-        let mut g = Graph::new(&gpu.ctx);
-        let x = g.input("img", &[n, 3, h, w], DType::F32);
-        let fm = build_resnet(&mut g, &bw, x, stages).unwrap();
-        g.mark_output(fm.id).unwrap();
-        let name = g.name(fm.id).to_string();
-        let (_, out) = run(g, &[("img", &img)]);
-        let (want, shape) = resnet_reference(&weights, &img, n, h, w, stages).unwrap();
-        assert_eq!([fm.n, fm.c, fm.h, fm.w], shape);
-        let got = nhwc_to_nchw(&out.tensors[&name], shape);
-        eprintln!("stage {stages} {shape:?}: rel error {:e}", rel_error(&got, &want));
-        assert_close(&format!("resnet after stage {stages} {shape:?}"), &got, &want, 1e-4);
+    for algo in ALGOS {
+        let bw = BackboneWeights::load_with(&gpu.ctx, &weights, Precision::F32, algo).unwrap();
+        for stages in 0..=4 {
+            let mut g = Graph::new(&gpu.ctx);
+            let x = g.input("img", &[n, 3, h, w], DType::F32);
+            let fm = build_resnet(&mut g, &bw, x, stages).unwrap();
+            g.mark_output(fm.id).unwrap();
+            let name = g.name(fm.id).to_string();
+            let (_, out) = run(g, &[("img", &img)]);
+            let (want, shape) = resnet_reference(&weights, &img, n, h, w, stages).unwrap();
+            assert_eq!([fm.n, fm.c, fm.h, fm.w], shape);
+            let got = nhwc_to_nchw(&out.tensors[&name], shape);
+            eprintln!("{algo}: stage {stages} {shape:?}: rel error {:e}", rel_error(&got, &want));
+            assert_close(&format!("resnet after stage {stages} {shape:?}, {algo}"), &got, &want, 1e-5);
+        }
     }
 }
 
@@ -153,7 +169,7 @@ fn batch_one_tiny_image() {
     let weights = Weights::open(&path, &model_keys(), &LoadOptions::default()).expect("strict load");
     let (n, h, w) = (1, 33, 17);
     let img = Rng::new(9).vec(n * 3 * h * w, -2.0, 2.0);
-    let (got, shape, _) = run_backbone(&weights, &img, [n, 3, h, w]);
+    let (got, shape, _) = run_backbone(&weights, &img, [n, 3, h, w], ConvAlgo::Auto);
     let (want, want_shape) = backbone_reference(&weights, &img, n, h, w).unwrap();
     assert_eq!(shape, want_shape.to_vec());
     assert_eq!(shape, vec![1, 256, 2, 1]);
@@ -200,7 +216,7 @@ fn full_size_matches_python_golden() {
     eprintln!("weights + image regenerated in {:.1} s", t0.elapsed().as_secs_f64());
 
     let t1 = std::time::Instant::now();
-    let (got, shape, stages) = run_backbone(&weights, &img, [6, 3, 384, 640]);
+    let (got, shape, stages) = run_backbone(&weights, &img, [6, 3, 384, 640], ConvAlgo::Auto);
     eprintln!("backbone + FPN (first run, incl. compile) {:.1} s", t1.elapsed().as_secs_f64());
     for (s, ns) in &stages {
         eprintln!("  {s}: {:.1} ms", *ns as f64 / 1e6);

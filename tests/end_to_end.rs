@@ -13,7 +13,7 @@ use common::rel_error;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
-use ssr_gpu::engine::{CacheDir, Engine, EngineOptions, Frame, Precision, Session};
+use ssr_gpu::engine::{CacheDir, ConvAlgo, Engine, EngineOptions, Frame, Precision, Session, WinogradTile};
 use ssr_gpu::synthetic::{generate_frame, write_frame_safetensors, write_weights_safetensors, Recipe};
 use ssr_gpu::weights::Weights;
 use ssr_gpu::Error;
@@ -108,12 +108,17 @@ fn take_strided(x: &[f32], shape: &[usize], axis: usize, stride: usize) -> Vec<f
 struct Bounds {
     rel: f64,
     trajectory_m: f32,
+    /// The backbone's output on its own (tighter for f32: the 3×3 convs' algorithm must not cost
+    /// accuracy, issue 19).
+    img_feats_rel: f64,
 }
 
 /// The f32 engine: a few 1e-6 relative from the float64 goldens, trajectories under 1 mm.
-const FP32_BOUNDS: Bounds = Bounds { rel: 1e-4, trajectory_m: 1e-3 };
+const FP32_BOUNDS: Bounds = Bounds { rel: 1e-4, trajectory_m: 1e-3, img_feats_rel: IMG_FEATS_FP32_REL };
+/// img_feats of an f32 engine, whichever conv algorithm (issue 19).
+const IMG_FEATS_FP32_REL: f64 = 1e-5;
 /// The f16 engine (issue 8): 1e-2 relative, trajectories within 5 cm.
-const F16_BOUNDS: Bounds = Bounds { rel: 1e-2, trajectory_m: 0.05 };
+const F16_BOUNDS: Bounds = Bounds { rel: 1e-2, trajectory_m: 0.05, img_feats_rel: 1e-2 };
 
 fn check_frame(
     g: &Goldens,
@@ -164,8 +169,9 @@ fn check_frame_within(
             let e = rel_error(&got, &want);
             let max_abs = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
             eprintln!("{name}.{t}: rel error {e:.3e} (max |diff| {max_abs:.3e}, {} values)", got.len());
-            if e.is_nan() || e >= bounds.rel {
-                failures.push(format!("{name}.{t}: rel error {e:e} >= {:e}", bounds.rel));
+            let bound = if t == "img_feats" { bounds.img_feats_rel } else { bounds.rel };
+            if e.is_nan() || e >= bound {
+                failures.push(format!("{name}.{t}: rel error {e:e} >= {bound:e}"));
             }
             if (t == "trajectory" || t == "trajectories") && (max_abs.is_nan() || max_abs >= bounds.trajectory_m) {
                 failures.push(format!("{name}.{t}: max error {max_abs} m >= {} m", bounds.trajectory_m));
@@ -174,6 +180,37 @@ fn check_frame_within(
     }
     assert!(failures.is_empty(), "{failures:#?}");
     out
+}
+
+/// img_feats of frame 1 through the backbone + FPN alone, with each algorithm of the 3×3 stride-1
+/// convs (implicit GEMM, Winograd F(2×2,3×3), F(4×4,3×3)), within 1e-5 relative of the float64
+/// golden (the fp32 engine's accuracy, issue 19). Three backbones (~170–243 GFLOP each).
+#[test]
+fn seed7_img_feats_every_conv_algo() {
+    use ssr_gpu::graph::Graph;
+    use ssr_gpu::model::backbone::{build_backbone, BackboneWeights};
+    let case = case();
+    let g = Goldens::load();
+    let gpu = common::gpu();
+    let w = Weights::open_unchecked(&case.weights_path()).unwrap();
+    let img = case.frame("frame1").img;
+    let algos = [ConvAlgo::ImplicitGemm, ConvAlgo::Winograd(WinogradTile::F2), ConvAlgo::Winograd(WinogradTile::F4)];
+    let mut failures = Vec::new();
+    for algo in algos {
+        let bw = BackboneWeights::load_with(&gpu.ctx, &w, Precision::F32, algo).unwrap();
+        let mut graph = Graph::new(&gpu.ctx);
+        let x = graph.input("img", &ssr_gpu::engine::IMG_SHAPE, ssr_gpu::tensor::DType::F32);
+        let feats = build_backbone(&mut graph, &bw, x).unwrap();
+        graph.mark_output(feats).unwrap();
+        let (_, out) = common::run(graph, &[("img", &img)]);
+        let (got, want) = g.pair("frame1", "img_feats", &out.tensors["img_feats"]).unwrap();
+        let e = rel_error(&got, &want);
+        eprintln!("frame1.img_feats with {algo}: rel error {e:.3e}");
+        if e.is_nan() || e > IMG_FEATS_FP32_REL {
+            failures.push(format!("{algo}: img_feats rel error {e:e} > {IMG_FEATS_FP32_REL:e}"));
+        }
+    }
+    assert!(failures.is_empty(), "{failures:#?}");
 }
 
 /// Frames 1, 2, 3 through one session vs the goldens, with a second session of the same engine

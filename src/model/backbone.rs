@@ -28,6 +28,7 @@ use crate::graph::{Graph, TensorId};
 use crate::kernels::conv2d::{conv2d, relayout_oihw_to_ohwi, Conv2dOptions, FeatureMap, Layout};
 use crate::kernels::matmul::Activation;
 use crate::kernels::pool::max_pool2d;
+use crate::kernels::winograd::{transform_weights, ConvAlgo, WinogradTile};
 use crate::model::Precision;
 use crate::tensor::{DType, GpuTensor};
 use crate::weights::Weights;
@@ -40,11 +41,14 @@ pub const STAGE_PLANES: [usize; 4] = [64, 128, 256, 512];
 /// FPN output channels.
 pub const FPN_CHANNELS: usize = 256;
 
-/// One conv with its (folded) weight `[C_out, KH·KW·C_in]` and bias `[C_out]` on the GPU.
+/// One conv with its (folded) weight and bias `[C_out]` on the GPU. The weight is
+/// `[C_out, KH·KW·C_in]` for the implicit GEMM, or the Winograd transform `[α², C_out, C_in]` when
+/// `winograd` is set (chosen at load by [`ConvAlgo`]).
 #[derive(Clone, Debug)]
 pub struct ConvWeights {
     pub name: String,
     pub w: GpuTensor,
+    pub winograd: Option<WinogradTile>,
     pub b: GpuTensor,
     pub cin: usize,
     pub cout: usize,
@@ -128,11 +132,12 @@ pub fn fold_conv_bn(
     Ok((relayout_oihw_to_ohwi(&scaled, cout, cin, k, k), bias))
 }
 
-/// Where the weights go and in which element type.
+/// Where the weights go, in which element type, and which algorithm the 3×3 convs use.
 #[derive(Clone, Copy)]
 struct Dest<'a> {
     ctx: &'a GpuContext,
     dtype: DType,
+    algo: ConvAlgo,
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -148,9 +153,14 @@ fn upload(
     pad: usize,
 ) -> Result<ConvWeights> {
     let ctx = dest.ctx;
-    let w = GpuTensor::from_f32(ctx, &format!("{name} (folded)"), &[cout, k * k * cin], &wt, dest.dtype)?;
+    let winograd = dest.algo.winograd_tile(k, stride, cin, cout);
+    let (wt, shape) = match winograd {
+        Some(t) => (transform_weights(&wt, cout, cin, t), vec![t.positions(), cout, cin]),
+        None => (wt, vec![cout, k * k * cin]),
+    };
+    let w = GpuTensor::from_f32(ctx, &format!("{name} (folded)"), &shape, &wt, dest.dtype)?;
     let b = GpuTensor::from_f32(ctx, &format!("{name} (folded bias)"), &[cout], &b, DType::F32)?;
-    Ok(ConvWeights { name: name.to_string(), w, b, cin, cout, k, stride, pad })
+    Ok(ConvWeights { name: name.to_string(), w, winograd, b, cin, cout, k, stride, pad })
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -193,7 +203,13 @@ impl BackboneWeights {
     /// [`BackboneWeights::load`] with the folded weights stored in `precision`'s weight type (the
     /// BN fold itself is f64 either way; biases stay f32).
     pub fn load_as(ctx: &GpuContext, w: &Weights, precision: Precision) -> Result<Self> {
-        let dest = Dest { ctx, dtype: precision.weight_dtype() };
+        Self::load_with(ctx, w, precision, ConvAlgo::default())
+    }
+
+    /// [`BackboneWeights::load_as`] with the 3×3 stride-1 convs' algorithm: their weights are
+    /// stored Winograd-transformed (after the BN fold, in f64) where `algo` picks Winograd.
+    pub fn load_with(ctx: &GpuContext, w: &Weights, precision: Precision, algo: ConvAlgo) -> Result<Self> {
+        let dest = Dest { ctx, dtype: precision.weight_dtype(), algo };
         let stem = conv_bn(dest, w, "img_backbone.conv1.weight", "img_backbone.bn1", 64, 3, 7, 2, 3)?;
         let mut layers = Vec::with_capacity(4);
         let mut cin = 64;
@@ -251,7 +267,8 @@ fn add_conv(
     }
     let w = g.external(&format!("{} (folded)", c.name), &c.w);
     let b = g.external(&format!("{} (folded bias)", c.name), &c.b);
-    let opts = Conv2dOptions::square(c.k, c.stride, c.pad).act(act).output(output).out_dtype(out_dtype);
+    let opts =
+        Conv2dOptions::square(c.k, c.stride, c.pad).act(act).output(output).out_dtype(out_dtype).winograd(c.winograd);
     conv2d(g, label, x, w, Some(b), residual, opts)
 }
 
