@@ -98,6 +98,10 @@ pub struct BenchReport {
     pub frames: usize,
     pub median_ms: f64,
     pub p90_ms: f64,
+    /// Median process CPU time per timed frame, all threads (ms; Linux only). On a CPU adapter it
+    /// is the work itself, which a shared machine's load does not stretch as it stretches the wall
+    /// clock: CPU / cores estimates the frame on an idle machine.
+    pub cpu_ms: Option<f64>,
     pub fps: f64,
     pub frame_gflop: f64,
     /// The peaks the floors are computed from (None: unknown for this adapter).
@@ -131,6 +135,16 @@ fn frame_floor_ms(stages: &[StageRow], peaks: Option<&Peaks>) -> Option<f64> {
     peaks.map(|_| stages.iter().filter_map(|r| r.floor_ms).sum())
 }
 
+/// User + system CPU seconds of this process so far, all threads (`/proc/self/stat` fields 14 and
+/// 15, in the kernel's fixed USER_HZ of 100 ticks per second); None where that file is missing.
+fn process_cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // The command name (field 2) may contain spaces: count from the closing parenthesis.
+    let fields: Vec<&str> = stat.get(stat.rfind(')')? + 1..)?.split_whitespace().collect();
+    let ticks = |i: usize| fields.get(i)?.parse::<f64>().ok();
+    Some((ticks(11)? + ticks(12)?) / 100.0)
+}
+
 fn percentile(sorted: &[f64], q: f64) -> f64 {
     if sorted.is_empty() {
         return f64::NAN;
@@ -156,16 +170,22 @@ pub fn run(engine: &Engine, frames: &[Frame], opts: &BenchOptions, engine_build_
     let first_frame_ms = t0.elapsed().as_secs_f64() * 1e3;
 
     let mut wall = Vec::with_capacity(opts.frames);
+    let mut cpu = Vec::with_capacity(opts.frames);
     let mut per_stage: Vec<(String, Vec<f64>)> = Vec::new();
     for i in 0..opts.warmup + opts.frames {
         let f = &frames[(i + 1) % frames.len()];
         let t = Instant::now();
+        let c0 = process_cpu_seconds();
         let out = session.run(f)?;
         let ms = t.elapsed().as_secs_f64() * 1e3;
+        let c1 = process_cpu_seconds();
         if i < opts.warmup {
             continue;
         }
         wall.push(ms);
+        if let (Some(c0), Some(c1)) = (c0, c1) {
+            cpu.push((c1 - c0) * 1e3);
+        }
         // Sum passes of the same stage within the frame, then collect per stage.
         let mut frame_stage: Vec<(String, f64)> = Vec::new();
         for (name, ns) in &out.stage_ns {
@@ -183,6 +203,8 @@ pub fn run(engine: &Engine, frames: &[Frame], opts: &BenchOptions, engine_build_
     }
     wall.sort_by(|a, b| a.total_cmp(b));
     let median_ms = percentile(&wall, 0.5);
+    cpu.sort_by(|a, b| a.total_cmp(b));
+    let cpu_ms = (cpu.len() == wall.len()).then(|| percentile(&cpu, 0.5));
 
     let work: Vec<StageWork> = session.stage_work(true).map(|w| w.to_vec()).unwrap_or_default();
     let peaks = opts.peaks.clone().or_else(|| Peaks::known(ctx.class));
@@ -223,6 +245,7 @@ pub fn run(engine: &Engine, frames: &[Frame], opts: &BenchOptions, engine_build_
         frames: wall.len(),
         median_ms,
         p90_ms: percentile(&wall, 0.9),
+        cpu_ms,
         fps: 1e3 / median_ms,
         frame_gflop: work.iter().map(|w| w.flops as f64).sum::<f64>() * 1e-9,
         frame_floor_ms,
@@ -272,6 +295,14 @@ impl BenchReport {
             self.frame_gflop,
             self.frame_gflop / (self.median_ms * 1e-3)
         );
+        if let Some(c) = self.cpu_ms {
+            let _ = writeln!(
+                s,
+                "process CPU time per frame (all threads): median {:.2} s ({:.1} x the wall clock)",
+                c * 1e-3,
+                c / self.median_ms
+            );
+        }
         let _ = writeln!(s, "timing: {}", self.timing);
         match (&self.peaks, self.frame_floor_ms, self.frame_of_floor) {
             (Some(p), Some(f), Some(of)) => {
@@ -319,6 +350,25 @@ mod tests {
     use super::*;
 
     #[test]
+    fn process_cpu_time_grows_with_work() {
+        let Some(c0) = process_cpu_seconds() else {
+            eprintln!("no /proc/self/stat: CPU time not reported on this system");
+            return;
+        };
+        // Spin until the counter has advanced by 0.1 s (or give up after a minute of wall clock).
+        let t = Instant::now();
+        let mut x = 0u64;
+        let mut c1 = c0;
+        while c1 - c0 < 0.1 && t.elapsed().as_secs() < 60 {
+            for _ in 0..100_000 {
+                x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+            }
+            c1 = process_cpu_seconds().unwrap();
+        }
+        assert!(c1 - c0 >= 0.1, "process CPU time did not advance while spinning: {c0} -> {c1}");
+    }
+
+    #[test]
     fn floor_is_the_slower_of_compute_and_memory() {
         let p = Peaks { gflops: 100.0, gbytes_per_s: 1000.0, source: "test".into() };
         // 1 GFLOP at 100 GFLOP/s = 10 ms; 2 GB at 1000 GB/s = 2 ms.
@@ -352,6 +402,7 @@ mod tests {
             frames: 1,
             median_ms: 50.0,
             p90_ms: 50.0,
+            cpu_ms: None,
             fps: 20.0,
             frame_gflop: 2.0,
             frame_floor_ms,
