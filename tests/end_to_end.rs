@@ -18,7 +18,7 @@ use common::{errors, Errors};
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
-use ssr_gpu::engine::{CacheDir, Engine, EngineOptions, Frame, Precision, Session};
+use ssr_gpu::engine::{CacheDir, ConvAlgo, Engine, EngineOptions, Frame, Precision, Session, WinogradTile};
 use ssr_gpu::synthetic::{generate_frame, write_frame_safetensors, write_weights_safetensors, Recipe};
 use ssr_gpu::weights::Weights;
 use ssr_gpu::Error;
@@ -168,6 +168,8 @@ const FP32_BOUNDS: Bounds = Bounds { l2: 2e-5, max: 5e-5, trajectory_m: 3e-6 };
 /// The f16 engine (issue 8): measured on lavapipe ≤ 1.3e-3 L2, ≤ 2.4e-3 max|err|/max|ref|
 /// (token_attention) and ≤ 0.35 mm; asserted at about 3x that.
 const F16_BOUNDS: Bounds = Bounds { l2: 5e-3, max: 7.5e-3, trajectory_m: 1e-3 };
+/// img_feats of an f32 engine, whichever conv algorithm (issue 19): L2 against the float64 golden.
+const IMG_FEATS_FP32_REL: f64 = 1e-5;
 
 /// Compare one output tensor with its golden: the measured errors, or why it fails.
 fn compare(g: &Goldens, frame: &str, name: &str, full: &[f32], bounds: Bounds) -> Result<Errors, String> {
@@ -262,6 +264,37 @@ fn check_frame_within(
     }
     assert!(failures.is_empty(), "{failures:#?}");
     out
+}
+
+/// img_feats of frame 1 through the backbone + FPN alone, with each algorithm of the 3×3 stride-1
+/// convs (implicit GEMM, Winograd F(2×2,3×3), F(4×4,3×3)), within 1e-5 relative of the float64
+/// golden (the fp32 engine's accuracy, issue 19). Three backbones (~170–243 GFLOP each).
+#[test]
+fn seed7_img_feats_every_conv_algo() {
+    use ssr_gpu::graph::Graph;
+    use ssr_gpu::model::backbone::{build_backbone, BackboneWeights};
+    let case = case();
+    let g = Goldens::load();
+    let gpu = common::gpu();
+    let w = Weights::open_unchecked(&case.weights_path()).unwrap();
+    let img = case.frame("frame1").img;
+    let algos = [ConvAlgo::ImplicitGemm, ConvAlgo::Winograd(WinogradTile::F2), ConvAlgo::Winograd(WinogradTile::F4)];
+    let mut failures = Vec::new();
+    for algo in algos {
+        let bw = BackboneWeights::load_with(&gpu.ctx, &w, Precision::F32, algo).unwrap();
+        let mut graph = Graph::new(&gpu.ctx);
+        let x = graph.input("img", &ssr_gpu::engine::IMG_SHAPE, ssr_gpu::tensor::DType::F32);
+        let feats = build_backbone(&mut graph, &bw, x).unwrap();
+        graph.mark_output(feats).unwrap();
+        let (_, out) = common::run(graph, &[("img", &img)]);
+        let (got, want) = g.pair("frame1", "img_feats", &out.tensors["img_feats"]).unwrap();
+        let e = errors(&got, &want);
+        eprintln!("frame1.img_feats with {algo}: {e}");
+        if !(e.l2 <= IMG_FEATS_FP32_REL && e.max < FP32_BOUNDS.max) {
+            failures.push(format!("{algo}: img_feats {e}; bounds {IMG_FEATS_FP32_REL:e} (L2), {:e} (max)", FP32_BOUNDS.max));
+        }
+    }
+    assert!(failures.is_empty(), "{failures:#?}");
 }
 
 /// Frames 1, 2, 3 through one session vs the goldens, with a second session of the same engine

@@ -26,7 +26,7 @@ use naga::valid::{Capabilities, ModuleInfo, ValidationFlags, Validator};
 use naga::{AddressSpace, Module, ShaderStage, StorageAccess};
 
 use ssr_gpu::device::{AdapterClass, DeviceOptions, SimulatedAdapter};
-use ssr_gpu::engine::{CacheDir, Engine, EngineOptions, Precision, DUMP_NAMES};
+use ssr_gpu::engine::{CacheDir, ConvAlgo, Engine, EngineOptions, Precision, WinogradTile, DUMP_NAMES};
 use ssr_gpu::kernels::registry::KernelKey;
 use ssr_gpu::synthetic::{write_weights_safetensors, Recipe};
 
@@ -40,8 +40,18 @@ fn profiles() -> Vec<(&'static str, SimulatedAdapter)> {
 }
 
 /// Engine options that change which kernels are built, besides the adapter.
-fn configurations() -> Vec<(&'static str, Precision)> {
-    vec![("f32", Precision::F32), ("f16", Precision::F16)]
+/// (name in reports, precision, algorithm of the 3×3 stride-1 convs): both precisions with each
+/// conv algorithm (`auto` is Winograd F(4×4,3×3); `implicit-gemm` and `winograd-f2` build other
+/// conv kernels).
+fn configurations() -> Vec<(&'static str, Precision, ConvAlgo)> {
+    vec![
+        ("f32", Precision::F32, ConvAlgo::Auto),
+        ("f16", Precision::F16, ConvAlgo::Auto),
+        ("f32 implicit-gemm", Precision::F32, ConvAlgo::ImplicitGemm),
+        ("f16 implicit-gemm", Precision::F16, ConvAlgo::ImplicitGemm),
+        ("f32 winograd-f2", Precision::F32, ConvAlgo::Winograd(WinogradTile::F2)),
+        ("f16 winograd-f2", Precision::F16, ConvAlgo::Winograd(WinogradTile::F2)),
+    ]
 }
 
 fn case_weights(dir: &Path) -> PathBuf {
@@ -51,12 +61,18 @@ fn case_weights(dir: &Path) -> PathBuf {
     path
 }
 
-fn engine(weights: &Path, sim: &SimulatedAdapter, class: Option<AdapterClass>, precision: Precision) -> Engine {
+fn engine(
+    weights: &Path,
+    sim: &SimulatedAdapter,
+    class: Option<AdapterClass>,
+    (precision, conv_algo): (Precision, ConvAlgo),
+) -> Engine {
     let opts = EngineOptions {
         device: DeviceOptions { simulate: Some(sim.clone()), class, ..Default::default() },
         future_bev: true,
         dumps: DUMP_NAMES.map(String::from).to_vec(),
         precision,
+        conv_algo,
         cache: CacheDir::Off,
         ..Default::default()
     };
@@ -339,7 +355,7 @@ const END: &str = "<!-- end of portability-table -->";
 /// One engine to enumerate: profile, precision, and whether the GPU class is forced on it.
 struct Job {
     profile: usize,
-    config: (&'static str, Precision),
+    config: (&'static str, Precision, ConvAlgo),
     force_gpu: bool,
 }
 
@@ -362,7 +378,7 @@ fn every_kernel_variant_passes_naga_and_its_msl_hlsl_spirv_back_ends() {
     jobs.extend(configurations().into_iter().map(|config| Job { profile: lavapipe, config, force_gpu: true }));
     let listed: Vec<Listed> = par_map(&jobs, |j| {
         let class = j.force_gpu.then_some(AdapterClass::Gpu);
-        let e = engine(&weights, &profiles[j.profile].1, class, j.config.1);
+        let e = engine(&weights, &profiles[j.profile].1, class, (j.config.1, j.config.2));
         (e.context().class, e.kernel_variants(false).unwrap(), e.kernel_variants(true).unwrap())
     });
     let mut seen: HashMap<KernelKey, Seen> = HashMap::new();
