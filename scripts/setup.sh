@@ -30,6 +30,8 @@ need() {  # need PACKAGE [COMMAND-OR-FILE-TEST...]: missing when none of the tes
     for t in "$@"; do eval "$t" >/dev/null 2>&1 && return; done
     missing+=("$pkg")
 }
+# cargo downloads the crates over HTTPS and needs the system's CA certificates (a stock Debian has none)
+need ca-certificates '[ -s /etc/ssl/certs/ca-certificates.crt ]'
 need libvulkan1 'ldconfig -p | grep -q libvulkan.so.1'
 need mesa-vulkan-drivers 'ls /usr/share/vulkan/icd.d/lvp_icd*.json'
 need gcc 'command -v cc'
