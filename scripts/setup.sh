@@ -3,7 +3,8 @@
 #
 #   bash scripts/setup.sh            what building and running the engine needs: Mesa's software
 #                                    Vulkan (lavapipe, used when there is no GPU), a C toolchain,
-#                                    cmake and nasm (the vendored libjpeg-turbo is built from source)
+#                                    cmake and nasm (the vendored libjpeg-turbo is built from source),
+#                                    CA certificates (cargo downloads the crates over HTTPS)
 #   bash scripts/setup.sh --python   also the Python tools: a virtual environment `.venv` at the
 #                                    repository root with tools/requirements.txt (torch, numpy,
 #                                    OpenCV, ...), and `.venv-devkit` with tools/requirements-devkit.txt
@@ -20,6 +21,22 @@ for a in "$@"; do
         *) echo "setup.sh: unknown option $a (use --python)" >&2; exit 2 ;;
     esac
 done
+
+# --- Rust toolchain ----------------------------------------------------------------------------
+# Not installed here: rustup installs it for the user (a distribution's packaged Rust is usually
+# older than wgpu needs: Debian 12 has 1.63).
+rust_needed="$(sed -n 's/^rust-version *= *"\(.*\)"/\1/p' Cargo.toml)"
+if ! command -v cargo >/dev/null || ! command -v rustc >/dev/null; then
+    echo "setup: no Rust toolchain on PATH (cargo, rustc): install Rust $rust_needed or newer with" \
+        "rustup, then open a new shell (or run '. ~/.cargo/env') and re-run" >&2
+    exit 1
+fi
+rust_have="$(rustc --version | cut -d' ' -f2)"
+if ! printf '%s\n%s\n' "$rust_needed" "$rust_have" | sort -V -C; then
+    echo "setup: rustc $rust_have ($(command -v rustc)) is older than the $rust_needed this project" \
+        "needs: update it ('rustup update') or put a newer toolchain first on PATH" >&2
+    exit 1
+fi
 
 # --- system packages --------------------------------------------------------------------------
 missing=()
