@@ -77,20 +77,20 @@ fi
 
 # --- Python tools, in virtual environments -----------------------------------------------------
 # A venv is (re)built when its requirements file changed since it was last installed (stamp file).
-make_venv() {  # make_venv DIR REQUIREMENTS
-    local dir="$1" req="$2" stamp="$1/.requirements.sha256" sum
+make_venv() {  # make_venv DIR REQUIREMENTS DOWNLOAD-SIZE
+    local dir="$1" req="$2" size="$3" stamp="$1/.requirements.sha256" sum
     sum="$(sha256sum "$req" | cut -d' ' -f1)"
     if [ -x "$dir/bin/python" ] && [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$sum" ]; then return; fi
-    echo "setup: creating $dir from $req (the first time this downloads its packages; torch is a few GB)" >&2
+    echo "setup: creating $dir from $req (the first time this downloads $size of wheels)" >&2
     rm -rf "$dir"
     python3 -m venv "$dir"
     "$dir/bin/python" -m pip install -q -r "$req"
     echo "$sum" > "$stamp"
 }
 if [ "$python" = 1 ]; then
-    make_venv .venv tools/requirements.txt
+    make_venv .venv tools/requirements.txt "about 3 GB (torch with its CUDA libraries)"
     if [ -f tools/requirements-devkit.txt ]; then
-        make_venv .venv-devkit tools/requirements-devkit.txt
+        make_venv .venv-devkit tools/requirements-devkit.txt "about 150 MB"
     fi
 fi
 
