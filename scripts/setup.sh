@@ -3,7 +3,8 @@
 #
 #   bash scripts/setup.sh            what building and running the engine needs: Mesa's software
 #                                    Vulkan (lavapipe, used when there is no GPU), a C toolchain,
-#                                    cmake and nasm (the vendored libjpeg-turbo is built from source)
+#                                    cmake and nasm (the vendored libjpeg-turbo is built from source),
+#                                    CA certificates (cargo downloads the crates over HTTPS)
 #   bash scripts/setup.sh --python   also the Python tools: a virtual environment `.venv` at the
 #                                    repository root with tools/requirements.txt (torch, numpy,
 #                                    OpenCV, ...), and `.venv-devkit` with tools/requirements-devkit.txt
@@ -21,6 +22,22 @@ for a in "$@"; do
     esac
 done
 
+# --- Rust toolchain ----------------------------------------------------------------------------
+# Not installed here: rustup installs it for the user (a distribution's packaged Rust is usually
+# older than wgpu needs: Debian 12 has 1.63).
+rust_needed="$(sed -n 's/^rust-version *= *"\(.*\)"/\1/p' Cargo.toml)"
+if ! command -v cargo >/dev/null || ! command -v rustc >/dev/null; then
+    echo "setup: no Rust toolchain on PATH (cargo, rustc): install Rust $rust_needed or newer with" \
+        "rustup, then open a new shell (or run '. ~/.cargo/env') and re-run" >&2
+    exit 1
+fi
+rust_have="$(rustc --version | cut -d' ' -f2)"
+if ! printf '%s\n%s\n' "$rust_needed" "$rust_have" | sort -V -C; then
+    echo "setup: rustc $rust_have ($(command -v rustc)) is older than the $rust_needed this project" \
+        "needs: update it ('rustup update') or put a newer toolchain first on PATH" >&2
+    exit 1
+fi
+
 # --- system packages --------------------------------------------------------------------------
 missing=()
 have_pkg() { dpkg-query -W -f='${Status}' "$1" 2>/dev/null | grep -q 'ok installed'; }
@@ -30,6 +47,8 @@ need() {  # need PACKAGE [COMMAND-OR-FILE-TEST...]: missing when none of the tes
     for t in "$@"; do eval "$t" >/dev/null 2>&1 && return; done
     missing+=("$pkg")
 }
+# cargo downloads the crates over HTTPS and needs the system's CA certificates (a stock Debian has none)
+need ca-certificates '[ -s /etc/ssl/certs/ca-certificates.crt ]'
 need libvulkan1 'ldconfig -p | grep -q libvulkan.so.1'
 need mesa-vulkan-drivers 'ls /usr/share/vulkan/icd.d/lvp_icd*.json'
 need gcc 'command -v cc'
@@ -58,20 +77,20 @@ fi
 
 # --- Python tools, in virtual environments -----------------------------------------------------
 # A venv is (re)built when its requirements file changed since it was last installed (stamp file).
-make_venv() {  # make_venv DIR REQUIREMENTS
-    local dir="$1" req="$2" stamp="$1/.requirements.sha256" sum
+make_venv() {  # make_venv DIR REQUIREMENTS DOWNLOAD-SIZE
+    local dir="$1" req="$2" size="$3" stamp="$1/.requirements.sha256" sum
     sum="$(sha256sum "$req" | cut -d' ' -f1)"
     if [ -x "$dir/bin/python" ] && [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$sum" ]; then return; fi
-    echo "setup: creating $dir from $req (the first time this downloads its packages; torch is a few GB)" >&2
+    echo "setup: creating $dir from $req (the first time this downloads $size of wheels)" >&2
     rm -rf "$dir"
     python3 -m venv "$dir"
     "$dir/bin/python" -m pip install -q -r "$req"
     echo "$sum" > "$stamp"
 }
 if [ "$python" = 1 ]; then
-    make_venv .venv tools/requirements.txt
+    make_venv .venv tools/requirements.txt "about 3 GB (torch with its CUDA libraries)"
     if [ -f tools/requirements-devkit.txt ]; then
-        make_venv .venv-devkit tools/requirements-devkit.txt
+        make_venv .venv-devkit tools/requirements-devkit.txt "about 150 MB"
     fi
 fi
 
