@@ -77,20 +77,29 @@ fi
 
 # --- Python tools, in virtual environments -----------------------------------------------------
 # A venv is (re)built when its requirements file changed since it was last installed (stamp file).
-make_venv() {  # make_venv DIR REQUIREMENTS DOWNLOAD-SIZE
-    local dir="$1" req="$2" size="$3" stamp="$1/.requirements.sha256" sum
+# pip keeps no wheel cache (--no-cache-dir): the cache would double the disk the venv takes. The
+# free space is checked first, so that a full disk is a clear message, not pip's OSError half-way.
+make_venv() {  # make_venv DIR REQUIREMENTS DOWNLOAD-SIZE NEEDED-MIB
+    local dir="$1" req="$2" size="$3" need_mib="$4" stamp="$1/.requirements.sha256" sum free_mib
     sum="$(sha256sum "$req" | cut -d' ' -f1)"
     if [ -x "$dir/bin/python" ] && [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$sum" ]; then return; fi
-    echo "setup: creating $dir from $req (the first time this downloads $size of wheels)" >&2
     rm -rf "$dir"
+    free_mib="$(df -Pm . | awk 'NR==2 {print $4}')"
+    if [ -n "$free_mib" ] && [ "$free_mib" -lt "$need_mib" ]; then
+        echo "setup: $dir needs about $need_mib MiB of free disk (installed size plus the largest wheel" >&2
+        echo "setup: while it unpacks); $(pwd) has $free_mib MiB free. Free some space and re-run." >&2
+        exit 1
+    fi
+    echo "setup: creating $dir from $req (the first time this downloads $size of wheels)" >&2
     python3 -m venv "$dir"
-    "$dir/bin/python" -m pip install -q -r "$req"
+    "$dir/bin/python" -m pip install -q --no-cache-dir -r "$req"
     echo "$sum" > "$stamp"
 }
 if [ "$python" = 1 ]; then
-    make_venv .venv tools/requirements.txt "about 3 GB (torch with its CUDA libraries)"
+    # measured: 5.6 GiB installed, the largest wheel under 1 GiB
+    make_venv .venv tools/requirements.txt "about 3 GB (torch with its CUDA libraries)" 7000
     if [ -f tools/requirements-devkit.txt ]; then
-        make_venv .venv-devkit tools/requirements-devkit.txt "about 150 MB"
+        make_venv .venv-devkit tools/requirements-devkit.txt "about 150 MB" 800
     fi
 fi
 

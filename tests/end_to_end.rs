@@ -291,7 +291,10 @@ fn seed7_img_feats_every_conv_algo() {
         let e = errors(&got, &want);
         eprintln!("frame1.img_feats with {algo}: {e}");
         if !(e.l2 <= IMG_FEATS_FP32_REL && e.max < FP32_BOUNDS.max) {
-            failures.push(format!("{algo}: img_feats {e}; bounds {IMG_FEATS_FP32_REL:e} (L2), {:e} (max)", FP32_BOUNDS.max));
+            failures.push(format!(
+                "{algo}: img_feats {e}; bounds {IMG_FEATS_FP32_REL:e} (L2), {:e} (max)",
+                FP32_BOUNDS.max
+            ));
         }
     }
     assert!(failures.is_empty(), "{failures:#?}");

@@ -43,7 +43,9 @@ fn run_ok(c: &mut Command) -> (String, String) {
 }
 
 /// Tensor name → (dtype, shape, raw bytes).
-fn read_bundle(p: &Path) -> (HashMap<String, (safetensors::Dtype, Vec<usize>, Vec<u8>)>, Option<HashMap<String, String>>) {
+fn read_bundle(
+    p: &Path,
+) -> (HashMap<String, (safetensors::Dtype, Vec<usize>, Vec<u8>)>, Option<HashMap<String, String>>) {
     let bytes = std::fs::read(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
     let (_, meta) = SafeTensors::read_metadata(&bytes).unwrap();
     let st = SafeTensors::deserialize(&bytes).unwrap();
@@ -70,7 +72,11 @@ fn names(dir: &Path) -> Vec<String> {
 }
 
 fn json_traj(v: &Value) -> Vec<f32> {
-    v.as_array().unwrap().iter().flat_map(|p| p.as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32)).collect()
+    v.as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|p| p.as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32))
+        .collect()
 }
 
 #[test]
@@ -142,7 +148,15 @@ fn demo_outputs_are_checked_and_export_then_infer_tensors_reproduces_them_bit_fo
 
     // 3. infer --tensors on the bundles (glob order = scene order) = the demo, bit for bit
     let inferred = tmp.path().join("inferred");
-    run_ok(bin().args(["infer", "--weights"]).arg(&weights).arg("--tensors").args(sorted_files(&exported)).arg("--out").arg(&inferred));
+    run_ok(
+        bin()
+            .args(["infer", "--weights"])
+            .arg(&weights)
+            .arg("--tensors")
+            .args(sorted_files(&exported))
+            .arg("--out")
+            .arg(&inferred),
+    );
     for (name, tok) in want_names.iter().zip(&tokens) {
         let stem = name.trim_end_matches(".safetensors");
         let (a, _) = read_bundle(&inferred.join(format!("{stem}.out.safetensors")));

@@ -30,7 +30,8 @@ fn fnv1a64(bytes: &[u8]) -> u64 {
 /// Compare decoded HWC bytes against one fixture record (shape, checksum, exact rows). Returns a
 /// description of the first difference.
 fn check(record: &Value, bytes: &[u8], shape: &[usize]) -> Result<(), String> {
-    let want_shape: Vec<usize> = record["shape"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as usize).collect();
+    let want_shape: Vec<usize> =
+        record["shape"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as usize).collect();
     if want_shape != shape {
         return Err(format!("shape {shape:?}, OpenCV gives {want_shape:?}"));
     }
@@ -96,7 +97,13 @@ fn every_fixture_jpeg_decodes_bit_identical_to_cv2_imread() {
             Err(m) => failures.push(format!("{file}: {m}")),
         }
     }
-    assert!(failures.is_empty(), "{} of {} fixture images differ from cv2.imread:\n{}", failures.len(), images.len(), failures.join("\n"));
+    assert!(
+        failures.is_empty(),
+        "{} of {} fixture images differ from cv2.imread:\n{}",
+        failures.len(),
+        images.len(),
+        failures.join("\n")
+    );
 }
 
 #[test]

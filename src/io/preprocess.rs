@@ -24,7 +24,6 @@
 //! 5. **HWC → CHW**: the result per camera is f32 [3, 384, 640]; a frame stacks the 6 cameras in
 //!    [`CAMERA_NAMES`](super::scene::CAMERA_NAMES) order into [6, 3, 384, 640].
 
-
 use image::RgbImage;
 
 use super::scene::{flatten4, Mat4, Scene, SceneFrame, CAMERA_NAMES};
