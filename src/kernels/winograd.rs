@@ -518,7 +518,8 @@ pub fn conv3x3(
 mod tests {
     use super::*;
 
-    /// Y = Aᵀ[(G g Gᵀ) ⊙ (Bᵀ d B)]A equals the direct 3×3 correlation of d with g (f64).
+    /// Y = Aᵀ[(G g Gᵀ) ⊙ (Bᵀ d B)]A equals the direct 3×3 correlation of d with g (f64 but for
+    /// U's f32 storage).
     #[test]
     fn transforms_compute_the_correlation() {
         for tile in [WinogradTile::F2, WinogradTile::F4] {
@@ -538,15 +539,19 @@ mod tests {
             }
             for oy in 0..m {
                 for ox in 0..m {
-                    let got: f64 = (0..a)
+                    let terms: Vec<f64> = (0..a)
                         .flat_map(|i| (0..a).map(move |j| (i, j)))
                         .map(|(i, j)| at.at(oy, i) * (u[i * a + j] as f64 * v[i * a + j]) * at.at(ox, j))
-                        .sum();
+                        .collect();
+                    let got: f64 = terms.iter().sum();
+                    // U is stored as f32 (F(4×4)'s G has 1/6, 1/12, 1/24): each term carries up to
+                    // half an f32 ulp of relative error, the rest is exact in f64.
+                    let tol = f32::EPSILON as f64 * terms.iter().map(|t| t.abs()).sum::<f64>() + 1e-12;
                     let want: f64 = (0..3)
                         .flat_map(|ky| (0..3).map(move |kx| (ky, kx)))
                         .map(|(ky, kx)| d[(oy + ky) * a + ox + kx] * gk[ky * 3 + kx] as f64)
                         .sum();
-                    assert!((got - want).abs() < 1e-9, "{tile:?} ({oy},{ox}): {got} vs {want}");
+                    assert!((got - want).abs() <= tol, "{tile:?} ({oy},{ox}): {got} vs {want} (tolerance {tol:e})");
                 }
             }
         }
