@@ -18,7 +18,8 @@ cargo build --release --locked
 # The C++ embedding example against the release libssr_gpu.so and libssr_gpu.a, as README builds it
 # (tests/capi.rs builds it again against the test build's library and runs it on frames).
 make -C examples/c all static BUILD="$(mktemp -d)"
-cargo test --locked
+# --no-fail-fast: one failing test binary does not hide the results of the others.
+cargo test --locked --no-fail-fast
 # The main job on the bundled scene (3 full frames, synthetic weights), as README's demo command.
 ./target/release/ssr-gpu demo --quiet --out "$(mktemp -d)/demo" > /dev/null
 # A short benchmark run: the per-stage table must come out on this adapter.
