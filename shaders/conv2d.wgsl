@@ -12,7 +12,8 @@
 // out = ReLU(bn3(conv3(x)) + shortcut)).
 //
 // Header constants: BM, BN, BK, TM, TN (tiles as in matmul.wgsl), KH, KW, STRIDE, PAD,
-// INPUT_NCHW, OUTPUT_NCHW, HAS_BIAS, HAS_RESIDUAL, ACT (KH, KW, STRIDE: u32; PAD: i32).
+// INPUT_NCHW, OUTPUT_NCHW, HAS_BIAS, HAS_RESIDUAL, ACT (KH, KW, STRIDE: u32; PAD: i32), VEC4_OUT
+// (NHWC output, C_out % 4 == 0: y and the residual stored as vec4).
 // Header aliases: the storage element types X_T (input), W_T (weight), R_T (residual), Y_T
 // (output), each f32 or f16. Loads convert to f32: the tiles, the accumulation and the epilogue
 // are f32 whatever the storage (f16 storage halves the traffic without f16 rounding in the sums).
@@ -43,8 +44,15 @@ struct Params {
 @group(0) @binding(1) var<storage, read> x: array<X_T>;
 @group(0) @binding(2) var<storage, read> wt: array<W_T>;
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
+//!if VEC4_OUT
+// NHWC output with C_out % 4 == 0: y and the residual as vec4 elements, one store per 4 channels
+// (every per-lane buffer access is a loop over the SIMD lanes on a CPU rasteriser).
+@group(0) @binding(4) var<storage, read> residual: array<vec4<R_T>>;
+@group(0) @binding(5) var<storage, read_write> y: array<vec4<Y_T>>;
+//!else
 @group(0) @binding(4) var<storage, read> residual: array<R_T>;
 @group(0) @binding(5) var<storage, read_write> y: array<Y_T>;
+//!endif
 
 const WG_X: u32 = BN / TN;
 const WG_Y: u32 = BM / TM;
@@ -135,6 +143,22 @@ fn main(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wg:
     //!gen acc_store
 }
 
+//!if VEC4_OUT
+// Epilogue of output channels col..col+3 of pixel r (col % 4 == 0: all in range or none).
+fn store4(r: u32, col: u32, acc: vec4<f32>, b: vec4<f32>) {
+    if (r < p.m && col < p.n) {
+        var v = acc;
+        if (HAS_BIAS) {
+            v += b;
+        }
+        let o = (r * p.n + col) / 4u;
+        if (HAS_RESIDUAL) {
+            v += vec4<f32>(residual[o]);
+        }
+        y[o] = vec4<Y_T>(vec4<f32>(activate(v.x, ACT), activate(v.y, ACT), activate(v.z, ACT), activate(v.w, ACT)));
+    }
+}
+//!else
 // Epilogue of one output element: bias, residual, activation, layout, bounds.
 fn store1(r: u32, col: u32, acc: f32, b: f32) {
     if (r < p.m && col < p.n) {
@@ -160,3 +184,4 @@ fn store4(r: u32, col: u32, v: vec4<f32>, b: vec4<f32>) {
     store1(r, col + 2u, v.z, b.z);
     store1(r, col + 3u, v.w, b.w);
 }
+//!endif

@@ -1,12 +1,15 @@
 // Tiled matrix multiply with a fused epilogue:
 //   C[b] = act(A[b] · op(B[b]) + bias) + residual[b]
+//   (with RESIDUAL_BEFORE_ACT: act(A[b] · op(B[b]) + bias + residual[b]), the conv epilogue of a
+//   1×1 convolution run as a GEMM)
 // A: [M, K] row-major. B: [K, N] (B_TRANSPOSED = false) or [N, K] (true: nn.Linear weights as
 // stored). bias: [N]. residual and C: [M, N]. Batches along workgroup z with element strides.
 //
 // Each invocation computes a TM x TN block; the workgroup a BM x BN tile, stepping K by BK through
 // workgroup memory. The header supplies BM, BN, BK, TM, TN, B_TRANSPOSED, HAS_BIAS, HAS_RESIDUAL,
-// ACT, and the storage element types A_T, B_T, R_T (residual), C_T as aliases (f32 or f16). Loads
-// convert to f32: tiles, accumulation and epilogue are f32 whatever the storage. Bias is f32.
+// RESIDUAL_BEFORE_ACT, ACT, VEC4_OUT (N % 4 == 0: C and the residual stored as vec4), and the storage element types
+// A_T, B_T, R_T (residual), C_T as aliases (f32 or f16). Loads convert to f32: tiles,
+// accumulation and epilogue are f32 whatever the storage. Bias is f32.
 // Big per-invocation blocks suit CPU rasterisers (one invocation = one SIMD lane); GPUs get
 // smaller blocks and more invocations. Any M, N, K: tiles are zero-filled past the edges and the
 // epilogue stores only in-range elements.
@@ -29,8 +32,15 @@ struct Params {
 @group(0) @binding(1) var<storage, read> a: array<A_T>;
 @group(0) @binding(2) var<storage, read> b: array<B_T>;
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
+//!if VEC4_OUT
+// N % 4 == 0: C and the residual as vec4 elements, one store per 4 columns (every per-lane buffer
+// access is a loop over the SIMD lanes on a CPU rasteriser; on GPUs, wider transactions).
+@group(0) @binding(4) var<storage, read> residual: array<vec4<R_T>>;
+@group(0) @binding(5) var<storage, read_write> c: array<vec4<C_T>>;
+//!else
 @group(0) @binding(4) var<storage, read> residual: array<R_T>;
 @group(0) @binding(5) var<storage, read_write> c: array<C_T>;
+//!endif
 
 const WG_X: u32 = BN / TN;
 const WG_Y: u32 = BM / TM;
@@ -111,6 +121,26 @@ fn load_b_elem(e: u32, col0: u32, k0: u32, b_base: u32) {
     b_tile[idx / 4u][idx % 4u] = v;
 }
 
+//!if VEC4_OUT
+// Epilogue of 4 output columns col..col+3 (col % 4 == 0, so all four are in range or none).
+fn store4(base: u32, r: u32, col: u32, x: vec4<f32>, b: vec4<f32>) {
+    if (r < p.m && col < p.n) {
+        var v = x;
+        if (HAS_BIAS) {
+            v += b;
+        }
+        let o = (base + r * p.n + col) / 4u;
+        if (HAS_RESIDUAL && RESIDUAL_BEFORE_ACT) {
+            v += vec4<f32>(residual[o]);
+        }
+        v = vec4<f32>(activate(v.x, ACT), activate(v.y, ACT), activate(v.z, ACT), activate(v.w, ACT));
+        if (HAS_RESIDUAL && !RESIDUAL_BEFORE_ACT) {
+            v += vec4<f32>(residual[o]);
+        }
+        c[o] = vec4<C_T>(v);
+    }
+}
+//!else
 // Epilogue of one output element: bias, activation, residual, bounds.
 fn store1(base: u32, r: u32, col: u32, x: f32, b: f32) {
     if (r < p.m && col < p.n) {
@@ -118,9 +148,12 @@ fn store1(base: u32, r: u32, col: u32, x: f32, b: f32) {
         if (HAS_BIAS) {
             v += b;
         }
-        v = activate(v, ACT);
         let o = base + r * p.n + col;
-        if (HAS_RESIDUAL) {
+        if (HAS_RESIDUAL && RESIDUAL_BEFORE_ACT) {
+            v += f32(residual[o]);
+        }
+        v = activate(v, ACT);
+        if (HAS_RESIDUAL && !RESIDUAL_BEFORE_ACT) {
             v += f32(residual[o]);
         }
         c[o] = C_T(v);
@@ -133,3 +166,4 @@ fn store4(base: u32, r: u32, col: u32, v: vec4<f32>, b: vec4<f32>) {
     store1(base, r, col + 2u, v.z, b.z);
     store1(base, r, col + 3u, v.w, b.w);
 }
+//!endif

@@ -128,6 +128,7 @@ fn shader_compile_error_is_typed() {
             Define::Bool("HAS_BIAS", false),
             Define::Bool("HAS_RESIDUAL", false),
             Define::U32("ACT", 0),
+            Define::Bool("VEC4_OUT", false),
         ],
     )
     .with_generated("acc_decl", String::new())

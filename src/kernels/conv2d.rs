@@ -13,7 +13,7 @@
 use crate::device::AdapterClass;
 use crate::error::{Error, Result};
 use crate::graph::{Access, Binding, Dispatch, Graph, Params, TensorId};
-use crate::kernels::matmul::{register_tile_code, tile_load_calls, Activation, Tiles};
+use crate::kernels::matmul::{conv1x1_into, register_tile_code, tile_load_calls, Activation, Tiles};
 use crate::kernels::registry::{Define, KernelKey};
 use crate::kernels::winograd::{self, WinogradTile};
 use crate::tensor::DType;
@@ -247,6 +247,16 @@ pub fn conv2d(
     let tiles = opts.tiles.unwrap_or_else(|| g.tiles.conv(cout, opts.kh, opts.kw));
     validate_tiles(&tiles).map_err(|e| Error::Graph(format!("{label}: {e}")))?;
 
+    // A 1×1 stride-1 conv from and to NHWC is a plain GEMM of the map [M, C_in] with the weight
+    // [C_out, C_in]: the matmul kernel runs it without the im2col address arithmetic (~20 % less
+    // CPU on lavapipe at layer1's 256→64, docs/perf.md), with the conv epilogue.
+    let plain_gemm = opts.kh == 1 && opts.kw == 1 && opts.stride == 1 && opts.pad == 0;
+    if plain_gemm && x.layout == Layout::Nhwc && opts.output == Layout::Nhwc && k <= opts.max_k_per_dispatch {
+        let y = g.tensor(label, &out_shape, opts.out_dtype);
+        conv1x1_into(g, label, x.id, w, bias, residual, y, opts.act, tiles)?;
+        return Ok(FeatureMap { id: y, n: x.n, h: ho, w: wo, c: cout, layout: opts.output });
+    }
+
     // K split (see MAX_K_PER_DISPATCH): chunk boundaries on multiples of BK.
     let bk = tiles.bk as usize;
     let chunks = k.div_ceil(opts.max_k_per_dispatch.max(bk));
@@ -269,6 +279,7 @@ pub fn conv2d(
             Define::I32("PAD", opts.pad as i32),
             Define::Bool("INPUT_NCHW", x.layout == Layout::Nchw),
             Define::Bool("OUTPUT_NCHW", opts.output == Layout::Nchw),
+            Define::Bool("VEC4_OUT", opts.output == Layout::Nhwc && cout % 4 == 0),
             Define::Bool("HAS_BIAS", last && bias.is_some()),
             Define::Bool("HAS_RESIDUAL", prev.is_some()),
             Define::U32("ACT", if last { opts.act.code() } else { Activation::None.code() }),

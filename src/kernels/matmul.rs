@@ -230,7 +230,7 @@ pub fn matmul_to(
         }
     }
     let c = g.tensor(label, &out_shape, out);
-    matmul_into(g, label, a, b, bias, residual, c, opts, (batch, m, n, k, b_batched))?;
+    matmul_into(g, label, a, b, bias, residual, c, opts, (batch, m, n, k, b_batched), Epilogue::ResidualAfterAct)?;
     Ok(c)
 }
 
@@ -273,8 +273,37 @@ pub fn linear_residual(
     }
     let y = g.tensor(label, &out_shape, DType::F32);
     let opts = MatmulOptions { b_layout: BLayout::NK, act, tiles: None };
-    matmul_into(g, label, x, w, bias, residual, y, opts, (1, m, n, k, false))?;
+    matmul_into(g, label, x, w, bias, residual, y, opts, (1, m, n, k, false), Epilogue::ResidualAfterAct)?;
     Ok(y)
+}
+
+/// Where the residual joins in the epilogue.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Epilogue {
+    /// `act(acc + bias) + residual` (the matmul / linear semantics).
+    ResidualAfterAct,
+    /// `act(acc + bias + residual)` (the convolution semantics: ResNet's ReLU after the shortcut).
+    ResidualBeforeAct,
+}
+
+/// A 1×1 stride-1 convolution of an NHWC map `a` `[M, C_in]` with weight `w` `[C_out, C_in]`
+/// into `c` `[M, C_out]` as a GEMM with the conv epilogue `act(a·wᵀ + bias + residual)`
+/// ([`crate::kernels::conv2d::conv2d`] routes such convs here: no im2col address arithmetic).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn conv1x1_into(
+    g: &mut Graph,
+    label: &str,
+    a: TensorId,
+    w: TensorId,
+    bias: Option<TensorId>,
+    residual: Option<TensorId>,
+    c: TensorId,
+    act: Activation,
+    tiles: Tiles,
+) -> Result<()> {
+    let (m, k, n) = (g.shape(a)[0], g.shape(a)[1], g.shape(w)[0]);
+    let opts = MatmulOptions { b_layout: BLayout::NK, act, tiles: Some(tiles) };
+    matmul_into(g, label, a, w, bias, residual, c, opts, (1, m, n, k, false), Epilogue::ResidualBeforeAct)
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -288,6 +317,7 @@ fn matmul_into(
     c: TensorId,
     opts: MatmulOptions,
     (batch, m, n, k, b_batched): (usize, usize, usize, usize, bool),
+    epilogue: Epilogue,
 ) -> Result<()> {
     if let Some(bias) = bias {
         if g.shape(bias) != [n] || g.dtype(bias) != DType::F32 {
@@ -305,7 +335,9 @@ fn matmul_into(
         Define::Bool("B_TRANSPOSED", opts.b_layout == BLayout::NK),
         Define::Bool("HAS_BIAS", bias.is_some()),
         Define::Bool("HAS_RESIDUAL", residual.is_some()),
+        Define::Bool("RESIDUAL_BEFORE_ACT", epilogue == Epilogue::ResidualBeforeAct),
         Define::U32("ACT", opts.act.code()),
+        Define::Bool("VEC4_OUT", n % 4 == 0),
         Define::Type("A_T", g.dtype(a)),
         Define::Type("B_T", g.dtype(b)),
         Define::Type("R_T", residual.map_or(DType::F32, |r| g.dtype(r))),

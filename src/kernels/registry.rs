@@ -117,6 +117,17 @@ impl KernelKey {
         format!("{}/{}[{}]{}", self.shader, self.entry, d.join(","), if self.f16 { "+f16" } else { "" })
     }
 
+    /// The value of Bool define `name` (what `//!if name` tests).
+    fn bool_define(&self, name: &str) -> Result<bool> {
+        self.defines
+            .iter()
+            .find_map(|d| match d {
+                Define::Bool(n, v) if *n == name => Some(*v),
+                _ => None,
+            })
+            .ok_or_else(|| Error::Graph(format!("{}: '//!if {name}' needs a Bool define {name}", self.label())))
+    }
+
     /// The full WGSL text of this variant: header then the file.
     pub fn source(&self) -> Result<String> {
         let body =
@@ -132,9 +143,30 @@ impl KernelKey {
             }
             let _ = writeln!(s, "{}", d.wgsl());
         }
-        // `//!include NAME` pulls in a shared snippet (e.g. the activation functions).
+        // `//!include NAME` pulls in a shared snippet (e.g. the activation functions);
+        // `//!if FLAG` / `//!else` / `//!endif` keep or drop lines by a Bool define of the variant
+        // (for what a const cannot choose: a binding's element type, say vec4 or scalar).
+        let mut active: Vec<bool> = Vec::new();
+        let on = |active: &[bool]| active.last().copied().unwrap_or(true);
         for line in body.lines() {
-            if let Some(name) = line.trim().strip_prefix("//!gen ") {
+            let t = line.trim();
+            if let Some(flag) = t.strip_prefix("//!if ") {
+                let v = self.bool_define(flag.trim())?;
+                active.push(on(&active) && v);
+                continue;
+            }
+            if t == "//!else" || t == "//!endif" {
+                let top =
+                    active.pop().ok_or_else(|| Error::Graph(format!("{}: '{t}' without '//!if'", self.label())))?;
+                if t == "//!else" {
+                    active.push(on(&active) && !top);
+                }
+                continue;
+            }
+            if !on(&active) {
+                continue;
+            }
+            if let Some(name) = t.strip_prefix("//!gen ") {
                 let name = name.trim();
                 let code =
                     self.generated.iter().find(|(n, _)| *n == name).ok_or_else(|| {
@@ -144,7 +176,7 @@ impl KernelKey {
                 s.push('\n');
                 continue;
             }
-            match line.trim().strip_prefix("//!include ") {
+            match t.strip_prefix("//!include ") {
                 Some(inc) => {
                     let inc = inc.trim();
                     let src = shader_source(inc)
@@ -154,6 +186,9 @@ impl KernelKey {
                 None => s.push_str(line),
             }
             s.push('\n');
+        }
+        if !active.is_empty() {
+            return Err(Error::Graph(format!("{}: '//!if' without '//!endif'", self.label())));
         }
         Ok(s)
     }
@@ -318,4 +353,33 @@ impl KernelRegistry {
 
 fn poisoned() -> Error {
     Error::Graph("kernel registry lock poisoned".into())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn matmul_key(vec4: Option<bool>) -> KernelKey {
+        let mut d = vec![Define::U32("BM", 64)];
+        d.extend(vec4.map(|v| Define::Bool("VEC4_OUT", v)));
+        ["acc_decl", "tile_loads", "acc_step", "acc_store"]
+            .into_iter()
+            .fold(KernelKey::new("matmul", "main", d), |k, g| k.with_generated(g, String::new()))
+    }
+
+    /// `//!if` keeps the branch its Bool define selects (and only that one); a missing define is an
+    /// error naming it.
+    #[test]
+    fn conditional_blocks_follow_their_define() {
+        let vec4 = matmul_key(Some(true)).source().unwrap();
+        assert!(vec4.contains("var<storage, read_write> c: array<vec4<C_T>>;"), "{vec4}");
+        assert!(!vec4.contains("var<storage, read_write> c: array<C_T>;"));
+        assert!(!vec4.contains("//!"));
+        let scalar = matmul_key(Some(false)).source().unwrap();
+        assert!(scalar.contains("var<storage, read_write> c: array<C_T>;"));
+        assert!(!scalar.contains("array<vec4<C_T>>"));
+        assert!(scalar.contains("fn store1("));
+        let e = matmul_key(None).source().unwrap_err().to_string();
+        assert!(e.contains("VEC4_OUT"), "{e}");
+    }
 }

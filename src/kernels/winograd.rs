@@ -325,46 +325,6 @@ fn output_transform_code(tile: WinogradTile) -> (String, u64) {
     (s, 4 * ops)
 }
 
-/// Residual and output bindings of the output transform, with `load_r` and `store_y` (`//!gen io`):
-/// vec4 elements in NHWC, scalars in NCHW (where a channel group's 4 values are H·W apart).
-fn output_io_code(nchw: bool) -> String {
-    if nchw {
-        "@group(0) @binding(3) var<storage, read> residual: array<R_T>;
-@group(0) @binding(4) var<storage, read_write> y: array<Y_T>;
-
-// Element (img, pix, 4·cg + l) of an NCHW map sits at (img·C + 4·cg + l)·HW + pix.
-fn load_r(img: u32, pix: u32, cg: u32) -> vec4<f32> {
-    let o = (img * p.cout + 4u * cg) * p.ho * p.wo + pix;
-    let hw = p.ho * p.wo;
-    return vec4<f32>(f32(residual[o]), f32(residual[o + hw]), f32(residual[o + 2u * hw]), f32(residual[o + 3u * hw]));
-}
-
-fn store_y(img: u32, pix: u32, cg: u32, v: vec4<f32>) {
-    let o = (img * p.cout + 4u * cg) * p.ho * p.wo + pix;
-    let hw = p.ho * p.wo;
-    y[o] = Y_T(v.x);
-    y[o + hw] = Y_T(v.y);
-    y[o + 2u * hw] = Y_T(v.z);
-    y[o + 3u * hw] = Y_T(v.w);
-}
-"
-        .into()
-    } else {
-        "@group(0) @binding(3) var<storage, read> residual: array<vec4<R_T>>;
-@group(0) @binding(4) var<storage, read_write> y: array<vec4<Y_T>>;
-
-fn load_r(img: u32, pix: u32, cg: u32) -> vec4<f32> {
-    return vec4<f32>(residual[(img * p.ho * p.wo + pix) * p.c4 + cg]);
-}
-
-fn store_y(img: u32, pix: u32, cg: u32, v: vec4<f32>) {
-    y[(img * p.ho * p.wo + pix) * p.c4 + cg] = vec4<Y_T>(v);
-}
-"
-        .into()
-    }
-}
-
 /// Invocations per workgroup of the transforms (one per tile and channel group).
 fn transform_wg(class: AdapterClass) -> u32 {
     match class {
@@ -488,13 +448,12 @@ pub fn conv3x3(
         Define::Bool("HAS_BIAS", bias.is_some()),
         Define::Bool("HAS_RESIDUAL", residual.is_some()),
         Define::U32("ACT", opts.act.code()),
+        Define::Bool("OUTPUT_NCHW", opts.output == Layout::Nchw),
         Define::Type("M_T", inter),
         Define::Type("R_T", res_dtype),
         Define::Type("Y_T", opts.out_dtype),
     ];
-    let key = KernelKey::new("winograd_output", "main", defines)
-        .with_generated("io", output_io_code(opts.output == Layout::Nchw))
-        .with_generated("transform", code);
+    let key = KernelKey::new("winograd_output", "main", defines).with_generated("transform", code);
     let params = Params::new().usize(ho).usize(wo).usize(cout / 4).usize(cout).usize(th).usize(tw).usize(tiles).build();
     let ph = g.placeholder();
     let bindings = vec![
