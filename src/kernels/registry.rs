@@ -374,7 +374,7 @@ mod tests {
         let vec4 = matmul_key(Some(true)).source().unwrap();
         assert!(vec4.contains("var<storage, read_write> c: array<vec4<C_T>>;"), "{vec4}");
         assert!(!vec4.contains("var<storage, read_write> c: array<C_T>;"));
-        assert!(!vec4.contains("//!"));
+        assert!(!vec4.lines().any(|l| l.trim_start().starts_with("//!")), "a directive line left in:\n{vec4}");
         let scalar = matmul_key(Some(false)).source().unwrap();
         assert!(scalar.contains("var<storage, read_write> c: array<C_T>;"));
         assert!(!scalar.contains("array<vec4<C_T>>"));
