@@ -62,9 +62,9 @@ def test_can_bus_matches_the_reference_generator():
     from reference.generator import make_can_bus
     pos, yaw = (611.835, 1642.291, 0.0), 4.3
     want = make_can_bus(pos, yaw)
-    got = ex.assemble_can_bus(want, pos, want[3:7])
-    # the generator's synthetic vector carries (w, x, y, z) in 3–6; the model input has w four times
-    assert got[3:7] == [want[3]] * 4
+    # the exporter gets the ego pose's rotation (w, x, y, z); both write its w four times in 3–6
+    got = ex.assemble_can_bus(want, pos, quat_z(yaw))
+    assert got[3:7] == want[3:7] == [math.cos(yaw / 2)] * 4
     assert got[:3] + got[7:] == pytest.approx(want[:3] + want[7:], abs=1e-9)
 
 

@@ -87,10 +87,12 @@ def test_frames_are_plausible():
     step = np.hypot(*(c2[:2] - c1[:2]))
     assert 2.0 < step < 3.0 and 0 < c2[17] - c1[17] < 5
     for c in (c1, c2, c3):
-        w, x, y, z = c[3:7]
-        assert abs(w * w + x * x + y * y + z * z - 1) < 1e-12
+        # slots 3-6: the rotation's w four times, as the original's get_data_info leaves them
+        w = c[3]
+        assert list(c[3:7]) == [w] * 4 and -1 <= w <= 1
         assert abs(math.degrees(c[16]) - c[17]) < 1e-9 and 0 <= c[17] < 360
-        assert abs(math.atan2(2 * w * z, 1 - 2 * z * z) % (2 * math.pi) - c[16]) < 1e-9
+        # w = cos(yaw/2) of a rotation about z, with yaw in [0, 2pi)
+        assert abs(math.cos(c[16] / 2) - w) < 1e-12
     # every camera sees part of the BEV grid, and the front camera projects the point 10 m
     # ahead of the car near the image centre
     l2i = np.array(frs[0]["lidar2img"])
