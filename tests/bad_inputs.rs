@@ -11,6 +11,8 @@
 //!
 //! No GPU work except where a subprocess opens a device.
 
+mod common;
+
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -19,6 +21,8 @@ use ssr_gpu::io::atomic::{write_atomic, AtomicFile};
 use ssr_gpu::io::frame_bundle::{read_frame_bundle, write_frame_bundle};
 use ssr_gpu::weights::{encode_f32, write_safetensors, Dtype};
 use ssr_gpu::Error;
+
+use common::listing;
 
 fn good_frame() -> Frame {
     let n: usize = IMG_SHAPE.iter().product();
@@ -169,15 +173,6 @@ fn frame_bundle_errors_name_the_file_and_the_tensor() {
     }
     tried += 2;
     eprintln!("{tried} bad frame bundles rejected");
-}
-
-fn listing(dir: &Path) -> Vec<String> {
-    let mut v: Vec<String> = match std::fs::read_dir(dir) {
-        Ok(rd) => rd.map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect(),
-        Err(_) => Vec::new(),
-    };
-    v.sort();
-    v
 }
 
 #[test]

@@ -11,6 +11,8 @@
 //!
 //! The first test runs 6 full frames (~3 min on lavapipe); the others need no GPU.
 
+mod common;
+
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -168,26 +170,10 @@ fn demo_outputs_are_checked_and_export_then_infer_tensors_reproduces_them_bit_fo
     eprintln!("export + infer --tensors = infer --scene bit for bit on 3 frames");
 }
 
-/// A copy of the demo scene in `dir` with image paths made absolute, edited by `edit`.
-fn demo_copy(dir: &Path, edit: impl FnOnce(&mut Value, &Path)) -> PathBuf {
-    let src = repo().join("assets/demo_scene");
-    let mut v: Value = serde_json::from_str(&std::fs::read_to_string(src.join("scene.json")).unwrap()).unwrap();
-    for f in v["frames"].as_array_mut().unwrap() {
-        for cam in f["cameras"].as_array_mut().unwrap() {
-            cam["image"] = Value::from(src.join(cam["image"].as_str().unwrap()).to_str().unwrap());
-        }
-    }
-    let sd = dir.join("scene");
-    std::fs::create_dir_all(&sd).unwrap();
-    edit(&mut v, &sd);
-    std::fs::write(sd.join("scene.json"), v.to_string()).unwrap();
-    sd
-}
-
 #[test]
 fn export_with_a_broken_image_in_frame_2_fails_naming_it_and_leaves_out_as_it_was() {
     let tmp = tempfile::tempdir().unwrap();
-    let scene = demo_copy(tmp.path(), |v, sd| {
+    let scene = common::demo_scene_copy(tmp.path(), |v, sd| {
         // frame index 1, camera CAM_BACK (index 3): a truncated JPEG
         let cam = &mut v["frames"][1]["cameras"][3];
         let good = std::fs::read(cam["image"].as_str().unwrap()).unwrap();
@@ -212,7 +198,7 @@ fn export_with_a_broken_image_in_frame_2_fails_naming_it_and_leaves_out_as_it_wa
 #[test]
 fn export_warns_when_can_bus_rotation_slots_are_not_w_w_w_w() {
     let tmp = tempfile::tempdir().unwrap();
-    let scene = demo_copy(tmp.path(), |v, _| {
+    let scene = common::demo_scene_copy(tmp.path(), |v, _| {
         let frames = v["frames"].as_array_mut().unwrap();
         frames.truncate(2);
         // frame 1 as (w, x, y, z): what exporters that ignore the original's quirk write

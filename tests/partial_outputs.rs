@@ -22,28 +22,22 @@
 //! Cost: 2 full frames (one per `infer` run) and 2 engine builds, in subprocesses.
 #![cfg(unix)]
 
+mod common;
+
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::sync::OnceLock;
 
-use serde_json::{json, Value};
+use serde_json::json;
 use ssr_gpu::engine::{Frame, Outputs, IMG_SHAPE};
 use ssr_gpu::io::atomic::{write_atomic, AtomicFile};
 use ssr_gpu::io::frame_bundle::{write_frame_bundle, write_output_bundle};
 
+use common::listing;
+
 fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
-/// Every name in `dir`, hidden ones included, sorted (empty when `dir` does not exist).
-fn listing(dir: &Path) -> Vec<String> {
-    let mut v: Vec<String> = match std::fs::read_dir(dir) {
-        Ok(rd) => rd.map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect(),
-        Err(_) => Vec::new(),
-    };
-    v.sort();
-    v
 }
 
 /// `program args…` under a file-size limit of `kib` KiB, SIGXFSZ ignored (so that the write past
@@ -157,29 +151,23 @@ fn write_past_the_limit(dir: &Path) {
     eprintln!("{failed} writes failed past the limit, each leaving nothing behind");
 }
 
+/// `c` (the CLI, plain or under a limit) with `infer --quiet --png` of `scene` into `out`.
+fn infer_scene_png<'a>(c: &'a mut Command, scene: &Path, out: &Path) -> &'a mut Command {
+    c.args(["infer", "--quiet", "--png", "--weights"]).arg(weights()).arg("--scene").arg(scene).arg("--out").arg(out)
+}
+
 /// The demo scene's first `n` frames in a new scene directory (image paths made absolute), with
 /// the JPEG of `broken` = (frame, camera) replaced by its first half.
 fn demo_scene(dir: &Path, n: usize, broken: Option<(usize, usize)>) -> PathBuf {
-    let src = repo().join("assets/demo_scene");
-    let mut v: Value = serde_json::from_str(&std::fs::read_to_string(src.join("scene.json")).unwrap()).unwrap();
-    v["frames"].as_array_mut().unwrap().truncate(n);
-    let sd = dir.join("scene");
-    std::fs::create_dir_all(&sd).unwrap();
-    for (fi, f) in v["frames"].as_array_mut().unwrap().iter_mut().enumerate() {
-        for (ci, cam) in f["cameras"].as_array_mut().unwrap().iter_mut().enumerate() {
-            let p = src.join(cam["image"].as_str().unwrap());
-            if broken == Some((fi, ci)) {
-                let bytes = std::fs::read(&p).unwrap();
-                let cut = sd.join("truncated.jpg");
-                std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
-                cam["image"] = json!("truncated.jpg");
-            } else {
-                cam["image"] = json!(p.to_str().unwrap());
-            }
+    common::demo_scene_copy(dir, |v, sd| {
+        v["frames"].as_array_mut().unwrap().truncate(n);
+        if let Some((fi, ci)) = broken {
+            let cam = &mut v["frames"][fi]["cameras"][ci];
+            let bytes = std::fs::read(cam["image"].as_str().unwrap()).unwrap();
+            std::fs::write(sd.join("truncated.jpg"), &bytes[..bytes.len() / 2]).unwrap();
+            cam["image"] = json!("truncated.jpg");
         }
-    }
-    std::fs::write(sd.join("scene.json"), v.to_string()).unwrap();
-    sd
+    })
 }
 
 /// The synthetic seed-7 weights, written once per test binary.
@@ -237,16 +225,8 @@ fn infer_scene_whose_output_write_fails_leaves_nothing() {
         }
     }
     let cache_before = listing(&cache);
-    let o = limited(1024, &cli())
-        .args(["infer", "--quiet", "--png", "--weights"])
-        .arg(weights())
-        .arg("--scene")
-        .arg(&scene)
-        .arg("--out")
-        .arg(&out)
-        .env("SSR_GPU_CACHE_DIR", &cache)
-        .output()
-        .unwrap();
+    let o =
+        infer_scene_png(&mut limited(1024, &cli()), &scene, &out).env("SSR_GPU_CACHE_DIR", &cache).output().unwrap();
     let err = stderr_of(&o);
     eprintln!("{err}");
     assert_eq!(o.status.code(), Some(1), "{err}");
@@ -265,15 +245,7 @@ fn infer_scene_with_a_broken_frame_2_keeps_only_frame_1() {
     let tmp = tempfile::tempdir().unwrap();
     let scene = demo_scene(tmp.path(), 2, Some((1, 4)));
     let out = tmp.path().join("out");
-    let o = Command::new(cli())
-        .args(["infer", "--quiet", "--png", "--weights"])
-        .arg(weights())
-        .arg("--scene")
-        .arg(&scene)
-        .arg("--out")
-        .arg(&out)
-        .output()
-        .unwrap();
+    let o = infer_scene_png(&mut Command::new(cli()), &scene, &out).output().unwrap();
     let err = stderr_of(&o);
     assert_eq!(o.status.code(), Some(1), "{err}");
     for part in ["frame 1", "demo-sample-0002", "CAM_BACK_LEFT", "truncated.jpg"] {

@@ -2,6 +2,7 @@
 //! and the error measures every comparison uses (NaN never passes).
 #![allow(dead_code)]
 
+use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use ssr_gpu::graph::{Graph, Plan, RunOutputs};
@@ -139,4 +140,33 @@ pub fn as_stored(v: &[f32], dtype: ssr_gpu::tensor::DType) -> Vec<f32> {
         ssr_gpu::tensor::DType::F16 => v.iter().map(|&x| half::f16::from_f32(x).to_f32()).collect(),
         ssr_gpu::tensor::DType::U32 => v.iter().map(|&x| x as u32 as f32).collect(),
     }
+}
+
+/// Every name in `dir`, hidden ones included, sorted (empty when `dir` does not exist): what the
+/// "no partial files" checks compare.
+pub fn listing(dir: &Path) -> Vec<String> {
+    let mut v: Vec<String> = match std::fs::read_dir(dir) {
+        Ok(rd) => rd.map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect(),
+        Err(_) => Vec::new(),
+    };
+    v.sort();
+    v
+}
+
+/// A copy of the bundled demo scene's `scene.json` in `dir/scene`, its image paths made absolute
+/// (the JPEGs stay where they are), after `edit(scene_json, scene_dir)`; returns the scene directory.
+pub fn demo_scene_copy(dir: &Path, edit: impl FnOnce(&mut serde_json::Value, &Path)) -> PathBuf {
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/demo_scene");
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(src.join("scene.json")).unwrap()).unwrap();
+    for f in v["frames"].as_array_mut().unwrap() {
+        for cam in f["cameras"].as_array_mut().unwrap() {
+            cam["image"] = serde_json::Value::from(src.join(cam["image"].as_str().unwrap()).to_str().unwrap());
+        }
+    }
+    let sd = dir.join("scene");
+    std::fs::create_dir_all(&sd).unwrap();
+    edit(&mut v, &sd);
+    std::fs::write(sd.join("scene.json"), v.to_string()).unwrap();
+    sd
 }
