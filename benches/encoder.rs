@@ -4,6 +4,10 @@
 //! sampling 10 FLOP per point and channel, SCA counted over the frame's Σ_c hit pairs), so read
 //! the throughput as FLOP/s. One `Plan::run` per iteration: write the per-frame inputs
 //! (~2.6 MB), one submit, B_t read back (10 MB).
+//!
+//! `SSR_BENCH_PER_OP=N` instead times every dispatch of the with-history frame in its own pass
+//! (GPU timestamps), N runs after one warm-up, and prints each op's median ms: a quick loop for
+//! tuning one kernel without the whole frame (`ssr-gpu bench --per-dispatch` does the frame).
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use ssr_gpu::graph::Graph;
@@ -35,6 +39,39 @@ fn bench(c: &mut Criterion) {
     let feats: Vec<f32> = (0..6 * 256 * 240).map(|i| ((i * 7919) % 1000) as f32 / 500.0 - 1.0).collect();
     let prev: Vec<f32> = (0..10000 * 256).map(|i| ((i * 104729) % 1000) as f32 / 500.0 - 1.0).collect();
 
+    if let Some(runs) = std::env::var("SSR_BENCH_PER_OP").ok().and_then(|v| v.parse::<usize>().ok()) {
+        let mut g = Graph::new(&ctx);
+        let f = g.input("img_feats", &[6, 256, 12, 20], DType::F32);
+        let p = g.input("prev_bev", &[10000, 256], DType::F32);
+        let o = build_bev_encoder(&mut g, &ew, f, p, true).unwrap();
+        g.mark_output(o.bev).unwrap();
+        g.stage_per_op();
+        let mut plan = g.compile(&ctx, &registry).unwrap();
+        assert!(plan.enable_profiling(&ctx), "SSR_BENCH_PER_OP needs timestamp queries");
+        let mut inputs = fi.as_inputs();
+        inputs.push(("img_feats", &feats));
+        inputs.push(("prev_bev", &prev));
+        plan.run(&ctx, &inputs).unwrap();
+        let mut per_op: Vec<(String, Vec<f64>)> = Vec::new();
+        for _ in 0..runs.max(1) {
+            let out = plan.run(&ctx, &inputs).unwrap();
+            for (i, (name, ns)) in out.stage_ns.iter().enumerate() {
+                if per_op.len() <= i {
+                    per_op.push((name.clone(), Vec::new()));
+                }
+                per_op[i].1.push(*ns as f64 / 1e6);
+            }
+        }
+        let mut total = 0.0;
+        for (name, mut ms) in per_op {
+            ms.sort_by(f64::total_cmp);
+            let med = ms[ms.len() / 2];
+            total += med;
+            println!("{med:10.3} ms  {name}");
+        }
+        println!("{total:10.3} ms  sum of medians");
+        return;
+    }
     let mut group = c.benchmark_group("encoder");
     group.sample_size(10);
     group.warm_up_time(std::time::Duration::from_millis(500));

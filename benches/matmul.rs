@@ -18,7 +18,17 @@ const SHAPES: &[(&str, usize, usize, usize)] = &[
     ("layer1_conv3_92160x256x64", 92160, 256, 64),
     ("layer3_conv1_5760x256x1024", 5760, 256, 1024),
     ("layer4_conv3_1440x2048x512", 1440, 2048, 512),
+    ("offlog_10000x192x256", 10000, 192, 256),
+    ("tl_fc1_10000x64x512", 10000, 64, 512),
 ];
+
+/// `SSR_BENCH_TILES=BMxBN/TMxTN` (BK 8) times every shape with these tiles instead of the table's.
+fn tiles_override() -> Option<matmul::Tiles> {
+    let s = std::env::var("SSR_BENCH_TILES").ok()?;
+    let nums: Vec<u32> = s.split(['x', '/']).map(|v| v.trim().parse().expect("SSR_BENCH_TILES=BMxBN/TMxTN")).collect();
+    assert_eq!(nums.len(), 4, "SSR_BENCH_TILES=BMxBN/TMxTN");
+    Some(matmul::Tiles { bm: nums[0], bn: nums[1], bk: 8, tm: nums[2], tn: nums[3] })
+}
 
 fn bench(c: &mut Criterion) {
     let ctx = GpuContext::new(&DeviceOptions::default()).expect("adapter");
@@ -39,7 +49,7 @@ fn bench(c: &mut Criterion) {
         let a = g.input("a", &[m, k], DType::F32);
         let w = g.input("w", &[n, k], DType::F32);
         let bias = g.input("bias", &[n], DType::F32);
-        let opts = MatmulOptions { b_layout: BLayout::NK, act: Activation::Relu, tiles: None };
+        let opts = MatmulOptions { b_layout: BLayout::NK, act: Activation::Relu, tiles: tiles_override() };
         // The result stays on the GPU: the benchmark times the kernel, not a readback.
         matmul::matmul(&mut g, "c", a, w, Some(bias), None, opts).unwrap();
         let plan = g.compile(&ctx, &registry).unwrap();

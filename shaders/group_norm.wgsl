@@ -10,13 +10,17 @@
 //              a tree. Written to partials[4·w ..].
 //   combine:   one workgroup combines all partials (Chan again), writes stats = (mean, rstd).
 //   normalize: PER consecutive outputs per invocation.
-// The header supplies WG (a power of two), PER, TWO, HAS_GAMMA, HAS_BETA.
+// The header supplies WG (a power of two), PER, TWO, HAS_GAMMA, HAS_BETA, VEC4.
+// VEC4 (C_A, C and PER multiples of 4): every tensor is read and written as vec4 and the
+// parameters n_a, n, c_a, c count quads ("units" below); each buffer access is a loop over the
+// SIMD lanes on a CPU rasteriser, so a quarter of them. `partial` reads its values twice instead
+// of keeping them in a private array (which such a rasteriser turns into per-lane scatters).
 
 struct Params {
-    n_a: u32,        // values in xa
-    n: u32,          // all values
-    c_a: u32,        // channels of xa
-    c: u32,          // channels of the output
+    n_a: u32,        // units in xa
+    n: u32,          // all units
+    c_a: u32,        // channel units of xa
+    c: u32,          // channel units of the output
     n_partials: u32,
     eps: f32,
     _pad0: u32,
@@ -24,19 +28,35 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> xa: array<f32>;
-@group(0) @binding(2) var<storage, read> xb: array<f32>;
-@group(0) @binding(3) var<storage, read> gamma: array<f32>;
-@group(0) @binding(4) var<storage, read> beta: array<f32>;
+//!if VEC4
+alias V = vec4<f32>;
+const LANES: u32 = 4u;
+fn hsum(v: vec4<f32>) -> f32 {
+    return (v.x + v.y) + (v.z + v.w);
+}
+//!else
+alias V = f32;
+const LANES: u32 = 1u;
+fn hsum(v: f32) -> f32 {
+    return v;
+}
+//!endif
+// Values per invocation in units.
+const PER_U: u32 = PER / LANES;
+
+@group(0) @binding(1) var<storage, read> xa: array<V>;
+@group(0) @binding(2) var<storage, read> xb: array<V>;
+@group(0) @binding(3) var<storage, read> gamma: array<V>;
+@group(0) @binding(4) var<storage, read> beta: array<V>;
 @group(0) @binding(5) var<storage, read_write> partials: array<f32>;
 @group(0) @binding(6) var<storage, read_write> stats: array<f32>;
-@group(0) @binding(7) var<storage, read_write> y: array<f32>;
+@group(0) @binding(7) var<storage, read_write> y: array<V>;
 
 var<workgroup> sh_n: array<f32, WG>;
 var<workgroup> sh_mean: array<f32, WG>;
 var<workgroup> sh_m2: array<f32, WG>;
 
-fn load_flat(e: u32) -> f32 {
+fn load_flat(e: u32) -> V {
     if TWO && e >= p.n_a {
         return xb[e - p.n_a];
     }
@@ -85,29 +105,26 @@ fn partial(
 ) {
     let wgi = wg.y * nwg.x + wg.x;
     let t = lid.x;
-    let start = (wgi * WG + t) * PER;
-    var vals: array<f32, PER>;
+    let start = (wgi * WG + t) * PER_U;
     var cnt = 0u;
-    var s = 0.0;
-    for (var j = 0u; j < PER; j++) {
+    var s = V(0.0);
+    for (var j = 0u; j < PER_U; j++) {
         let e = start + j;
         if e < p.n {
-            let v = load_flat(e);
-            vals[j] = v;
-            s += v;
+            s += load_flat(e);
             cnt += 1u;
         }
     }
     var mean = 0.0;
-    var q = 0.0;
+    var q = V(0.0);
     if cnt > 0u {
-        mean = s / f32(cnt);
+        mean = hsum(s) / f32(cnt * LANES);
         for (var j = 0u; j < cnt; j++) {
-            let d = vals[j] - mean;
+            let d = load_flat(start + j) - V(mean);
             q += d * d;
         }
     }
-    let r = reduce_stats(vec3<f32>(f32(cnt), mean, q), t);
+    let r = reduce_stats(vec3<f32>(f32(cnt * LANES), mean, hsum(q)), t);
     if t == 0u && wgi < p.n_partials {
         partials[4u * wgi] = r.x;
         partials[4u * wgi + 1u] = r.y;
@@ -140,24 +157,24 @@ fn normalize(
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
     let wgi = wg.y * nwg.x + wg.x;
-    let start = (wgi * WG + lid.x) * PER;
+    let start = (wgi * WG + lid.x) * PER_U;
     if start >= p.n {
         return;
     }
-    let end = min(start + PER, p.n);
+    let end = min(start + PER_U, p.n);
     let mean = stats[0];
     let rstd = stats[1];
     let c_b = p.c - p.c_a;
     var l = start / p.c;
     var c = start % p.c;
     for (var e = start; e < end; e++) {
-        var v: f32;
+        var v: V;
         if TWO && c >= p.c_a {
             v = xb[l * c_b + (c - p.c_a)];
         } else {
             v = xa[l * p.c_a + c];
         }
-        v = (v - mean) * rstd;
+        v = (v - V(mean)) * rstd;
         if HAS_GAMMA {
             v *= gamma[c];
         }

@@ -7,7 +7,9 @@
 //
 // Each invocation computes a TM x TN block; the workgroup a BM x BN tile, stepping K by BK through
 // workgroup memory. The header supplies BM, BN, BK, TM, TN, B_TRANSPOSED, HAS_BIAS, HAS_RESIDUAL,
-// RESIDUAL_BEFORE_ACT, ACT, VEC4_OUT (N % 4 == 0: C and the residual stored as vec4), and the storage element types
+// RESIDUAL_BEFORE_ACT, ACT, VEC4_OUT (N % 4 == 0: C and the residual stored as vec4), VEC4_A /
+// VEC4_B (K % 4 == 0, B as [N, K] for VEC4_B: the tile loads read 4 consecutive k of one row as
+// one vec4), and the storage element types
 // A_T, B_T, R_T (residual), C_T as aliases (f32 or f16). Loads convert to f32: tiles,
 // accumulation and epilogue are f32 whatever the storage. Bias is f32.
 // Big per-invocation blocks suit CPU rasterisers (one invocation = one SIMD lane); GPUs get
@@ -29,8 +31,16 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
+//!if VEC4_A
+@group(0) @binding(1) var<storage, read> a: array<vec4<A_T>>;
+//!else
 @group(0) @binding(1) var<storage, read> a: array<A_T>;
+//!endif
+//!if VEC4_B
+@group(0) @binding(2) var<storage, read> b: array<vec4<B_T>>;
+//!else
 @group(0) @binding(2) var<storage, read> b: array<B_T>;
+//!endif
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
 //!if VEC4_OUT
 // N % 4 == 0: C and the residual as vec4 elements, one store per 4 columns (every per-lane buffer
@@ -82,6 +92,26 @@ fn main(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wg:
     //!gen acc_store
 }
 
+//!if VEC4_A
+// Quad e of the A tile (row e / (BK/4), k 4·(e % (BK/4)) .. +3) from global memory, as one vec4
+// (K % 4 == 0: the quad is all in range or all past K); scattered into the 4 k rows of a_tile.
+fn load_a_elem(e: u32, row0: u32, k0: u32, a_base: u32) {
+    let r = e / (BK / 4u);
+    let kk = 4u * (e % (BK / 4u));
+    let gr = row0 + r;
+    let gk = k0 + kk;
+    var v = vec4<f32>(0.0);
+    if (gr < p.m && gk < p.k) {
+        v = vec4<f32>(a[(a_base + gr * p.k + gk) / 4u]);
+    }
+    let ia = (kk * BM + r) / 4u;
+    let lane = r % 4u;
+    a_tile[ia][lane] = v.x;
+    a_tile[ia + BM / 4u][lane] = v.y;
+    a_tile[ia + BM / 2u][lane] = v.z;
+    a_tile[ia + 3u * BM / 4u][lane] = v.w;
+}
+//!else
 // Element e of the A tile (row e / BK, k e % BK) from global memory; zero past M or K.
 fn load_a_elem(e: u32, row0: u32, k0: u32, a_base: u32) {
     let r = e / BK;
@@ -95,7 +125,27 @@ fn load_a_elem(e: u32, row0: u32, k0: u32, a_base: u32) {
     let ia = kk * BM + r;
     a_tile[ia / 4u][ia % 4u] = v;
 }
+//!endif
 
+//!if VEC4_B
+// Quad e of the B tile of B [N, K] (column e / (BK/4), k 4·(e % (BK/4)) .. +3), as one vec4.
+fn load_b_elem(e: u32, col0: u32, k0: u32, b_base: u32) {
+    let nn = e / (BK / 4u);
+    let kk = 4u * (e % (BK / 4u));
+    let gn = col0 + nn;
+    let gk = k0 + kk;
+    var v = vec4<f32>(0.0);
+    if (gn < p.n && gk < p.k) {
+        v = vec4<f32>(b[(b_base + gn * p.k + gk) / 4u]);
+    }
+    let ib = (kk * BN + nn) / 4u;
+    let lane = nn % 4u;
+    b_tile[ib][lane] = v.x;
+    b_tile[ib + BN / 4u][lane] = v.y;
+    b_tile[ib + BN / 2u][lane] = v.z;
+    b_tile[ib + 3u * BN / 4u][lane] = v.w;
+}
+//!else
 // Element e of the B tile; zero past N or K.
 fn load_b_elem(e: u32, col0: u32, k0: u32, b_base: u32) {
     var kk: u32;
@@ -120,6 +170,7 @@ fn load_b_elem(e: u32, col0: u32, k0: u32, b_base: u32) {
     let idx = kk * BN + nn;
     b_tile[idx / 4u][idx % 4u] = v;
 }
+//!endif
 
 //!if VEC4_OUT
 // Epilogue of 4 output columns col..col+3 (col % 4 == 0, so all four are in range or none).

@@ -3,8 +3,10 @@
 // taps are skipped, as in PyTorch). One invocation per output element, 1-D grid spread over x/y
 // (index = (wg.y * num_workgroups.x + wg.x) * WG + lid.x).
 //
-// Header constants: WIN, STRIDE, PAD. Header alias X_T: the element type of input and output (f32
-// or f16; the max is exact in either).
+// Header constants: WIN, STRIDE, PAD, VEC4. Header alias X_T: the element type of input and output
+// (f32 or f16; the max is exact in either). VEC4 (C % 4 == 0): one invocation per output pixel and
+// channel quad, every access a vec4 (a quarter of the buffer accesses, each a loop over the SIMD
+// lanes on a CPU rasteriser); `total` and `c` then count quads.
 
 struct Params {
     total: u32,
@@ -18,8 +20,17 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
+//!if VEC4
+@group(0) @binding(1) var<storage, read> x: array<vec4<X_T>>;
+@group(0) @binding(2) var<storage, read_write> y: array<vec4<X_T>>;
+alias V = vec4<f32>;
+alias Y = vec4<X_T>;
+//!else
 @group(0) @binding(1) var<storage, read> x: array<X_T>;
 @group(0) @binding(2) var<storage, read_write> y: array<X_T>;
+alias V = f32;
+alias Y = X_T;
+//!endif
 
 const WG: u32 = 64u;
 
@@ -39,7 +50,7 @@ fn main(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wg:
     let base = img * p.h * p.w * p.c + c;
     let iy0 = i32(oy * STRIDE) - PAD;
     let ix0 = i32(ox * STRIDE) - PAD;
-    var m = bitcast<f32>(0xff800000u); // -inf
+    var m = V(bitcast<f32>(0xff800000u)); // -inf
     for (var ky = 0; ky < i32(WIN); ky++) {
         let iy = iy0 + ky;
         if (u32(iy) >= p.h) {
@@ -48,9 +59,9 @@ fn main(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wg:
         for (var kx = 0; kx < i32(WIN); kx++) {
             let ix = ix0 + kx;
             if (u32(ix) < p.w) {
-                m = max(m, f32(x[base + (u32(iy) * p.w + u32(ix)) * p.c]));
+                m = max(m, V(x[base + (u32(iy) * p.w + u32(ix)) * p.c]));
             }
         }
     }
-    y[idx] = X_T(m);
+    y[idx] = Y(m);
 }

@@ -15,6 +15,8 @@ pub struct BenchOptions {
     pub frames: usize,
     /// The adapter's attainable peaks, for the "of floor" column; None: [`Peaks::known`].
     pub peaks: Option<Peaks>,
+    /// One row per dispatch instead of per stage ([`crate::Session::set_profile_dispatches`]).
+    pub per_dispatch: bool,
 }
 
 /// Attainable peaks of an adapter: a stage's floor is max(FLOPs / gflops, bytes / gbytes_per_s).
@@ -164,6 +166,7 @@ pub fn run(engine: &Engine, frames: &[Frame], opts: &BenchOptions, engine_build_
     let mut session = engine.session()?;
     let timestamps = ctx.caps.timestamps;
     session.set_profiling(timestamps);
+    session.set_profile_dispatches(opts.per_dispatch && timestamps);
 
     let t0 = Instant::now();
     session.run(&frames[0])?;

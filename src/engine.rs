@@ -317,6 +317,7 @@ impl Engine {
             state: SceneState::new(),
             plans: [None, None],
             profiling: false,
+            per_dispatch: false,
         })
     }
 }
@@ -356,6 +357,8 @@ pub struct Session {
     /// [no history, history], compiled on first use.
     plans: [Option<FramePlan>; 2],
     profiling: bool,
+    /// Time every dispatch on its own (see [`Session::set_profile_dispatches`]).
+    per_dispatch: bool,
 }
 
 impl Session {
@@ -366,6 +369,16 @@ impl Session {
             for p in self.plans.iter_mut().flatten() {
                 p.plan.enable_profiling(&self.engine.ctx);
             }
+        }
+    }
+
+    /// Time every dispatch in its own pass: [`Outputs::stage_ns`] then has one row per dispatch,
+    /// named "stage · op label" (a profiling aid: on a GPU the extra passes cost time of their
+    /// own). Needs [`Session::set_profiling`] on; the frame plans are rebuilt on the next frame.
+    pub fn set_profile_dispatches(&mut self, on: bool) {
+        if on != self.per_dispatch {
+            self.per_dispatch = on;
+            self.plans = [None, None];
         }
     }
 
@@ -404,7 +417,10 @@ impl Session {
 
     fn build(&self, history: bool) -> Result<FramePlan> {
         let e = &*self.engine;
-        let FrameGraph { graph, dumps, names } = self.frame_graph(history, e.tiles.clone())?;
+        let FrameGraph { mut graph, dumps, names } = self.frame_graph(history, e.tiles.clone())?;
+        if self.per_dispatch {
+            graph.stage_per_op();
+        }
         let mut plan = graph.compile(&e.ctx, &e.registry)?;
         // The next start can skip these compiles; a cache that cannot be written costs only that.
         if let Err(err) = e.registry.save_cache() {

@@ -175,6 +175,9 @@ enum Command {
         /// The adapter's memory bandwidth in GB/s for the floor (e.g. H100 SXM 3350).
         #[arg(long, requires = "peak_gflops")]
         peak_gbs: Option<f64>,
+        /// Time every dispatch in its own pass and report one row per dispatch (profiling aid).
+        #[arg(long)]
+        per_dispatch: bool,
     },
     /// Time the candidate kernel tiles of each shape class on this adapter, print each one's
     /// GFLOP/s and the winner, and cache the table for `--autotune cached` (unless --no-cache).
@@ -264,13 +267,24 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Demo { weights, scene, out, quiet, precision } => {
             demo(&cli.device, weights, scene, &out, quiet, precision)
         }
-        Command::Bench { weights, tensors, frames, warmup, future_bev, json, precision, peak_gflops, peak_gbs } => {
+        Command::Bench {
+            weights,
+            tensors,
+            frames,
+            warmup,
+            future_bev,
+            json,
+            precision,
+            peak_gflops,
+            peak_gbs,
+            per_dispatch,
+        } => {
             let peaks = peak_gflops.map(|gflops| ssr_gpu::bench::Peaks {
                 gflops,
                 gbytes_per_s: peak_gbs.unwrap_or(0.0),
                 source: "--peak-gflops/--peak-gbs".into(),
             });
-            bench(&cli.device, weights, &tensors, frames, warmup, future_bev, json, precision, peaks)
+            bench(&cli.device, weights, &tensors, frames, warmup, future_bev, json, precision, peaks, per_dispatch)
         }
         Command::Eval { weights, predictions, scene, out, png, precision } => {
             eval(&cli.device, weights, predictions, &scene, out, png, precision)
@@ -409,6 +423,7 @@ fn bench(
     json: Option<PathBuf>,
     precision: Precision,
     peaks: Option<ssr_gpu::bench::Peaks>,
+    per_dispatch: bool,
 ) -> anyhow::Result<()> {
     use ssr_gpu::engine::{Engine, Frame};
     let (weights, _tmp) = weights_or_synthetic(weights, false)?;
@@ -421,8 +436,12 @@ fn bench(
     let opts = EngineOptions { future_bev, precision, ..dev.engine_options()? };
     let engine = Engine::new(&weights, opts)?;
     let build_ms = t.elapsed().as_secs_f64() * 1e3;
-    let report =
-        ssr_gpu::bench::run(&engine, &inputs, &ssr_gpu::bench::BenchOptions { warmup, frames, peaks }, build_ms)?;
+    let report = ssr_gpu::bench::run(
+        &engine,
+        &inputs,
+        &ssr_gpu::bench::BenchOptions { warmup, frames, peaks, per_dispatch },
+        build_ms,
+    )?;
     print!("{}", report.table());
     if let Some(path) = json {
         ssr_gpu::io::atomic::write_atomic(&path, serde_json::to_string_pretty(&report)?.as_bytes())

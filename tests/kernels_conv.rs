@@ -209,6 +209,11 @@ fn every_tile_configuration() {
         c.residual = true;
         c.act = Activation::Relu;
         check(80 + i as u64, c);
+        // C_in % 4 == 0: the vec4 im2col and weight loads with these tiles.
+        let mut c = case(2, 11, 9, 12, 70, 3, 2, 1);
+        c.tiles = Some(t);
+        c.residual = true;
+        check(85 + i as u64, c);
         let mut c = case(1, 19, 17, 3, 64, 7, 2, 3);
         c.input = Layout::Nchw;
         c.tiles = Some(t);
@@ -260,6 +265,7 @@ fn max_pool_3x3_s2_p1_odd_sizes() {
     check_pool(101, 3, 10, 13, 64);
     check_pool(102, 2, 1, 1, 3);
     check_pool(103, 1, 2, 3, 17);
+    check_pool(104, 2, 11, 6, 12);
 }
 
 /// K > MAX_K_PER_DISPATCH is split into chunks chained through the residual (lavapipe drops

@@ -159,7 +159,7 @@ fn check_layer_norm(seed: u64, rows: usize, c: usize, affine: (bool, bool), offs
 #[test]
 fn layer_norm_sizes() {
     let mut seed = 300;
-    for &(rows, c) in &[(1, 1), (1, 3), (5, 3), (7, 257), (1000, 256), (123, 512), (2, 5000)] {
+    for &(rows, c) in &[(1, 1), (1, 3), (5, 3), (3, 4), (9, 12), (7, 257), (1000, 256), (123, 512), (2, 5000)] {
         for affine in [(true, true), (false, false), (true, false)] {
             check_layer_norm(seed, rows, c, affine, 0.0);
             seed += 1;
@@ -237,7 +237,7 @@ fn check_group_norm_concat(seed: u64, l: usize, ca: usize, cb: usize, offset: f3
 #[test]
 fn group_norm_sizes() {
     let mut seed = 400;
-    for &(l, c) in &[(1, 1), (1, 5), (5, 3), (1000, 257), (16, 256), (64, 256), (3001, 3)] {
+    for &(l, c) in &[(1, 1), (1, 5), (5, 3), (1, 4), (37, 12), (1000, 257), (16, 256), (64, 256), (3001, 3)] {
         for affine in [true, false] {
             check_group_norm(seed, l, c, affine, 0.0);
             seed += 1;
@@ -256,6 +256,8 @@ fn group_norm_concat() {
     check_group_norm_concat(500, 1, 1, 2, 0.0);
     check_group_norm_concat(501, 333, 100, 7, 0.0);
     check_group_norm_concat(502, 17, 3, 256, -5.0);
+    // Whole quads on both sides of the boundary (the vec4 path), a partial last chunk.
+    check_group_norm_concat(504, 13, 4, 8, 1.0);
     // concat(B_navi, P) at model size, with a large offset.
     check_group_norm_concat(503, 10000, 256, 256, 100.0);
 }
@@ -423,6 +425,37 @@ fn other_adapter_class_variants() {
     check_permute(910, &[2, 3, 38, 64], &[0, 2, 3, 1], PermuteVariant::Auto);
     check_permute(911, &[3, 50, 33], &[0, 2, 1], PermuteVariant::Tiled);
     check_permute(912, &[2, 3, 4, 5], &[3, 1, 0, 2], PermuteVariant::Auto);
+}
+
+/// `Graph::stage_per_op` (bench --per-dispatch): every dispatch gets its own timed pass, named
+/// "stage · label", and the results are those of the unsplit graph.
+#[test]
+fn per_dispatch_profile_times_each_op_and_keeps_results() {
+    let gpu = gpu();
+    assert!(gpu.ctx.caps.timestamps, "the test adapter (lavapipe) has timestamp queries");
+    let mut rng = Rng::new(77);
+    let (xv, bv) = (rng.vec(37 * 12, -1.0, 1.0), rng.vec(12, -1.0, 1.0));
+    let build = |split: bool| {
+        let mut g = new_graph(&gpu.ctx);
+        g.set_stage("probe");
+        let x = g.input("x", &[37, 12], DType::F32);
+        let b = g.input("b", &[12], DType::F32);
+        let s = elementwise::add(&mut g, "sum", x, b).unwrap();
+        let y = norm::layer_norm(&mut g, "normed", s, None, None, 1e-5).unwrap();
+        g.mark_output(y).unwrap();
+        if split {
+            g.stage_per_op();
+        }
+        let mut plan = g.compile(&gpu.ctx, &gpu.registry).unwrap();
+        assert!(plan.enable_profiling(&gpu.ctx));
+        plan.run(&gpu.ctx, &[("x", &xv), ("b", &bv)]).unwrap()
+    };
+    let (whole, split) = (build(false), build(true));
+    let names = |o: &ssr_gpu::graph::RunOutputs| o.stage_ns.iter().map(|(n, _)| n.clone()).collect::<Vec<_>>();
+    assert_eq!(names(&whole), ["probe"]);
+    assert_eq!(names(&split), ["probe · sum", "probe · normed"]);
+    assert_eq!(whole.tensors["normed"], split.tensors["normed"]);
+    assert!(whole.tensors["normed"].iter().all(|v| v.is_finite()));
 }
 
 // ---------------------------------------------------------------- timings (not a check)

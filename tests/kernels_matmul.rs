@@ -124,6 +124,11 @@ const GPU_TILES: Tiles = Tiles { bm: 128, bn: 128, bk: 8, tm: 8, tn: 8 };
 const SMALL_TILES: Tiles = Tiles { bm: 32, bn: 32, bk: 8, tm: 4, tn: 4 };
 /// `tuning::small_m_tiles` on CPU adapters: one row of 8 invocations (WG_Y = 1).
 const SMALL_M_TILES: Tiles = Tiles { bm: 16, bn: 128, bk: 8, tm: 16, tn: 16 };
+/// `MatmulClass::default_tiles` of the narrow classes: N ≤ 64 (CPU, GPU) and the 192-column class
+/// (CPU: 12 columns per invocation, three vec4 accumulators per row).
+const CPU_NARROW_TILES: Tiles = Tiles { bm: 256, bn: 64, bk: 8, tm: 32, tn: 8 };
+const GPU_NARROW_TILES: Tiles = Tiles { bm: 128, bn: 64, bk: 8, tm: 8, tn: 8 };
+const CPU_192_TILES: Tiles = Tiles { bm: 128, bn: 192, bk: 8, tm: 16, tn: 12 };
 
 #[test]
 fn awkward_sizes_both_layouts() {
@@ -156,9 +161,16 @@ fn batched_and_shared_b() {
 
 #[test]
 fn every_tile_configuration() {
-    for (i, t) in [CPU_TILES, GPU_TILES, SMALL_TILES, SMALL_M_TILES].into_iter().enumerate() {
+    let all = [CPU_TILES, GPU_TILES, SMALL_TILES, SMALL_M_TILES, CPU_NARROW_TILES, GPU_NARROW_TILES, CPU_192_TILES];
+    for (i, t) in all.into_iter().enumerate() {
         check(300 + i as u64, 1, 150, 260, 67, BLayout::NK, Activation::Gelu, true, true, false, Some(t));
         check(310 + i as u64, 2, 3, 5, 300, BLayout::KN, Activation::None, false, false, true, Some(t));
+    }
+    // The narrow classes' tiles at the model's widths, rows off the tile grid: N = 192 (offsets +
+    // logits) and 64.
+    for (i, t) in [CPU_NARROW_TILES, GPU_NARROW_TILES, CPU_192_TILES].into_iter().enumerate() {
+        check(320 + i as u64, 1, 301, 192, 45, BLayout::NK, Activation::None, true, false, false, Some(t));
+        check(330 + i as u64, 1, 263, 64, 70, BLayout::NK, Activation::Gelu, true, true, false, Some(t));
     }
 }
 

@@ -27,7 +27,7 @@ const fn t(bm: u32, bn: u32, tm: u32, tn: u32) -> Tiles {
 /// A table unlike both adapter classes' defaults, every entry a valid tile.
 fn odd_table() -> TileTable {
     TileTable {
-        matmul: [t(128, 64, 16, 8), t(256, 256, 16, 16), t(64, 128, 8, 8), t(256, 128, 16, 16)],
+        matmul: [t(128, 64, 16, 8), t(256, 256, 16, 16), t(128, 192, 16, 12), t(64, 128, 8, 8), t(256, 128, 16, 16)],
         conv: [t(128, 64, 16, 8), t(128, 256, 16, 16), t(256, 64, 32, 8), t(32, 64, 4, 4)],
     }
 }
@@ -36,8 +36,17 @@ fn odd_table() -> TileTable {
 fn default_table_is_the_hand_picked_tiles() {
     for class in [AdapterClass::Cpu, AdapterClass::Gpu] {
         let d = TileTable::defaults(class);
-        for (n, k) in [(1, 1), (12, 256), (64, 4096), (65, 64), (192, 256), (256, 257), (512, 256), (2048, 512)] {
-            assert_eq!(d.matmul(n, k), Tiles::for_class(class), "{class:?} matmul N={n} K={k}");
+        for (n, k) in
+            [(1, 1), (12, 256), (64, 4096), (65, 64), (192, 256), (192, 512), (256, 257), (512, 256), (2048, 512)]
+        {
+            let c = MatmulClass::of(n, k);
+            assert_eq!(d.matmul(n, k), c.default_tiles(class), "{class:?} matmul N={n} K={k}");
+            // Only the classes whose N the general tile's 128 columns do not divide differ from it.
+            let narrow = matches!(c, MatmulClass::NarrowN | MatmulClass::MidNOdd);
+            assert_eq!(d.matmul(n, k) == Tiles::for_class(class), !narrow, "{class:?} matmul N={n} K={k}");
+            if narrow && [64, 192].contains(&n) {
+                assert_eq!(n % d.matmul(n, k).bn as usize, 0, "{class:?}: the model's N={n} fills whole tiles");
+            }
         }
         for (cout, kk) in [(64, 1), (64, 3), (64, 7), (1, 3), (65, 1), (128, 3), (256, 1), (2048, 1)] {
             assert_eq!(d.conv(cout, kk, kk), conv_tiles(class, cout), "{class:?} conv C_out={cout} {kk}x{kk}");
@@ -61,7 +70,9 @@ fn small_m_rule_is_cpu_only() {
 #[test]
 fn shape_classes_separate_the_model_shapes() {
     assert_eq!(MatmulClass::of(12, 256), MatmulClass::NarrowN);
-    assert_eq!(MatmulClass::of(192, 256), MatmulClass::MidNShortK);
+    assert_eq!(MatmulClass::of(192, 256), MatmulClass::MidNOdd);
+    assert_eq!(MatmulClass::of(192, 512), MatmulClass::MidNOdd);
+    assert_eq!(MatmulClass::of(256, 256), MatmulClass::MidNShortK);
     assert_eq!(MatmulClass::of(256, 512), MatmulClass::MidNLongK);
     assert_eq!(MatmulClass::of(512, 256), MatmulClass::WideN);
     assert_eq!(ConvClass::of(64, 7, 7), ConvClass::NarrowKxK);
@@ -70,7 +81,8 @@ fn shape_classes_separate_the_model_shapes() {
     assert_eq!(ConvClass::of(512, 3, 3), ConvClass::WideKxK);
     // Each class of odd_table has its own tiles, so the lookups below prove the class mapping.
     let o = odd_table();
-    assert_eq!(o.matmul(300, 64), o.matmul[3]);
+    assert_eq!(o.matmul(300, 64), o.matmul[4]);
+    assert_eq!(o.matmul(192, 256), o.matmul[2]);
     assert_eq!(o.conv(100, 1, 1), o.conv[2]);
 }
 
@@ -186,7 +198,7 @@ fn wrong_and_invalid_candidates_are_rejected() {
     };
     let r = tune_class(&gpu.ctx, &gpu.registry, ShapeClass::Matmul(MatmulClass::WideN), &opts);
     assert!(r.candidates.iter().all(|c| c.rejected.is_none()), "{r:?}");
-    assert_eq!(r.winner, default.matmul[3]);
+    assert_eq!(r.winner, default.matmul[4]);
 }
 
 fn report(table: TileTable) -> TuneReport {

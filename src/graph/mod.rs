@@ -228,6 +228,14 @@ impl Graph {
         &self.stage
     }
 
+    /// Give every op a stage of its own, "stage · label", so that profiling times each dispatch
+    /// in its own pass (bench --per-dispatch).
+    pub fn stage_per_op(&mut self) {
+        for op in &mut self.ops {
+            op.stage = format!("{} · {}", op.stage, op.label);
+        }
+    }
+
     pub fn ops(&self) -> &[Op] {
         &self.ops
     }

@@ -264,12 +264,21 @@ pub fn conv2d(
     let ranges: Vec<(usize, usize)> = (0..k).step_by(chunk).map(|b| (b, (b + chunk).min(k))).collect();
     let y = g.tensor(label, &out_shape, opts.out_dtype);
     let mut prev = residual;
+    // vec4 tile loads along k (see shaders/conv2d.wgsl): the quads must share out evenly among
+    // the invocations; the K-split bounds are multiples of BK, so of 4.
+    let threads = tiles.threads();
+    let quads_even = |extent: u32| tiles.bk.is_multiple_of(4) && (extent * tiles.bk / 4).is_multiple_of(threads);
+    let vec4_a = x.layout == Layout::Nhwc
+        && x.c.is_multiple_of(4)
+        && quads_even(tiles.bm)
+        && threads.is_multiple_of(tiles.bk / 4);
+    let vec4_b = k.is_multiple_of(4) && quads_even(tiles.bn);
     for (i, &(kb, ke)) in ranges.iter().enumerate() {
         let last = i + 1 == ranges.len();
         // Partial sums of a K split stay f32 whatever the output type.
         let out = if last { y } else { g.tensor(&format!("{label} (K {kb}..{ke})"), &out_shape, DType::F32) };
         let res_dtype = prev.map_or(DType::F32, |r| g.dtype(r));
-        let (row_decl, a_load) = im2col_code(&tiles);
+        let (row_decl, a_load) = im2col_code(&tiles, vec4_a);
         let (acc_decl, acc_step, acc_store) = register_tile_code(&tiles, g.uniform_rows(&tiles), "");
         let mut defines = tiles.defines();
         defines.extend([
@@ -280,6 +289,8 @@ pub fn conv2d(
             Define::Bool("INPUT_NCHW", x.layout == Layout::Nchw),
             Define::Bool("OUTPUT_NCHW", opts.output == Layout::Nchw),
             Define::Bool("VEC4_OUT", opts.output == Layout::Nhwc && cout % 4 == 0),
+            Define::Bool("VEC4_A", vec4_a),
+            Define::Bool("VEC4_B", vec4_b),
             Define::Bool("HAS_BIAS", last && bias.is_some()),
             Define::Bool("HAS_RESIDUAL", prev.is_some()),
             Define::U32("ACT", if last { opts.act.code() } else { Activation::None.code() }),
@@ -292,7 +303,10 @@ pub fn conv2d(
             .with_generated("row_decl", row_decl)
             .with_generated("acc_decl", acc_decl)
             .with_generated("a_load", a_load)
-            .with_generated("b_load", tile_load_calls(&tiles, tiles.bn, "load_b_elem", "col0, k0"))
+            .with_generated(
+                "b_load",
+                tile_load_calls(&tiles, if vec4_b { tiles.bn / 4 } else { tiles.bn }, "load_b_elem", "col0, k0"),
+            )
             .with_generated("acc_step", acc_step)
             .with_generated("acc_store", acc_store);
         let params = Params::new()
@@ -332,12 +346,14 @@ pub fn conv2d(
 /// lavapipe lowers loop-indexed private arrays to per-lane gathers/scatters, and ends a shader
 /// invocation's loops after 65 535 iterations in all. The register tile, the weight-tile loads and
 /// the stores come from the matmul's generators ([`register_tile_code`], [`tile_load_calls`]).
-fn im2col_code(t: &Tiles) -> (String, String) {
+/// With `vec4_a` each load is a quad of k (A_COLS = BK / 4 per tile row).
+fn im2col_code(t: &Tiles, vec4_a: bool) -> (String, String) {
     use std::fmt::Write as _;
     let threads = t.threads();
-    let row_step = threads / t.bk;
+    let a_cols = if vec4_a { t.bk / 4 } else { t.bk };
+    let row_step = threads / a_cols;
     let (mut rows, mut load) = (String::new(), String::new());
-    for l in 0..t.bm * t.bk / threads {
+    for l in 0..t.bm * a_cols / threads {
         let off = l * row_step;
         let _ = writeln!(rows, "    let gr_{l} = row0 + r_a + {off}u;");
         let _ = writeln!(rows, "    let rb_{l} = (gr_{l} / howo) * hw * p.cin;");

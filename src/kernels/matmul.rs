@@ -331,7 +331,14 @@ fn matmul_into(
         .unwrap_or_else(|| g.tiles.matmul(n, k));
     tiles.validate()?;
     let mut defines = tiles.defines();
+    // vec4 tile loads along k: K % 4 == 0 keeps every quad (and every batch base) 4-aligned, and
+    // the quads of a tile must share out evenly among the invocations.
+    let quads_even = |extent: u32| (extent * tiles.bk / 4).is_multiple_of(tiles.threads());
+    let vec4_a = k.is_multiple_of(4) && tiles.bk.is_multiple_of(4) && quads_even(tiles.bm);
+    let vec4_b = vec4_a && opts.b_layout == BLayout::NK && quads_even(tiles.bn);
     defines.extend([
+        Define::Bool("VEC4_A", vec4_a),
+        Define::Bool("VEC4_B", vec4_b),
         Define::Bool("B_TRANSPOSED", opts.b_layout == BLayout::NK),
         Define::Bool("HAS_BIAS", bias.is_some()),
         Define::Bool("HAS_RESIDUAL", residual.is_some()),
@@ -345,8 +352,10 @@ fn matmul_into(
     ]);
     let key = KernelKey::new("matmul", "main", defines);
     let (decl, step, store) = register_tile_code(&tiles, g.uniform_rows(&tiles), "c_base, ");
-    let loads = tile_load_calls(&tiles, tiles.bm, "load_a_elem", "row0, k0, a_base")
-        + &tile_load_calls(&tiles, tiles.bn, "load_b_elem", "col0, k0, b_base");
+    // Per invocation: BM·BK (BN·BK) / THREADS elements, or a quarter as many quads.
+    let loads =
+        tile_load_calls(&tiles, if vec4_a { tiles.bm / 4 } else { tiles.bm }, "load_a_elem", "row0, k0, a_base")
+            + &tile_load_calls(&tiles, if vec4_b { tiles.bn / 4 } else { tiles.bn }, "load_b_elem", "col0, k0, b_base");
     let key = key
         .with_generated("acc_decl", decl)
         .with_generated("tile_loads", loads)

@@ -79,7 +79,7 @@ pub fn layer_norm_into(
     if g.shape(y) != g.shape(x) || g.dtype(y) != DType::F32 {
         return Err(Error::Graph(format!("{label}: output shape {:?}, expected {:?}", g.shape(y), g.shape(x))));
     }
-    let wg = reduce_wg(g.class);
+    let wg = if g.class == AdapterClass::Cpu { 8 } else { reduce_wg(g.class) };
     let key = KernelKey::new(
         "layer_norm",
         "main",
@@ -87,6 +87,7 @@ pub fn layer_norm_into(
             Define::U32("WG", wg),
             Define::Bool("HAS_GAMMA", gamma.is_some()),
             Define::Bool("HAS_BETA", beta.is_some()),
+            Define::Bool("VEC4", c.is_multiple_of(4)),
         ],
     );
     let params = Params::new().usize(rows).usize(c).f32(eps).u32(0).build();
@@ -192,16 +193,26 @@ fn group_norm_dispatches(
     let n_a = rows * ca;
     let chunk = (wg * per) as usize;
     let n_partials = n.div_ceil(chunk);
+    // Quads where every channel run is whole quads (the concatenation boundary included).
+    let lanes = if ca.is_multiple_of(4) && c.is_multiple_of(4) && per.is_multiple_of(4) { 4 } else { 1 };
     let defines = |entry_wg: u32| {
         vec![
             Define::U32("WG", entry_wg),
             Define::U32("PER", per),
+            Define::Bool("VEC4", lanes == 4),
             Define::Bool("TWO", b.is_some()),
             Define::Bool("HAS_GAMMA", gamma.is_some()),
             Define::Bool("HAS_BETA", beta.is_some()),
         ]
     };
-    let params = Params::new().usize(n_a).usize(n).usize(ca).usize(c).usize(n_partials).f32(eps).build();
+    let params = Params::new()
+        .usize(n_a / lanes)
+        .usize(n / lanes)
+        .usize(ca / lanes)
+        .usize(c / lanes)
+        .usize(n_partials)
+        .f32(eps)
+        .build();
     let ph = g.placeholder();
     let xb = b.unwrap_or(ph);
     let partials = g.tensor(&format!("{label} partial stats"), &[n_partials * 4], DType::F32);

@@ -30,6 +30,9 @@ pub fn max_pool2d(
     let wo = out_size(x.w, win, stride, pad).map_err(|e| Error::Graph(format!("{label}: {e}")))?;
     let total = x.n * ho * wo * x.c;
     let dtype = g.dtype(x.id);
+    // In the kernel's elements: channel quads where C % 4 == 0.
+    let lanes = if x.c.is_multiple_of(4) { 4 } else { 1 };
+    let (units, c_units) = (total / lanes, x.c / lanes);
     let y = g.tensor(label, &FeatureMap::graph_shape(Layout::Nhwc, x.n, ho, wo, x.c), dtype);
     let key = KernelKey::new(
         "max_pool",
@@ -39,14 +42,15 @@ pub fn max_pool2d(
             Define::U32("STRIDE", stride as u32),
             Define::I32("PAD", pad as i32),
             Define::Type("X_T", dtype),
+            Define::Bool("VEC4", lanes == 4),
         ],
     );
-    let params = Params::new().usize(total).usize(x.c).usize(x.h).usize(x.w).usize(ho).usize(wo).build();
+    let params = Params::new().usize(units).usize(c_units).usize(x.h).usize(x.w).usize(ho).usize(wo).build();
     let bindings = vec![
         Binding { slot: 1, tensor: x.id, access: Access::Read },
         Binding { slot: 2, tensor: y, access: Access::Write },
     ];
-    let workgroups = g.grid_1d((total as u32).div_ceil(WG));
+    let workgroups = g.grid_1d((units as u32).div_ceil(WG));
     let flops = (total * win * win) as u64;
     let bytes = (dtype.size() * (x.numel() + total)) as u64;
     g.dispatch(label, Dispatch { key, params, bindings, workgroups, flops, bytes })?;

@@ -28,21 +28,30 @@ use crate::tensor::DType;
 pub enum MatmulClass {
     /// N ≤ 64.
     NarrowN,
-    /// 64 < N ≤ 256, K ≤ 256.
+    /// 64 < N ≤ 256, K ≤ 256, N a multiple of 128.
     MidNShortK,
-    /// 64 < N ≤ 256, K > 256.
+    /// 64 < N ≤ 256, N not a multiple of 128 (the 192-column offsets + logits GEMMs, which a
+    /// 128-column tile covers with a quarter of its columns idle).
+    MidNOdd,
+    /// 64 < N ≤ 256, K > 256, N a multiple of 128.
     MidNLongK,
     /// N > 256.
     WideN,
 }
 
 impl MatmulClass {
-    pub const ALL: [MatmulClass; 4] =
-        [MatmulClass::NarrowN, MatmulClass::MidNShortK, MatmulClass::MidNLongK, MatmulClass::WideN];
+    pub const ALL: [MatmulClass; 5] = [
+        MatmulClass::NarrowN,
+        MatmulClass::MidNShortK,
+        MatmulClass::MidNOdd,
+        MatmulClass::MidNLongK,
+        MatmulClass::WideN,
+    ];
 
     pub fn of(n: usize, k: usize) -> Self {
         match (n, k) {
             (n, _) if n <= 64 => MatmulClass::NarrowN,
+            (n, _) if n <= 256 && !n.is_multiple_of(128) => MatmulClass::MidNOdd,
             (n, k) if n <= 256 && k <= 256 => MatmulClass::MidNShortK,
             (n, _) if n <= 256 => MatmulClass::MidNLongK,
             _ => MatmulClass::WideN,
@@ -53,8 +62,25 @@ impl MatmulClass {
         match self {
             MatmulClass::NarrowN => "matmul N<=64",
             MatmulClass::MidNShortK => "matmul N<=256 K<=256",
+            MatmulClass::MidNOdd => "matmul N<=256 N%128!=0",
             MatmulClass::MidNLongK => "matmul N<=256 K>256",
             MatmulClass::WideN => "matmul N>256",
+        }
+    }
+
+    /// The hand-picked tiles of this class on an adapter class. Where the general tile
+    /// ([`Tiles::for_class`], 128 columns) leaves columns idle, a tile whose width divides the
+    /// class's N instead. lavapipe, 10000 rows (docs/perf.md): N = 64, K = 512 at 6.4–6.9
+    /// GFLOP/s with 256×64/32×8 against 4.3–4.5 with 128×128; N = 192, K = 256 at 8.4–9.2 with
+    /// 128×192/16×12 against 6.4–7.2. The GPU choices follow the same rule, unmeasured.
+    pub fn default_tiles(self, class: AdapterClass) -> Tiles {
+        let t = |bm, bn, tm, tn| Tiles { bm, bn, bk: 8, tm, tn };
+        match (self, class) {
+            (MatmulClass::NarrowN, AdapterClass::Cpu) => t(256, 64, 32, 8),
+            (MatmulClass::NarrowN, AdapterClass::Gpu) => t(128, 64, 8, 8),
+            (MatmulClass::MidNOdd, AdapterClass::Cpu) => t(128, 192, 16, 12),
+            (MatmulClass::MidNOdd, AdapterClass::Gpu) => t(128, 64, 8, 8),
+            _ => Tiles::for_class(class),
         }
     }
 
@@ -63,6 +89,7 @@ impl MatmulClass {
         match self {
             MatmulClass::NarrowN => (4096, 64, 256),
             MatmulClass::MidNShortK => (1024, 256, 256),
+            MatmulClass::MidNOdd => (1024, 192, 256),
             MatmulClass::MidNLongK => (512, 256, 512),
             MatmulClass::WideN => (512, 512, 256),
         }
@@ -143,7 +170,7 @@ pub fn small_m_tiles(class: AdapterClass, m: usize) -> Option<Tiles> {
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct TileTable {
     /// Indexed like [`MatmulClass::ALL`].
-    pub matmul: [Tiles; 4],
+    pub matmul: [Tiles; 5],
     /// Indexed like [`ConvClass::ALL`].
     pub conv: [Tiles; 4],
 }
@@ -152,7 +179,7 @@ impl TileTable {
     /// The hand-picked tiles of an adapter class (what the engine used before tuning existed).
     pub fn defaults(class: AdapterClass) -> Self {
         Self {
-            matmul: MatmulClass::ALL.map(|_| Tiles::for_class(class)),
+            matmul: MatmulClass::ALL.map(|c| c.default_tiles(class)),
             conv: ConvClass::ALL.map(|c| conv_tiles(class, c.cout())),
         }
     }
@@ -202,7 +229,12 @@ impl Candidates {
                 vec![t(128, 128, 8, 8), t(64, 64, 4, 4), t(128, 64, 8, 8), t(64, 128, 8, 8), t(32, 64, 4, 4)]
             }
         };
-        Self { matmul: list.clone(), conv: list }
+        let mut matmul = list.clone();
+        // The 192-column class's CPU default; the tables of `tables()` then hold it for every class.
+        if class == AdapterClass::Cpu {
+            matmul.push(t(128, 192, 16, 12));
+        }
+        Self { matmul, conv: list }
     }
 
     /// One tile table per candidate, with every shape class set to it: between them these hold
@@ -212,9 +244,9 @@ impl Candidates {
     /// candidates keeps `defaults` (the tuner tries only the default then). Whatever else the
     /// tuner comes to choose must be added here.
     pub fn tables(&self, defaults: &TileTable) -> Vec<TileTable> {
-        let pick = |list: &[Tiles], i: usize, default: [Tiles; 4]| {
-            list.get(i % list.len().max(1)).map_or(default, |&t| [t; 4])
-        };
+        fn pick<const N: usize>(list: &[Tiles], i: usize, default: [Tiles; N]) -> [Tiles; N] {
+            list.get(i % list.len().max(1)).map_or(default, |&t| [t; N])
+        }
         (0..self.matmul.len().max(self.conv.len()))
             .map(|i| TileTable {
                 matmul: pick(&self.matmul, i, defaults.matmul),
