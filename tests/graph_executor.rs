@@ -129,6 +129,8 @@ fn shader_compile_error_is_typed() {
             Define::Bool("HAS_RESIDUAL", false),
             Define::U32("ACT", 0),
             Define::Bool("VEC4_OUT", false),
+            Define::Bool("VEC4_A", false),
+            Define::Bool("VEC4_B", false),
         ],
     )
     .with_generated("acc_decl", String::new())

@@ -360,7 +360,8 @@ mod tests {
     use super::*;
 
     fn matmul_key(vec4: Option<bool>) -> KernelKey {
-        let mut d = vec![Define::U32("BM", 64)];
+        // The tile-load flags are set; VEC4_OUT is the one under test.
+        let mut d = vec![Define::U32("BM", 64), Define::Bool("VEC4_A", false), Define::Bool("VEC4_B", false)];
         d.extend(vec4.map(|v| Define::Bool("VEC4_OUT", v)));
         ["acc_decl", "tile_loads", "acc_step", "acc_store"]
             .into_iter()
