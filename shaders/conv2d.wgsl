@@ -25,6 +25,7 @@
 
 //!include activation
 //!include block_bias
+//!include tile_quads
 
 struct Params {
     m: u32,
@@ -97,12 +98,7 @@ fn load_a(rb: u32, iy: i32, ix: i32, ci: u32) -> vec4<f32> {
 
 // The quad of k values kk..kk+3 of A-tile row r (idx = kk * BM + r) into its 4 k rows.
 fn set_a(idx: u32, v: vec4<f32>) {
-    let i = idx / 4u;
-    let lane = idx % 4u;
-    a_tile[i][lane] = v.x;
-    a_tile[i + BM / 4u][lane] = v.y;
-    a_tile[i + BM / 2u][lane] = v.z;
-    a_tile[i + 3u * BM / 4u][lane] = v.w;
+    set_a_quad(idx, v);
 }
 //!else
 // One im2col element: input pixel (iy, ix) of the image at rb, channel ci; 0 outside the image
@@ -135,12 +131,7 @@ fn load_b_elem(e: u32, col0: u32, k0: u32) {
     if (gn < p.n && gkb < p.k_end) {
         v = vec4<f32>(wt[(gn * p.k + gkb) / 4u]);
     }
-    let i = (kk * BN + nn) / 4u;
-    let lane = nn % 4u;
-    b_tile[i][lane] = v.x;
-    b_tile[i + BN / 4u][lane] = v.y;
-    b_tile[i + BN / 2u][lane] = v.z;
-    b_tile[i + 3u * BN / 4u][lane] = v.w;
+    set_b_quad(kk * BN + nn, v);
 }
 //!else
 // Element e of the weight tile (column e / BK, k e % BK); zero past C_out or this K range.

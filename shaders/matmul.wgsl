@@ -18,6 +18,7 @@
 
 //!include activation
 //!include block_bias
+//!include tile_quads
 
 struct Params {
     m: u32,
@@ -104,12 +105,7 @@ fn load_a_elem(e: u32, row0: u32, k0: u32, a_base: u32) {
     if (gr < p.m && gk < p.k) {
         v = vec4<f32>(a[(a_base + gr * p.k + gk) / 4u]);
     }
-    let ia = (kk * BM + r) / 4u;
-    let lane = r % 4u;
-    a_tile[ia][lane] = v.x;
-    a_tile[ia + BM / 4u][lane] = v.y;
-    a_tile[ia + BM / 2u][lane] = v.z;
-    a_tile[ia + 3u * BM / 4u][lane] = v.w;
+    set_a_quad(kk * BM + r, v);
 }
 //!else
 // Element e of the A tile (row e / BK, k e % BK) from global memory; zero past M or K.
@@ -138,12 +134,7 @@ fn load_b_elem(e: u32, col0: u32, k0: u32, b_base: u32) {
     if (gn < p.n && gk < p.k) {
         v = vec4<f32>(b[(b_base + gn * p.k + gk) / 4u]);
     }
-    let ib = (kk * BN + nn) / 4u;
-    let lane = nn % 4u;
-    b_tile[ib][lane] = v.x;
-    b_tile[ib + BN / 4u][lane] = v.y;
-    b_tile[ib + BN / 2u][lane] = v.z;
-    b_tile[ib + 3u * BN / 4u][lane] = v.w;
+    set_b_quad(kk * BN + nn, v);
 }
 //!else
 // Element e of the B tile; zero past N or K.

@@ -13,7 +13,7 @@
 use crate::device::AdapterClass;
 use crate::error::{Error, Result};
 use crate::graph::{Access, Binding, Dispatch, Graph, Params, TensorId};
-use crate::kernels::matmul::{conv1x1_into, register_tile_code, tile_load_calls, Activation, Tiles};
+use crate::kernels::matmul::{conv1x1_into, quad_loads_fit, register_tile_code, tile_load_calls, Activation, Tiles};
 use crate::kernels::registry::{Define, KernelKey};
 use crate::kernels::winograd::{self, WinogradTile};
 use crate::tensor::DType;
@@ -264,15 +264,11 @@ pub fn conv2d(
     let ranges: Vec<(usize, usize)> = (0..k).step_by(chunk).map(|b| (b, (b + chunk).min(k))).collect();
     let y = g.tensor(label, &out_shape, opts.out_dtype);
     let mut prev = residual;
-    // vec4 tile loads along k (see shaders/conv2d.wgsl): the quads must share out evenly among
-    // the invocations; the K-split bounds are multiples of BK, so of 4.
-    let threads = tiles.threads();
-    let quads_even = |extent: u32| tiles.bk.is_multiple_of(4) && (extent * tiles.bk / 4).is_multiple_of(threads);
-    let vec4_a = x.layout == Layout::Nhwc
-        && x.c.is_multiple_of(4)
-        && quads_even(tiles.bm)
-        && threads.is_multiple_of(tiles.bk / 4);
-    let vec4_b = k.is_multiple_of(4) && quads_even(tiles.bn);
+    // vec4 tile loads along k (see shaders/conv2d.wgsl); the K-split bounds are multiples of BK,
+    // so of 4. (A_ROW_STEP = THREADS / (BK / 4) is whole: validate_tiles makes THREADS a multiple
+    // of BK.)
+    let vec4_a = x.layout == Layout::Nhwc && x.c.is_multiple_of(4) && quad_loads_fit(&tiles, tiles.bm);
+    let vec4_b = k.is_multiple_of(4) && quad_loads_fit(&tiles, tiles.bn);
     for (i, &(kb, ke)) in ranges.iter().enumerate() {
         let last = i + 1 == ranges.len();
         // Partial sums of a K split stay f32 whatever the output type.
@@ -303,10 +299,7 @@ pub fn conv2d(
             .with_generated("row_decl", row_decl)
             .with_generated("acc_decl", acc_decl)
             .with_generated("a_load", a_load)
-            .with_generated(
-                "b_load",
-                tile_load_calls(&tiles, if vec4_b { tiles.bn / 4 } else { tiles.bn }, "load_b_elem", "col0, k0"),
-            )
+            .with_generated("b_load", tile_load_calls(&tiles, tiles.bn, vec4_b, "load_b_elem", "col0, k0"))
             .with_generated("acc_step", acc_step)
             .with_generated("acc_store", acc_store);
         let params = Params::new()

@@ -333,9 +333,8 @@ fn matmul_into(
     let mut defines = tiles.defines();
     // vec4 tile loads along k: K % 4 == 0 keeps every quad (and every batch base) 4-aligned, and
     // the quads of a tile must share out evenly among the invocations.
-    let quads_even = |extent: u32| (extent * tiles.bk / 4).is_multiple_of(tiles.threads());
-    let vec4_a = k.is_multiple_of(4) && tiles.bk.is_multiple_of(4) && quads_even(tiles.bm);
-    let vec4_b = vec4_a && opts.b_layout == BLayout::NK && quads_even(tiles.bn);
+    let vec4_a = k.is_multiple_of(4) && quad_loads_fit(&tiles, tiles.bm);
+    let vec4_b = vec4_a && opts.b_layout == BLayout::NK && quad_loads_fit(&tiles, tiles.bn);
     defines.extend([
         Define::Bool("VEC4_A", vec4_a),
         Define::Bool("VEC4_B", vec4_b),
@@ -352,10 +351,8 @@ fn matmul_into(
     ]);
     let key = KernelKey::new("matmul", "main", defines);
     let (decl, step, store) = register_tile_code(&tiles, g.uniform_rows(&tiles), "c_base, ");
-    // Per invocation: BM·BK (BN·BK) / THREADS elements, or a quarter as many quads.
-    let loads =
-        tile_load_calls(&tiles, if vec4_a { tiles.bm / 4 } else { tiles.bm }, "load_a_elem", "row0, k0, a_base")
-            + &tile_load_calls(&tiles, if vec4_b { tiles.bn / 4 } else { tiles.bn }, "load_b_elem", "col0, k0, b_base");
+    let loads = tile_load_calls(&tiles, tiles.bm, vec4_a, "load_a_elem", "row0, k0, a_base")
+        + &tile_load_calls(&tiles, tiles.bn, vec4_b, "load_b_elem", "col0, k0, b_base");
     let key = key
         .with_generated("acc_decl", decl)
         .with_generated("tile_loads", loads)
@@ -407,9 +404,19 @@ pub fn register_tile_code(t: &Tiles, uniform_rows: bool, store_args: &str) -> (S
 /// `call(tid + l·THREADS, args)`, one per element this invocation loads: no loop, because lavapipe
 /// ends a shader invocation's loops after 65 535 iterations in all (see `shaders/matmul.wgsl`).
 /// Shared with the convolution kernel's weight-tile loads.
-pub fn tile_load_calls(t: &Tiles, extent: u32, call: &str, args: &str) -> String {
+/// With `quads`, each call loads a quad of 4 consecutive k ([`quad_loads_fit`]), so a quarter as
+/// many calls.
+pub fn tile_load_calls(t: &Tiles, extent: u32, quads: bool, call: &str, args: &str) -> String {
     let threads = t.threads();
-    (0..extent * t.bk / threads).map(|l| format!("        {call}(tid + {}u, {args});\n", l * threads)).collect()
+    let per = extent * t.bk / if quads { 4 } else { 1 } / threads;
+    (0..per).map(|l| format!("        {call}(tid + {}u, {args});\n", l * threads)).collect()
+}
+
+/// Whether the tile of `extent` rows (BM for A, BN for B) can be loaded by quads of k (the
+/// kernels' VEC4_A / VEC4_B): BK a multiple of 4 and the quads shared out evenly among the
+/// invocations. The caller checks that the operand's k run is whole quads (K % 4 == 0).
+pub fn quad_loads_fit(t: &Tiles, extent: u32) -> bool {
+    t.bk.is_multiple_of(4) && (extent * t.bk / 4).is_multiple_of(t.threads())
 }
 
 /// `bias_<j>`: the bias of the block's columns 4j..4j+3, loaded once for all TM rows.

@@ -14,6 +14,7 @@ fn shader_source(name: &str) -> Option<&'static str> {
     Some(match name {
         "activation" => include_str!("../../shaders/activation.wgsl"),
         "block_bias" => include_str!("../../shaders/block_bias.wgsl"),
+        "tile_quads" => include_str!("../../shaders/tile_quads.wgsl"),
         "matmul" => include_str!("../../shaders/matmul.wgsl"),
         "elementwise" => include_str!("../../shaders/elementwise.wgsl"),
         "layer_norm" => include_str!("../../shaders/layer_norm.wgsl"),
