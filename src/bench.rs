@@ -30,14 +30,15 @@ pub struct Peaks {
 }
 
 impl Peaks {
-    /// Built-in figures: on a CPU rasteriser (lavapipe) the best f32 GEMM measured on it (17.5
-    /// GFLOP/s on this project's 2-core machine, docs/perf.md; the CPU's memory is not the limit at
-    /// these rates). GPUs have none built in: pass `--peak-gflops` / `--peak-gbs` (the card's
+    /// Built-in figures: on a CPU rasteriser (lavapipe) the best f32 GEMM measured on it (27.5
+    /// GFLOP/s on this project's 2-core machine in a fast window: the 256×256/32×32 tile on the
+    /// tuner's 1×1-conv problem, docs/perf.md session 7; 17.5 before that tile; the CPU's memory
+    /// is not the limit at these rates). GPUs have none built in: pass `--peak-gflops` / `--peak-gbs` (the card's
     /// datasheet f32 FLOP rate and memory bandwidth, as tools/bench_gpu.sh does).
     pub fn known(class: crate::device::AdapterClass) -> Option<Peaks> {
         match class {
             crate::device::AdapterClass::Cpu => Some(Peaks {
-                gflops: 17.5,
+                gflops: 27.5,
                 gbytes_per_s: 0.0,
                 source: "CPU adapter: best f32 GEMM measured on lavapipe, 2 cores (docs/perf.md)".into(),
             }),
@@ -277,7 +278,7 @@ impl BenchReport {
         );
         let _ = writeln!(
             s,
-            "pipelines: {} compiled in {:.0} ms; slowest: {}",
+            "pipelines: {} compiled, {:.0} ms of compile time (summed over the compile threads); slowest: {}",
             self.pipelines_compiled,
             self.pipeline_compile_ms,
             self.slowest_compiles.iter().map(|(l, t)| format!("{l} {t:.0} ms")).collect::<Vec<_>>().join(", ")

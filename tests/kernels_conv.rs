@@ -200,6 +200,9 @@ fn every_tile_configuration() {
     let tiles = [
         Tiles { bm: 128, bn: 128, bk: 8, tm: 16, tn: 16 },
         // (256x64 / 32x8 is the default for C_out <= 64 and runs in the stem tests.)
+        // The CPU defaults for C_out > 64: 1×1 and k×k.
+        Tiles { bm: 256, bn: 256, bk: 8, tm: 32, tn: 32 },
+        Tiles { bm: 256, bn: 128, bk: 8, tm: 32, tn: 16 },
         Tiles { bm: 128, bn: 128, bk: 8, tm: 8, tn: 8 },
         Tiles { bm: 32, bn: 32, bk: 8, tm: 4, tn: 4 },
     ];

@@ -129,6 +129,8 @@ const SMALL_M_TILES: Tiles = Tiles { bm: 16, bn: 128, bk: 8, tm: 16, tn: 16 };
 const CPU_NARROW_TILES: Tiles = Tiles { bm: 256, bn: 64, bk: 8, tm: 32, tn: 8 };
 const GPU_NARROW_TILES: Tiles = Tiles { bm: 128, bn: 64, bk: 8, tm: 8, tn: 8 };
 const CPU_192_TILES: Tiles = Tiles { bm: 128, bn: 192, bk: 8, tm: 16, tn: 12 };
+/// `tuning::CPU_WIDE_TILES`: the other classes on CPU adapters (32×32 blocks).
+const CPU_WIDE_TILES: Tiles = Tiles { bm: 256, bn: 256, bk: 8, tm: 32, tn: 32 };
 
 #[test]
 fn awkward_sizes_both_layouts() {
@@ -161,7 +163,16 @@ fn batched_and_shared_b() {
 
 #[test]
 fn every_tile_configuration() {
-    let all = [CPU_TILES, GPU_TILES, SMALL_TILES, SMALL_M_TILES, CPU_NARROW_TILES, GPU_NARROW_TILES, CPU_192_TILES];
+    let all = [
+        CPU_TILES,
+        GPU_TILES,
+        SMALL_TILES,
+        SMALL_M_TILES,
+        CPU_NARROW_TILES,
+        GPU_NARROW_TILES,
+        CPU_192_TILES,
+        CPU_WIDE_TILES,
+    ];
     for (i, t) in all.into_iter().enumerate() {
         check(300 + i as u64, 1, 150, 260, 67, BLayout::NK, Activation::Gelu, true, true, false, Some(t));
         check(310 + i as u64, 2, 3, 5, 300, BLayout::KN, Activation::None, false, false, true, Some(t));
@@ -195,8 +206,7 @@ fn long_k() {
     // loads were loops inside the K loop, these lost most of their output at K = 10 000: the
     // one-row tile (8 invocations, 128 B loads per K step) and the 32×32 block (32 + 32).
     check(402, 1, 16, 300, 10000, BLayout::KN, Activation::None, false, false, false, Some(SMALL_M_TILES));
-    let big = Tiles { bm: 256, bn: 256, bk: 8, tm: 32, tn: 32 };
-    check(403, 1, 20, 260, 10000, BLayout::NK, Activation::None, true, false, false, Some(big));
+    check(403, 1, 20, 260, 10000, BLayout::NK, Activation::None, true, false, false, Some(CPU_WIDE_TILES));
 }
 
 /// f16 storage: every operand f16, f16 weights only (the encoder's linears), each other operand

@@ -222,6 +222,8 @@ fn every_gemm_tile_configuration() {
     let tiles = [
         Tiles { bm: 128, bn: 128, bk: 8, tm: 16, tn: 16 },
         Tiles { bm: 256, bn: 64, bk: 8, tm: 32, tn: 8 },
+        // The CPU default for C_out > 64.
+        Tiles { bm: 256, bn: 128, bk: 8, tm: 32, tn: 16 },
         Tiles { bm: 128, bn: 128, bk: 8, tm: 8, tn: 8 },
         Tiles { bm: 128, bn: 64, bk: 8, tm: 8, tn: 8 },
         Tiles { bm: 32, bn: 32, bk: 8, tm: 4, tn: 4 },

@@ -16,7 +16,7 @@ use ssr_gpu::kernels::matmul::{self, matmul_reference, Activation, BLayout, Matm
 use ssr_gpu::kernels::registry::KernelRegistry;
 use ssr_gpu::kernels::tuning::{
     cache_path, load_cached, load_or_tune, save_cached, tune_class, Autotune, Candidates, ConvClass, MatmulClass,
-    ShapeClass, TileSource, TileTable, TuneKey, TuneOptions, TuneReport,
+    ShapeClass, TileSource, TileTable, TuneKey, TuneOptions, TuneReport, CPU_WIDE_TILES,
 };
 use ssr_gpu::tensor::DType;
 
@@ -41,15 +41,17 @@ fn default_table_is_the_hand_picked_tiles() {
         {
             let c = MatmulClass::of(n, k);
             assert_eq!(d.matmul(n, k), c.default_tiles(class), "{class:?} matmul N={n} K={k}");
-            // Only the classes whose N the general tile's 128 columns do not divide differ from it.
+            // The classes whose N the general tile's 128 columns divide take the general tile on
+            // GPUs and the 32×32 blocks on CPUs; the others a tile that fits their N.
             let narrow = matches!(c, MatmulClass::NarrowN | MatmulClass::MidNOdd);
-            assert_eq!(d.matmul(n, k) == Tiles::for_class(class), !narrow, "{class:?} matmul N={n} K={k}");
+            let wide = if class == AdapterClass::Cpu { CPU_WIDE_TILES } else { Tiles::for_class(class) };
+            assert_eq!(d.matmul(n, k) == wide, !narrow, "{class:?} matmul N={n} K={k}");
             if narrow && [64, 192].contains(&n) {
                 assert_eq!(n % d.matmul(n, k).bn as usize, 0, "{class:?}: the model's N={n} fills whole tiles");
             }
         }
         for (cout, kk) in [(64, 1), (64, 3), (64, 7), (1, 3), (65, 1), (128, 3), (256, 1), (2048, 1)] {
-            assert_eq!(d.conv(cout, kk, kk), conv_tiles(class, cout), "{class:?} conv C_out={cout} {kk}x{kk}");
+            assert_eq!(d.conv(cout, kk, kk), conv_tiles(class, cout, kk, kk), "{class:?} conv C_out={cout} {kk}x{kk}");
         }
     }
     let gpu = gpu();

@@ -138,7 +138,15 @@ impl Plan {
         param_bytes.resize(param_bytes.len().max(16).div_ceil(16) * 16, 0);
         let params = tensor::create_buffer_with_data(ctx, "op params", &param_bytes, wgpu::BufferUsages::UNIFORM)?;
 
-        // Pipelines and bind groups; consecutive dispatches of one stage share a compute pass.
+        // Pipelines (compiled in parallel first) and bind groups; consecutive dispatches of one
+        // stage share a compute pass.
+        registry.precompile(
+            ctx,
+            g.ops.iter().filter_map(|op| match &op.kind {
+                OpKind::Dispatch(d) => Some(&d.key),
+                _ => None,
+            }),
+        )?;
         let mut steps: Vec<Step> = Vec::new();
         let mut flops = 0u64;
         let mut dispatches = 0usize;

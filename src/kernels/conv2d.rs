@@ -15,6 +15,7 @@ use crate::error::{Error, Result};
 use crate::graph::{Access, Binding, Dispatch, Graph, Params, TensorId};
 use crate::kernels::matmul::{conv1x1_into, quad_loads_fit, register_tile_code, tile_load_calls, Activation, Tiles};
 use crate::kernels::registry::{Define, KernelKey};
+use crate::kernels::tuning::{CPU_WIDE_KXK_TILES, CPU_WIDE_TILES};
 use crate::kernels::winograd::{self, WinogradTile};
 use crate::tensor::DType;
 
@@ -161,10 +162,13 @@ pub const MAX_K_PER_DISPATCH: usize = 2304;
 /// (32x8 blocks): lavapipe packs 8 consecutive invocations of a row into one SIMD batch, so they
 /// share their A-tile reads (broadcast loads); with 16x16 blocks (4 across) each batch straddled
 /// two rows and every A read became a gather — 6.0 vs 9.0 GFLOP/s on layer1's 3x3, 5.6 vs 7.7 on
-/// the stem (docs/perf.md). GPUs get 8x8 blocks.
-pub fn conv_tiles(class: AdapterClass, cout: usize) -> Tiles {
+/// the stem (docs/perf.md). The wider CPU layers take bigger blocks: 32×32 for the 1×1 convs
+/// ([`CPU_WIDE_TILES`], as the big matmuls), 32×16 for the k×k ones ([`CPU_WIDE_KXK_TILES`]).
+/// GPUs get 8x8 blocks.
+pub fn conv_tiles(class: AdapterClass, cout: usize, kh: usize, kw: usize) -> Tiles {
     match (class, cout <= 64) {
-        (AdapterClass::Cpu, false) => Tiles { bm: 128, bn: 128, bk: 8, tm: 16, tn: 16 },
+        (AdapterClass::Cpu, false) if kh * kw == 1 => CPU_WIDE_TILES,
+        (AdapterClass::Cpu, false) => CPU_WIDE_KXK_TILES,
         (AdapterClass::Cpu, true) => Tiles { bm: 256, bn: 64, bk: 8, tm: 32, tn: 8 },
         (AdapterClass::Gpu, false) => Tiles { bm: 128, bn: 128, bk: 8, tm: 8, tn: 8 },
         (AdapterClass::Gpu, true) => Tiles { bm: 128, bn: 64, bk: 8, tm: 8, tn: 8 },

@@ -308,6 +308,45 @@ impl KernelRegistry {
         self.len() == 0
     }
 
+    /// Compile every pipeline of `keys` that is not compiled yet, on up to
+    /// `available_parallelism` threads. Pipeline creation is CPU work in the driver (lavapipe
+    /// JIT-compiles each one with LLVM, 0.1–1.4 s), so a plan's first compile scales with the
+    /// cores. An error is the one [`get`](Self::get) gives for the first failing key in `keys`'
+    /// order, so a failure reads the same as when the keys are compiled one by one.
+    pub fn precompile<'k>(&self, ctx: &GpuContext, keys: impl IntoIterator<Item = &'k KernelKey>) -> Result<()> {
+        let mut todo: Vec<&KernelKey> = Vec::new();
+        {
+            let have = self.pipelines.lock().map_err(|_| poisoned())?;
+            for k in keys {
+                if !have.contains_key(k) && !todo.contains(&k) {
+                    todo.push(k);
+                }
+            }
+        }
+        let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(todo.len()).min(8);
+        if threads <= 1 {
+            return todo.into_iter().try_for_each(|k| self.get(ctx, k).map(|_| ()));
+        }
+        let next = std::sync::atomic::AtomicUsize::new(0);
+        let failures: Mutex<Vec<(usize, Error)>> = Mutex::new(Vec::new());
+        std::thread::scope(|s| {
+            for _ in 0..threads {
+                s.spawn(|| loop {
+                    let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    let Some(k) = todo.get(i) else { break };
+                    if let Err(e) = self.get(ctx, k) {
+                        if let Ok(mut f) = failures.lock() {
+                            f.push((i, e));
+                        }
+                    }
+                });
+            }
+        });
+        let mut failures = failures.into_inner().map_err(|_| poisoned())?;
+        failures.sort_by_key(|(i, _)| *i);
+        failures.into_iter().next().map_or(Ok(()), |(_, e)| Err(e))
+    }
+
     /// The pipeline of `key`, compiling it on first use.
     pub fn get(&self, ctx: &GpuContext, key: &KernelKey) -> Result<Arc<wgpu::ComputePipeline>> {
         if let Some(p) = self.pipelines.lock().map_err(|_| poisoned())?.get(key) {

@@ -72,7 +72,8 @@ impl MatmulClass {
     /// ([`Tiles::for_class`], 128 columns) leaves columns idle, a tile whose width divides the
     /// class's N instead. lavapipe, 10000 rows (docs/perf.md): N = 64, K = 512 at 6.4–6.9
     /// GFLOP/s with 256×64/32×8 against 4.3–4.5 with 128×128; N = 192, K = 256 at 8.4–9.2 with
-    /// 128×192/16×12 against 6.4–7.2. The GPU choices follow the same rule, unmeasured.
+    /// 128×192/16×12 against 6.4–7.2. The classes whose N the 128 columns divide take
+    /// [`CPU_WIDE_TILES`] on CPU adapters. The GPU choices follow the same rule, unmeasured.
     pub fn default_tiles(self, class: AdapterClass) -> Tiles {
         let t = |bm, bn, tm, tn| Tiles { bm, bn, bk: 8, tm, tn };
         match (self, class) {
@@ -80,7 +81,8 @@ impl MatmulClass {
             (MatmulClass::NarrowN, AdapterClass::Gpu) => t(128, 64, 8, 8),
             (MatmulClass::MidNOdd, AdapterClass::Cpu) => t(128, 192, 16, 12),
             (MatmulClass::MidNOdd, AdapterClass::Gpu) => t(128, 64, 8, 8),
-            _ => Tiles::for_class(class),
+            (_, AdapterClass::Cpu) => CPU_WIDE_TILES,
+            (_, AdapterClass::Gpu) => Tiles::for_class(class),
         }
     }
 
@@ -99,6 +101,18 @@ impl MatmulClass {
         Self::ALL.iter().position(|&c| c == self).expect("listed in ALL")
     }
 }
+
+/// The CPU tile of the big GEMMs (matmul N a multiple of 128, the 1×1 convs with C_out > 64):
+/// 32×32 blocks, 1024 accumulators per invocation. lavapipe, session 7 (docs/perf.md): 23–27
+/// GFLOP/s on the tuning problems against 17 for the 128×128/16×16 general tile, and 14.2–15.7 s
+/// per frame against 17.2–18.6 s. Each such pipeline takes ~1.3 s to JIT-compile (0.1–0.3 s for
+/// 16×16 blocks), paid once per process; [`KernelRegistry::precompile`](crate::kernels::registry::KernelRegistry::precompile) spreads the compiles
+/// over the cores.
+pub const CPU_WIDE_TILES: Tiles = Tiles { bm: 256, bn: 256, bk: 8, tm: 32, tn: 32 };
+
+/// The CPU tile of the k×k convs with C_out > 64 (the stride-2 3×3 convs and the Winograd
+/// GEMMs): 32×16 blocks, the tuner's winner there (21.5 against 17.4 GFLOP/s for 128×128/16×16).
+pub const CPU_WIDE_KXK_TILES: Tiles = Tiles { bm: 256, bn: 128, bk: 8, tm: 32, tn: 16 };
 
 /// Shape classes of the conv family. The model's convs: C_out = 64 (stem 7×7, layer1's 1×1 and
 /// 3×3) and C_out ≥ 128 (layers 2–4, FPN), each as 1×1 and k×k.
@@ -135,9 +149,10 @@ impl ConvClass {
         }
     }
 
-    /// A C_out of this class (what [`conv_tiles`] decides on).
-    fn cout(self) -> usize {
-        self.problem().3
+    /// The hand-picked tiles of this class on an adapter class (see [`conv_tiles`]).
+    pub fn default_tiles(self, class: AdapterClass) -> Tiles {
+        let (_, _, _, cout, k) = self.problem();
+        conv_tiles(class, cout, k, k)
     }
 
     fn problem(self) -> ConvProblem {
@@ -180,7 +195,7 @@ impl TileTable {
     pub fn defaults(class: AdapterClass) -> Self {
         Self {
             matmul: MatmulClass::ALL.map(|c| c.default_tiles(class)),
-            conv: ConvClass::ALL.map(|c| conv_tiles(class, c.cout())),
+            conv: ConvClass::ALL.map(|c| c.default_tiles(class)),
         }
     }
 
