@@ -13,6 +13,7 @@ use ssr_gpu::graph::Graph;
 use ssr_gpu::kernels::conv2d::{self, conv2d_reference, Conv2dOptions, FeatureMap, Layout, RefConv};
 use ssr_gpu::kernels::matmul::{Activation, Tiles};
 use ssr_gpu::kernels::pool::{max_pool2d, max_pool_reference};
+use ssr_gpu::kernels::tuning::{CPU_WIDE_KXK_TILES, CPU_WIDE_TILES};
 use ssr_gpu::tensor::DType;
 
 #[derive(Clone, Copy)]
@@ -201,8 +202,8 @@ fn every_tile_configuration() {
         Tiles { bm: 128, bn: 128, bk: 8, tm: 16, tn: 16 },
         // (256x64 / 32x8 is the default for C_out <= 64 and runs in the stem tests.)
         // The CPU defaults for C_out > 64: 1×1 and k×k.
-        Tiles { bm: 256, bn: 256, bk: 8, tm: 32, tn: 32 },
-        Tiles { bm: 256, bn: 128, bk: 8, tm: 32, tn: 16 },
+        CPU_WIDE_TILES,
+        CPU_WIDE_KXK_TILES,
         Tiles { bm: 128, bn: 128, bk: 8, tm: 8, tn: 8 },
         Tiles { bm: 32, bn: 32, bk: 8, tm: 4, tn: 4 },
     ];

@@ -7,6 +7,7 @@ use common::*;
 
 use ssr_gpu::graph::Graph;
 use ssr_gpu::kernels::matmul::{self, matmul_reference, Activation, BLayout, MatmulOptions, Tiles};
+use ssr_gpu::kernels::tuning::CPU_WIDE_TILES;
 use ssr_gpu::tensor::DType;
 
 #[allow(clippy::too_many_arguments)]
@@ -119,6 +120,7 @@ fn check_typed(
     e
 }
 
+/// The CPU general tile before session 7 (16×16 blocks), still a tuner candidate.
 const CPU_TILES: Tiles = Tiles { bm: 128, bn: 128, bk: 8, tm: 16, tn: 16 };
 const GPU_TILES: Tiles = Tiles { bm: 128, bn: 128, bk: 8, tm: 8, tn: 8 };
 const SMALL_TILES: Tiles = Tiles { bm: 32, bn: 32, bk: 8, tm: 4, tn: 4 };
@@ -129,8 +131,6 @@ const SMALL_M_TILES: Tiles = Tiles { bm: 16, bn: 128, bk: 8, tm: 16, tn: 16 };
 const CPU_NARROW_TILES: Tiles = Tiles { bm: 256, bn: 64, bk: 8, tm: 32, tn: 8 };
 const GPU_NARROW_TILES: Tiles = Tiles { bm: 128, bn: 64, bk: 8, tm: 8, tn: 8 };
 const CPU_192_TILES: Tiles = Tiles { bm: 128, bn: 192, bk: 8, tm: 16, tn: 12 };
-/// `tuning::CPU_WIDE_TILES`: the other classes on CPU adapters (32×32 blocks).
-const CPU_WIDE_TILES: Tiles = Tiles { bm: 256, bn: 256, bk: 8, tm: 32, tn: 32 };
 
 #[test]
 fn awkward_sizes_both_layouts() {

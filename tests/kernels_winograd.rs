@@ -13,6 +13,7 @@ use common::*;
 use ssr_gpu::graph::Graph;
 use ssr_gpu::kernels::conv2d::{self, conv2d_reference, Conv2dOptions, FeatureMap, Layout, RefConv};
 use ssr_gpu::kernels::matmul::{Activation, Tiles};
+use ssr_gpu::kernels::tuning::CPU_WIDE_KXK_TILES;
 use ssr_gpu::kernels::winograd::{transform_weights, ConvAlgo, WinogradTile};
 use ssr_gpu::tensor::DType;
 
@@ -223,7 +224,7 @@ fn every_gemm_tile_configuration() {
         Tiles { bm: 128, bn: 128, bk: 8, tm: 16, tn: 16 },
         Tiles { bm: 256, bn: 64, bk: 8, tm: 32, tn: 8 },
         // The CPU default for C_out > 64.
-        Tiles { bm: 256, bn: 128, bk: 8, tm: 32, tn: 16 },
+        CPU_WIDE_KXK_TILES,
         Tiles { bm: 128, bn: 128, bk: 8, tm: 8, tn: 8 },
         Tiles { bm: 128, bn: 64, bk: 8, tm: 8, tn: 8 },
         Tiles { bm: 32, bn: 32, bk: 8, tm: 4, tn: 4 },

@@ -34,6 +34,8 @@ fn odd_table() -> TileTable {
 
 #[test]
 fn default_table_is_the_hand_picked_tiles() {
+    // The CPU adapters' general tile: the 32×32 blocks.
+    assert_eq!(Tiles::for_class(AdapterClass::Cpu), CPU_WIDE_TILES);
     for class in [AdapterClass::Cpu, AdapterClass::Gpu] {
         let d = TileTable::defaults(class);
         for (n, k) in
@@ -41,11 +43,9 @@ fn default_table_is_the_hand_picked_tiles() {
         {
             let c = MatmulClass::of(n, k);
             assert_eq!(d.matmul(n, k), c.default_tiles(class), "{class:?} matmul N={n} K={k}");
-            // The classes whose N the general tile's 128 columns divide take the general tile on
-            // GPUs and the 32×32 blocks on CPUs; the others a tile that fits their N.
+            // Only the classes whose N the general tile's columns do not divide differ from it.
             let narrow = matches!(c, MatmulClass::NarrowN | MatmulClass::MidNOdd);
-            let wide = if class == AdapterClass::Cpu { CPU_WIDE_TILES } else { Tiles::for_class(class) };
-            assert_eq!(d.matmul(n, k) == wide, !narrow, "{class:?} matmul N={n} K={k}");
+            assert_eq!(d.matmul(n, k) == Tiles::for_class(class), !narrow, "{class:?} matmul N={n} K={k}");
             if narrow && [64, 192].contains(&n) {
                 assert_eq!(n % d.matmul(n, k).bn as usize, 0, "{class:?}: the model's N={n} fills whole tiles");
             }

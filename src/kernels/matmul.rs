@@ -114,12 +114,13 @@ impl std::fmt::Display for Tiles {
 }
 
 impl Tiles {
-    /// The tiles for an adapter class. On a CPU rasteriser (lavapipe) each invocation is one SIMD
-    /// lane, so big 16x16 blocks amortise the barriers (measured ~2.5x the 4x4 design). GPUs get
-    /// 8x8 blocks in 16x16 workgroups (a 128x128 tile, 64 accumulators per thread).
+    /// The general tiles for an adapter class. On a CPU rasteriser (lavapipe) each invocation is
+    /// one SIMD lane, so big blocks amortise the barriers: 32x32 blocks in a 256x256 tile
+    /// ([`CPU_WIDE_TILES`](crate::kernels::tuning::CPU_WIDE_TILES), measured there). GPUs get 8x8
+    /// blocks in 16x16 workgroups (a 128x128 tile, 64 accumulators per thread).
     pub fn for_class(class: AdapterClass) -> Self {
         match class {
-            AdapterClass::Cpu => Tiles { bm: 128, bn: 128, bk: 8, tm: 16, tn: 16 },
+            AdapterClass::Cpu => crate::kernels::tuning::CPU_WIDE_TILES,
             AdapterClass::Gpu => Tiles { bm: 128, bn: 128, bk: 8, tm: 8, tn: 8 },
         }
     }

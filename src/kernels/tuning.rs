@@ -68,12 +68,12 @@ impl MatmulClass {
         }
     }
 
-    /// The hand-picked tiles of this class on an adapter class. Where the general tile
-    /// ([`Tiles::for_class`], 128 columns) leaves columns idle, a tile whose width divides the
-    /// class's N instead. lavapipe, 10000 rows (docs/perf.md): N = 64, K = 512 at 6.4–6.9
-    /// GFLOP/s with 256×64/32×8 against 4.3–4.5 with 128×128; N = 192, K = 256 at 8.4–9.2 with
-    /// 128×192/16×12 against 6.4–7.2. The classes whose N the 128 columns divide take
-    /// [`CPU_WIDE_TILES`] on CPU adapters. The GPU choices follow the same rule, unmeasured.
+    /// The hand-picked tiles of this class on an adapter class: the general tile
+    /// ([`Tiles::for_class`]; on CPU adapters [`CPU_WIDE_TILES`]) except where its columns would
+    /// sit idle, a tile whose width divides the class's N instead. lavapipe, 10000 rows
+    /// (docs/perf.md): N = 64, K = 512 at 6.4–6.9 GFLOP/s with 256×64/32×8 against 4.3–4.5 with
+    /// 128×128; N = 192, K = 256 at 8.4–9.2 with 128×192/16×12 against 6.4–7.2. The GPU choices
+    /// follow the same rule, unmeasured.
     pub fn default_tiles(self, class: AdapterClass) -> Tiles {
         let t = |bm, bn, tm, tn| Tiles { bm, bn, bk: 8, tm, tn };
         match (self, class) {
@@ -81,8 +81,7 @@ impl MatmulClass {
             (MatmulClass::NarrowN, AdapterClass::Gpu) => t(128, 64, 8, 8),
             (MatmulClass::MidNOdd, AdapterClass::Cpu) => t(128, 192, 16, 12),
             (MatmulClass::MidNOdd, AdapterClass::Gpu) => t(128, 64, 8, 8),
-            (_, AdapterClass::Cpu) => CPU_WIDE_TILES,
-            (_, AdapterClass::Gpu) => Tiles::for_class(class),
+            _ => Tiles::for_class(class),
         }
     }
 
@@ -102,12 +101,14 @@ impl MatmulClass {
     }
 }
 
-/// The CPU tile of the big GEMMs (matmul N a multiple of 128, the 1×1 convs with C_out > 64):
-/// 32×32 blocks, 1024 accumulators per invocation. lavapipe, session 7 (docs/perf.md): 23–27
-/// GFLOP/s on the tuning problems against 17 for the 128×128/16×16 general tile, and 14.2–15.7 s
-/// per frame against 17.2–18.6 s. Each such pipeline takes ~1.3 s to JIT-compile (0.1–0.3 s for
-/// 16×16 blocks), paid once per process; [`KernelRegistry::precompile`](crate::kernels::registry::KernelRegistry::precompile) spreads the compiles
-/// over the cores.
+/// The CPU adapters' general tile ([`Tiles::for_class`]: the matmul classes whose N the 128
+/// columns divide, the 1×1 convs with C_out > 64): 32×32 blocks, 1024 accumulators per
+/// invocation. lavapipe, session 7 (docs/perf.md): 23–27.5 GFLOP/s on the tuning problems against
+/// 17 for the 128×128/16×16 tile it replaced; with [`CPU_WIDE_KXK_TILES`], 12.8–15.9 s per frame
+/// against 17.5–19.4 s. Each such pipeline takes ~1.3 s to JIT-compile (0.1–0.3 s for 16×16
+/// blocks), paid once per process;
+/// [`KernelRegistry::precompile`](crate::kernels::registry::KernelRegistry::precompile) spreads
+/// the compiles over the cores.
 pub const CPU_WIDE_TILES: Tiles = Tiles { bm: 256, bn: 256, bk: 8, tm: 32, tn: 32 };
 
 /// The CPU tile of the k×k convs with C_out > 64 (the stride-2 3×3 convs and the Winograd
@@ -227,8 +228,8 @@ impl Candidates {
         let t = |bm, bn, tm, tn| Tiles { bm, bn, bk: 8, tm, tn };
         let list = match class {
             // One SIMD lane per invocation: big per-invocation blocks (docs/perf.md). The 16x32,
-            // 32x16 and 32x32 blocks win on the big GEMMs (up to 16-18 GFLOP/s) but compile in
-            // 1.1-2.7 s each, so they are tuning candidates, not defaults.
+            // 32x16 and 32x32 blocks win on the big GEMMs but compile in 1.1-1.4 s each; 32x32
+            // and 32x16 are the wide classes' defaults (CPU_WIDE_TILES, CPU_WIDE_KXK_TILES).
             AdapterClass::Cpu => vec![
                 t(128, 128, 16, 16),
                 t(256, 128, 16, 16),
