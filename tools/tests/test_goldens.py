@@ -66,12 +66,76 @@ def test_golden_is_non_degenerate():
     assert hits.min() == 0 and hits.max() >= 2
 
 
+def _recipe_differences(committed, generated, path="recipe"):
+    """Where two recipes differ: structure, strings, integers and booleans exactly; floats up to
+    1e-14 of their enclosing list's largest magnitude. The float slack is for lidar2img, which the
+    generator builds with numpy matmul and linalg.inv: OpenBLAS picks its kernels by CPU (AVX-512
+    or AVX2, FMA or not), so the same rules give values 1 ulp apart on different machines (seen:
+    frames[2].lidar2img[1][0][2], -3.4518788636645112 against -3.451878863664511). Any change of a
+    rule (a constant, a pose, a formula) moves values by far more than 1e-14 relative."""
+    if isinstance(committed, float) or isinstance(generated, float):
+        return []  # floats are compared by their enclosing list (its scale sets the slack)
+    if type(committed) is not type(generated):
+        return [f"{path}: {type(committed).__name__} != {type(generated).__name__}"]
+    if isinstance(committed, dict):
+        out = [f"{path}: keys {sorted(set(committed) ^ set(generated))} in one only"] \
+            if set(committed) != set(generated) else []
+        for k in committed.keys() & generated.keys():
+            out += _recipe_differences(committed[k], generated[k], f"{path}.{k}")
+        return out
+    if isinstance(committed, list):
+        if len(committed) != len(generated):
+            return [f"{path}: {len(committed)} != {len(generated)} entries"]
+        out = []
+        floats = [(a, b) for a, b in zip(committed, generated) if isinstance(a, float) or isinstance(b, float)]
+        if floats:
+            scale = max(abs(x) for ab in floats for x in ab if isinstance(x, (int, float)))
+            for i, (a, b) in enumerate(zip(committed, generated)):
+                if isinstance(a, float) or isinstance(b, float):
+                    # bool is an int subclass: a float must stay a float (json writes 1.0, not 1)
+                    if not (isinstance(a, float) and isinstance(b, float)):
+                        out.append(f"{path}[{i}]: {a!r} != {b!r}")
+                    elif not abs(a - b) <= 1e-14 * scale:  # `not <=`: NaN fails
+                        out.append(f"{path}[{i}]: {a!r} != {b!r}")
+        for i, (a, b) in enumerate(zip(committed, generated)):
+            out += _recipe_differences(a, b, f"{path}[{i}]")
+        return out
+    return [] if committed == generated else [f"{path}: {committed!r} != {generated!r}"]
+
+
 def test_recipe_is_what_the_generator_writes():
     """Changing the generator rules without regenerating the goldens must fail here."""
     from reference import case
     with open(os.path.join(GOLDEN, "recipe.json")) as fh:
         committed = json.load(fh)
-    assert committed == case.build_recipe(committed["seed"], 3, with_checks=True)
+    generated = case.build_recipe(committed["seed"], 3, with_checks=True)
+    differences = _recipe_differences(committed, generated)
+    assert not differences, differences[:20]
+
+
+def test_recipe_comparison_catches_changes():
+    """The comparison above is not vacuous: a 1e-9 relative change of one lidar2img entry, a
+    changed can_bus value, a changed string, a dropped key and an int-for-float swap all fail it,
+    while a 1-ulp change passes."""
+    import copy
+    with open(os.path.join(GOLDEN, "recipe.json")) as fh:
+        committed = json.load(fh)
+    assert _recipe_differences(committed, copy.deepcopy(committed)) == []
+    ulp = copy.deepcopy(committed)
+    v = ulp["frames"][2]["lidar2img"][1][0][2]
+    ulp["frames"][2]["lidar2img"][1][0][2] = float(np.nextafter(v, np.inf))
+    assert _recipe_differences(committed, ulp) == []
+    for change in (
+        lambda r: r["frames"][2]["lidar2img"][1][0].__setitem__(2, v * (1 + 1e-9)),
+        lambda r: r["frames"][0]["can_bus"].__setitem__(13, 5.0000001),
+        lambda r: r["frames"][1].__setitem__("scene_token", "scene-x"),
+        lambda r: r.pop("generator"),
+        lambda r: r["frames"][0]["command"].__setitem__(2, 1),
+        lambda r: r["frames"][0]["can_bus"].__setitem__(0, float("nan")),
+    ):
+        changed = copy.deepcopy(committed)
+        change(changed)
+        assert _recipe_differences(committed, changed), change
 
 
 def _recompute_and_compare(n_frames):
@@ -94,7 +158,10 @@ def _recompute_and_compare(n_frames):
     from reference.model import SSR, SSRRunner
     with _open() as f:
         index = json.loads(f.metadata()["index"])
-        recipe = case.build_recipe(int(f.metadata()["seed"]), 3, with_checks=False)
+        # the committed recipe: the goldens were computed from its lidar2img, which a regeneration
+        # on another CPU may reproduce only to 1 ulp (see _recipe_differences)
+        recipe = case.load_recipe(os.path.join(GOLDEN, "recipe.json"))
+        assert recipe["seed"] == int(f.metadata()["seed"])
         m = SSR()
         m.load_state_dict(case.state_dict_torch(recipe), strict=True)
         r = SSRRunner(m.double().eval())
