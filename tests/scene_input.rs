@@ -391,6 +391,55 @@ fn bad_scenes_give_clear_errors() {
     assert_contains(&e, &["tok-1", "CAM_BACK_LEFT", "f1_c4.png"]);
 }
 
+/// The cameras are loaded on several threads (`load_frame`): any thread count gives the same
+/// frame bit for bit, and with two broken cameras the error is the first one's in camera order,
+/// whichever thread fails first.
+#[test]
+fn load_frame_is_the_same_on_any_thread_count_and_reports_the_first_broken_camera() {
+    let tmp = tempfile::tempdir().unwrap();
+    synthetic_scene(tmp.path());
+    let s = Scene::load(tmp.path()).unwrap();
+    let one = preprocess::load_frame_on(&s, 1, true, 1).unwrap();
+    for workers in [2, 3, 4, 6, 9] {
+        let lf = preprocess::load_frame_on(&s, 1, true, workers).unwrap();
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert!(bits(&lf.frame.img) == bits(&one.frame.img), "{workers} threads: img differs");
+        assert_eq!(lf.frame.lidar2img, one.frame.lidar2img, "{workers} threads");
+        assert_eq!(lf.image_sizes, one.image_sizes, "{workers} threads");
+        assert_eq!(lf.front_image, one.front_image, "{workers} threads");
+        assert_eq!(lf.front_lidar2img_original, one.front_lidar2img_original, "{workers} threads");
+    }
+    let default = preprocess::load_frame(&s, 1, false).unwrap();
+    assert!(default.frame.img == one.frame.img && default.front_image.is_none());
+
+    // camera 1 undecodable, camera 4 missing: camera 1 is named (a missing file fails faster)
+    std::fs::write(tmp.path().join("img/f1_c1.png"), b"not a png").unwrap();
+    std::fs::remove_file(tmp.path().join("img/f1_c4.png")).unwrap();
+    let s = Scene::parse_str(
+        &std::fs::read_to_string(tmp.path().join("scene.json")).unwrap(),
+        tmp.path(),
+        "scene.json",
+        scene::SceneOptions { check_images: false, ..Default::default() },
+    )
+    .unwrap();
+    for workers in [1, 2, 5, 6] {
+        let e = preprocess::load_frame_on(&s, 1, false, workers).unwrap_err().to_string();
+        assert_contains(&e, &["frame 1", "tok-1", "CAM_FRONT_RIGHT", "f1_c1.png"]);
+        assert!(!e.contains("CAM_BACK_LEFT"), "{workers} threads: {e}");
+    }
+    // the other way round: camera 1 missing, camera 4 undecodable
+    std::fs::remove_file(tmp.path().join("img/f1_c1.png")).unwrap();
+    std::fs::write(tmp.path().join("img/f1_c4.png"), b"not a png").unwrap();
+    for workers in [1, 2, 6] {
+        let e = preprocess::load_frame_on(&s, 1, false, workers).unwrap_err();
+        assert!(
+            matches!(e, ssr_gpu::error::Error::Io { .. }),
+            "{workers} threads: a missing file stays an I/O error: {e:?}"
+        );
+        assert_contains(&e.to_string(), &["tok-1", "CAM_FRONT_RIGHT", "f1_c1.png"]);
+    }
+}
+
 #[test]
 fn metadata_only_scene_for_eval() {
     let text = r#"{"version": 1, "frames": [{"token": "a", "command": "right", "gt": {"x": 1}}]}"#;

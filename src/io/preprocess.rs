@@ -26,7 +26,7 @@
 
 use image::RgbImage;
 
-use super::scene::{flatten4, Mat4, Scene, SceneFrame, CAMERA_NAMES};
+use super::scene::{flatten4, Camera, Mat4, Scene, SceneFrame, CAMERA_NAMES};
 use crate::engine::Frame;
 use crate::error::{Error, Result};
 
@@ -174,7 +174,19 @@ pub struct LoadedFrame {
 
 /// Decode and pre-process the 6 images of `scene.frames[index]`, build lidar2img for each image's
 /// own size, and return the model [`Frame`]. Errors name the frame, the camera and the file.
+///
+/// The cameras are decoded and pre-processed on up to 6 threads (`available_parallelism`): a
+/// 1600×900 JPEG takes libjpeg-turbo ~4.5 ms and its pre-processing more, which next to a GPU
+/// frame of ~10 ms would dominate if done one camera after another. The result does not depend on
+/// the thread count (each camera writes its own slice; the same arithmetic), and an error is the
+/// one of the first failing camera in camera order, as in a sequential loop.
 pub fn load_frame(scene: &Scene, index: usize, keep_front: bool) -> Result<LoadedFrame> {
+    let workers = std::thread::available_parallelism().map_or(1, |n| n.get()).min(6);
+    load_frame_on(scene, index, keep_front, workers)
+}
+
+/// [`load_frame`] on `workers` threads (1: all on the calling thread).
+pub fn load_frame_on(scene: &Scene, index: usize, keep_front: bool, workers: usize) -> Result<LoadedFrame> {
     let f: &SceneFrame = scene.frames.get(index).ok_or_else(|| {
         Error::InvalidArgument(format!("frame index {index} out of range ({} frames)", scene.frames.len()))
     })?;
@@ -185,30 +197,77 @@ pub fn load_frame(scene: &Scene, index: usize, keep_front: bool) -> Result<Loade
             f.cameras.len()
         )));
     }
+    let mut img = vec![0f32; 6 * CAMERA_LEN];
+    let mut results: Vec<Option<Result<CameraInput>>> = (0..6).map(|_| None).collect();
+    {
+        // Camera c goes to worker c % workers; worker 0 is the calling thread.
+        let workers = workers.clamp(1, 6);
+        let mut jobs: Vec<Vec<(usize, &mut [f32], &mut Option<Result<CameraInput>>)>> =
+            (0..workers).map(|_| Vec::new()).collect();
+        for (c, (out, slot)) in img.chunks_mut(CAMERA_LEN).zip(results.iter_mut()).enumerate() {
+            jobs[c % workers].push((c, out, slot));
+        }
+        let run = |list: Vec<(usize, &mut [f32], &mut Option<Result<CameraInput>>)>| {
+            for (c, out, slot) in list {
+                *slot = Some(load_camera(scene, &f.cameras[c], c == 0, c == 0 && keep_front, out));
+            }
+        };
+        let mut jobs = jobs.into_iter();
+        let own = jobs.next().unwrap_or_default();
+        std::thread::scope(|s| {
+            let handles: Vec<_> = jobs.map(|list| s.spawn(move || run(list))).collect();
+            run(own);
+            for h in handles {
+                // a panic in a decoder is a bug: re-raise it here, as the sequential loop would
+                if let Err(p) = h.join() {
+                    std::panic::resume_unwind(p);
+                }
+            }
+        });
+    }
     // Same variant (a missing image stays an I/O error), with frame, token and camera in front.
     let ctx = |cam: &str, e: Error| e.context(format!("frame {index} (token '{}'), camera {cam}", f.token));
-    let mut img = vec![0f32; 6 * CAMERA_LEN];
     let mut lidar2img = [[0f64; 16]; 6];
     let mut image_sizes = [(0u32, 0u32); 6];
     let mut front_image = None;
     let mut front_l2i = [[0f64; 4]; 4];
-    for (c, cam) in f.cameras.iter().enumerate() {
+    for (c, (cam, r)) in f.cameras.iter().zip(results).enumerate() {
         debug_assert_eq!(cam.name, CAMERA_NAMES[c]);
-        let path = scene.image_path(cam);
-        let decoded = decode_image(&path).map_err(|e| ctx(&cam.name, e))?;
-        let (w, h) = decoded.dimensions();
-        image_sizes[c] = (w, h);
-        let pre = preprocess_rgb(&decoded).map_err(|e| ctx(&cam.name, e))?;
-        img[c * CAMERA_LEN..(c + 1) * CAMERA_LEN].copy_from_slice(&pre);
-        lidar2img[c] = flatten4(&cam.lidar2img(w, h).map_err(|e| ctx(&cam.name, e))?);
+        let ci = r.expect("every camera was loaded").map_err(|e| ctx(&cam.name, e))?;
+        image_sizes[c] = ci.size;
+        lidar2img[c] = ci.lidar2img;
         if c == 0 {
-            front_l2i = cam.lidar2img_original().map_err(|e| ctx(&cam.name, e))?;
-            if keep_front {
-                front_image = Some(decoded);
-            }
+            front_l2i = ci.lidar2img_original.expect("built for CAM_FRONT");
+            front_image = ci.image;
         }
     }
     let frame =
         Frame { img, lidar2img, can_bus: f.can_bus, command: f.command.one_hot(), scene_token: f.scene_token.clone() };
     Ok(LoadedFrame { frame, image_sizes, front_image, front_lidar2img_original: front_l2i })
+}
+
+/// What one camera contributes to a [`LoadedFrame`] besides its pixels.
+struct CameraInput {
+    size: (u32, u32),
+    lidar2img: [f64; 16],
+    /// lidar2img in the original image's pixels: CAM_FRONT only (for `--png`).
+    lidar2img_original: Option<Mat4>,
+    /// The decoded image, kept only where asked (CAM_FRONT for `--png`).
+    image: Option<RgbImage>,
+}
+
+/// Decode, pre-process into `out` (one camera's [`CAMERA_LEN`] values) and build lidar2img for one
+/// camera (`front`: also in original pixels). The error is the bare one: the caller adds frame and
+/// camera.
+fn load_camera(scene: &Scene, cam: &Camera, front: bool, keep_image: bool, out: &mut [f32]) -> Result<CameraInput> {
+    let decoded = decode_image(&scene.image_path(cam))?;
+    let (w, h) = decoded.dimensions();
+    let pre = preprocess_rgb(&decoded)?;
+    out.copy_from_slice(&pre);
+    Ok(CameraInput {
+        size: (w, h),
+        lidar2img: flatten4(&cam.lidar2img(w, h)?),
+        lidar2img_original: if front { Some(cam.lidar2img_original()?) } else { None },
+        image: keep_image.then_some(decoded),
+    })
 }

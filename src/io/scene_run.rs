@@ -35,7 +35,8 @@ pub struct FrameReport {
     pub trajectory: Vec<f32>,
     /// [3, 6, 2] all modes.
     pub trajectories: Vec<f32>,
-    /// Wall time: image decode + pre-processing, model run, writing outputs (ms).
+    /// Wall time: image decode + pre-processing (on the loader thread, overlapped with the previous
+    /// frame's run), model run, writing outputs (ms).
     pub load_ms: f64,
     pub run_ms: f64,
     pub write_ms: f64,
@@ -95,44 +96,58 @@ pub fn run_scene(
         AtomicFile::create(&jsonl_path).map_err(|e| Error::io(format!("creating {}", jsonl_path.display()), e))?;
     let mut reports = Vec::with_capacity(scene.frames.len());
     let mut predictions = serde_json::Map::new();
-    for (i, sf) in scene.frames.iter().enumerate() {
+    // Frame i + 1 is decoded and pre-processed on a second thread while frame i runs: on a GPU the
+    // six images can take longer than the model (~10 ms). A load error surfaces at its own frame, after the
+    // frames before it are written, as in a sequential loop.
+    let load = |i: usize| {
         let t0 = Instant::now();
-        let lf = load_frame(scene, i, png)?;
-        let t1 = Instant::now();
-        let o = session.run(&lf.frame).map_err(|e| e.context(format!("frame {i} (token '{}')", sf.token)))?;
-        let t2 = Instant::now();
-        let stem = file_stem_for(&sf.token);
-        let output = out.join(format!("{stem}.out.safetensors"));
-        write_output_bundle(&output, &o)?;
-        let pngs = if png {
-            let front = lf.front_image.as_ref().map(|img| (img, &lf.front_lidar2img_original));
-            Some(viz::write_frame_pngs(out, &stem, &o.token_attention, &o.trajectories, o.k_cmd, front)?)
-        } else {
-            None
-        };
-        let t3 = Instant::now();
-        let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
-        let report = FrameReport {
-            index: i,
-            token: sf.token.clone(),
-            scene_token: sf.scene_token.clone(),
-            command: Command::from_index(o.k_cmd).unwrap_or(sf.command),
-            history: o.history,
-            trajectory: o.trajectory.clone(),
-            trajectories: o.trajectories.clone(),
-            load_ms: ms(t0, t1),
-            run_ms: ms(t1, t2),
-            write_ms: ms(t2, t3),
-            output,
-            pngs,
-            warning: can_bus_rotation_warning(&format!("frame {i} (token '{}')", sf.token), &sf.can_bus),
-        };
-        writeln!(jsonl, "{}", report.to_json())
-            .map_err(|e| Error::io(format!("writing {}", jsonl_path.display()), e))?;
-        predictions.insert(sf.token.clone(), json!(pairs(&o.trajectory)));
-        on_frame(&report);
-        reports.push(report);
-    }
+        let lf = load_frame(scene, i, png);
+        (lf, t0.elapsed().as_secs_f64() * 1e3)
+    };
+    std::thread::scope(|s| -> Result<()> {
+        let mut next = (!scene.frames.is_empty()).then(|| s.spawn(move || load(0)));
+        for (i, sf) in scene.frames.iter().enumerate() {
+            let loader = next.take().expect("frame i was being loaded");
+            let (lf, load_ms) = loader.join().unwrap_or_else(|p| std::panic::resume_unwind(p));
+            let lf = lf?;
+            next = (i + 1 < scene.frames.len()).then(|| s.spawn(move || load(i + 1)));
+            let t1 = Instant::now();
+            let o = session.run(&lf.frame).map_err(|e| e.context(format!("frame {i} (token '{}')", sf.token)))?;
+            let t2 = Instant::now();
+            let stem = file_stem_for(&sf.token);
+            let output = out.join(format!("{stem}.out.safetensors"));
+            write_output_bundle(&output, &o)?;
+            let pngs = if png {
+                let front = lf.front_image.as_ref().map(|img| (img, &lf.front_lidar2img_original));
+                Some(viz::write_frame_pngs(out, &stem, &o.token_attention, &o.trajectories, o.k_cmd, front)?)
+            } else {
+                None
+            };
+            let t3 = Instant::now();
+            let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+            let report = FrameReport {
+                index: i,
+                token: sf.token.clone(),
+                scene_token: sf.scene_token.clone(),
+                command: Command::from_index(o.k_cmd).unwrap_or(sf.command),
+                history: o.history,
+                trajectory: o.trajectory.clone(),
+                trajectories: o.trajectories.clone(),
+                load_ms,
+                run_ms: ms(t1, t2),
+                write_ms: ms(t2, t3),
+                output,
+                pngs,
+                warning: can_bus_rotation_warning(&format!("frame {i} (token '{}')", sf.token), &sf.can_bus),
+            };
+            writeln!(jsonl, "{}", report.to_json())
+                .map_err(|e| Error::io(format!("writing {}", jsonl_path.display()), e))?;
+            predictions.insert(sf.token.clone(), json!(pairs(&o.trajectory)));
+            on_frame(&report);
+            reports.push(report);
+        }
+        Ok(())
+    })?;
     let pred_path = out.join("predictions.json");
     let text = serde_json::to_string_pretty(&json!({ "predictions": predictions })).expect("JSON of plain values");
     write_atomic(&pred_path, text.as_bytes()).map_err(|e| Error::io(format!("writing {}", pred_path.display()), e))?;
