@@ -20,11 +20,15 @@ cargo build --release --locked
 make -C examples/c all static BUILD="$(mktemp -d)"
 # --no-fail-fast: one failing test binary does not hide the results of the others.
 cargo test --locked --no-fail-fast
-# The main job on the bundled scene (3 full frames, synthetic weights), as README's demo command.
-./target/release/ssr-gpu demo --quiet --out "$(mktemp -d)/demo" > /dev/null
+# The main job (README's demo command, the bundled scene's 3 full frames with synthetic weights)
+# ran in the tests above: tests/export_scene.rs runs `ssr-gpu demo` as scripts/demo.sh does and
+# checks its JSON lines, bundles and pictures.
 # A short benchmark run: the per-stage table must come out on this adapter.
 ./target/release/ssr-gpu bench --frames 1 --warmup 0
-cargo bench --locked --no-run
+# The benchmarks must build: compiled in the test profile, whose dependencies cargo test built
+# (`cargo bench --no-run` would build them all again in the release profile with the
+# dev-dependencies' features, ~5 min on 2 cores, for the same source).
+cargo test --locked --benches --no-run
 if [ -d tools/tests ]; then
     (cd tools && "$PYTHON" -m pytest -q tests)
 fi

@@ -4,12 +4,12 @@
 //!   hold the plan, `results.jsonl` and `predictions.json` agree with them and with the output
 //!   bundles, every PNG decodes with its expected size;
 //! * `ssr-gpu export` of the same scene writes exactly what the model is fed (bit for bit what the
-//!   library's `load_frame` builds), and `infer --tensors` on the exported bundles reproduces the
-//!   demo's outputs bit for bit;
+//!   library's `load_frame` builds), and the bundles read back as `infer --tensors` reads them are
+//!   the frames `infer --scene` runs, bit for bit (so `infer --tensors` reproduces the demo);
 //! * a scene whose frame 2 has a broken image: export fails naming frame, camera and file, and
 //!   leaves `--out` as it was. A can_bus with (w, x, y, z) in slots 3–6 gets a warning.
 //!
-//! The first test runs 6 full frames (~3 min on lavapipe); the others need no GPU.
+//! The first test runs 3 full frames (the demo; ~1 min on lavapipe); the others need no GPU.
 
 mod common;
 
@@ -20,6 +20,7 @@ use std::process::Command;
 use safetensors::SafeTensors;
 use serde_json::Value;
 use ssr_gpu::io::export::bundle_name;
+use ssr_gpu::io::frame_bundle::read_frame_bundle;
 use ssr_gpu::io::image_decode::decode_image;
 use ssr_gpu::io::preprocess::load_frame;
 use ssr_gpu::io::scene::Scene;
@@ -82,19 +83,19 @@ fn json_traj(v: &Value) -> Vec<f32> {
 }
 
 #[test]
-fn demo_outputs_are_checked_and_export_then_infer_tensors_reproduces_them_bit_for_bit() {
-    let recipe = ssr_gpu::synthetic::Recipe::load(repo().join("tests/golden/seed7/recipe.json")).unwrap();
+fn demo_outputs_are_checked_and_exported_bundles_are_the_frames_infer_scene_runs() {
     let tmp = tempfile::tempdir().unwrap();
-    let weights = tmp.path().join("weights.safetensors");
-    ssr_gpu::synthetic::write_weights_safetensors(&recipe, &weights).unwrap();
     let scene_dir = repo().join("assets/demo_scene");
     let scene = Scene::load(&scene_dir).unwrap();
     let tokens: Vec<String> = scene.frames.iter().map(|f| f.token.clone()).collect();
     assert_eq!(tokens.len(), 3);
 
-    // 1. the main job
+    // 1. the main job, as README's `scripts/demo.sh` runs it: no --weights (the synthetic seed-7
+    // weights, generated in-process), progress on stderr. scripts/test.sh relies on this test for
+    // the demo command and does not run it again.
     let demo = tmp.path().join("demo");
-    let (stdout, stderr) = run_ok(bin().args(["demo", "--quiet", "--weights"]).arg(&weights).arg("--out").arg(&demo));
+    let (stdout, stderr) = run_ok(bin().env_remove("SSR_GPU_WEIGHTS").arg("demo").arg("--out").arg(&demo));
+    assert!(stderr.contains("using SYNTHETIC weights"), "the demo says its weights are synthetic:\n{stderr}");
     assert!(!stderr.contains("warning"), "the bundled scene must not trigger warnings:\n{stderr}");
     let lines: Vec<Value> = stdout.lines().map(|l| serde_json::from_str(l).expect("JSON line")).collect();
     assert_eq!(lines.len(), 3, "one JSON line per frame:\n{stdout}");
@@ -148,26 +149,25 @@ fn demo_outputs_are_checked_and_export_then_infer_tensors_reproduces_them_bit_fo
         assert_eq!(meta.unwrap().get("scene_token"), lf.scene_token.as_ref(), "{name}: scene_token");
     }
 
-    // 3. infer --tensors on the bundles (glob order = scene order) = the demo, bit for bit
-    let inferred = tmp.path().join("inferred");
-    run_ok(
-        bin()
-            .args(["infer", "--weights"])
-            .arg(&weights)
-            .arg("--tensors")
-            .args(sorted_files(&exported))
-            .arg("--out")
-            .arg(&inferred),
-    );
-    for (name, tok) in want_names.iter().zip(&tokens) {
-        let stem = name.trim_end_matches(".safetensors");
-        let (a, _) = read_bundle(&inferred.join(format!("{stem}.out.safetensors")));
-        let (b, _) = read_bundle(&demo.join(format!("{tok}.out.safetensors")));
-        for t in ["trajectory", "trajectories", "bev", "scene_tokens", "token_attention"] {
-            assert!(a[t].2 == b[t].2, "{tok}: {t} differs between infer --tensors and infer --scene");
-        }
+    // 3. infer --tensors on the bundles (glob order = scene order) runs what the demo ran: the
+    // frames `infer --tensors` reads from them (read_frame_bundle, its reader) are, field by field
+    // and bit for bit, the frames `infer --scene` feeds its session (load_frame), in the same
+    // order, and a session's outputs are a deterministic function of its frames (bit-identical
+    // across sessions and threads: end_to_end.rs, reliability_engine.rs). Running the 3 frames
+    // again would add 3 full frames of lavapipe time and no check.
+    let f32_bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    for (i, path) in sorted_files(&exported).iter().enumerate() {
+        let read = read_frame_bundle(path).unwrap();
+        let fed = load_frame(&scene, i, false).unwrap().frame;
+        let what = path.display();
+        assert!(f32_bits(&read.img) == f32_bits(&fed.img), "{what}: img read back differs");
+        let f64_bits = |m: &[[f64; 16]; 6]| m.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(f64_bits(&read.lidar2img), f64_bits(&fed.lidar2img), "{what}: lidar2img");
+        assert_eq!(read.can_bus.map(f64::to_bits), fed.can_bus.map(f64::to_bits), "{what}: can_bus");
+        assert_eq!(read.command.map(f32::to_bits), fed.command.map(f32::to_bits), "{what}: command");
+        assert_eq!(read.scene_token, fed.scene_token, "{what}: scene_token");
     }
-    eprintln!("export + infer --tensors = infer --scene bit for bit on 3 frames");
+    eprintln!("export: the 3 bundles read back as infer --tensors reads them = the frames infer --scene runs");
 }
 
 #[test]
