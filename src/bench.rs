@@ -30,10 +30,9 @@ pub struct Peaks {
 }
 
 impl Peaks {
-    /// Built-in figures: on a CPU rasteriser (lavapipe) the best f32 GEMM measured on it (27.5
-    /// GFLOP/s on this project's 2-core machine in a fast window: the 256×256/32×32 tile on the
-    /// tuner's 1×1-conv problem, docs/perf.md session 7; 17.5 before that tile; the CPU's memory
-    /// is not the limit at these rates). GPUs have none built in: pass `--peak-gflops` /
+    /// Built-in figures: on a CPU rasteriser (lavapipe) the best f32 GEMM measured on it (the
+    /// value and its measurement are in docs/perf.md, session 7; the CPU's memory is not the limit
+    /// at these rates). GPUs have none built in: pass `--peak-gflops` /
     /// `--peak-gbs` (the card's datasheet f32 FLOP rate and memory bandwidth, as
     /// tools/bench_gpu.sh does).
     pub fn known(class: crate::device::AdapterClass) -> Option<Peaks> {

@@ -94,7 +94,7 @@ pub fn code_of(e: &Error) -> c_int {
         | Error::OutOfMemory(_)
         | Error::Shader { .. } => SSR_ERR_DEVICE,
         Error::Weights(_) | Error::Io { .. } => SSR_ERR_WEIGHTS_IO,
-        Error::Graph(_) | Error::NotImplemented(_) => SSR_ERR_INTERNAL,
+        Error::Graph(_) => SSR_ERR_INTERNAL,
     }
 }
 

@@ -39,8 +39,6 @@ pub enum Error {
         #[source]
         source: std::io::Error,
     },
-    #[error("not implemented yet: {0}")]
-    NotImplemented(String),
 }
 
 impl Error {
@@ -65,7 +63,6 @@ impl Error {
             Error::InvalidInput(m) => Error::InvalidInput(c(m)),
             Error::NonFiniteOutput(m) => Error::NonFiniteOutput(c(m)),
             Error::Io { context: inner, source } => Error::Io { context: c(inner), source },
-            Error::NotImplemented(m) => Error::NotImplemented(c(m)),
             // Weights errors carry their own path and key; they never come from a frame.
             e @ Error::Weights(_) => e,
         }

@@ -7,7 +7,7 @@
 //! The temporary is synced (`fsync`) before the rename and the directory after it, so that after a
 //! crash or power loss the target is the complete new file or the old one, never an empty or
 //! partial file under the real name (a rename alone orders nothing on disk). The cost is measured
-//! in docs/reliability.md (about 40 ms per 21 MB output bundle on the dev machine).
+//! in docs/reliability.md.
 
 use std::fs::File;
 use std::io::{self, BufWriter, Write};

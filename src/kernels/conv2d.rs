@@ -161,8 +161,8 @@ pub const MAX_K_PER_DISPATCH: usize = 2304;
 /// half of every tile is not spent on columns past C_out. That tile keeps 8 invocations across
 /// (32x8 blocks): lavapipe packs 8 consecutive invocations of a row into one SIMD batch, so they
 /// share their A-tile reads (broadcast loads); with 16x16 blocks (4 across) each batch straddled
-/// two rows and every A read became a gather — 6.0 vs 9.0 GFLOP/s on layer1's 3x3, 5.6 vs 7.7 on
-/// the stem (docs/perf.md). The wider CPU layers take bigger blocks: 32×32 for the 1×1 convs
+/// two rows and every A read became a gather, measurably slower on layer1's 3x3 and the stem
+/// (docs/perf.md). The wider CPU layers take bigger blocks: 32×32 for the 1×1 convs
 /// ([`CPU_WIDE_TILES`], as the big matmuls), 32×16 for the k×k ones ([`CPU_WIDE_KXK_TILES`]).
 /// GPUs get 8x8 blocks.
 pub fn conv_tiles(class: AdapterClass, cout: usize, kh: usize, kw: usize) -> Tiles {

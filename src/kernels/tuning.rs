@@ -70,10 +70,9 @@ impl MatmulClass {
 
     /// The hand-picked tiles of this class on an adapter class: the general tile
     /// ([`Tiles::for_class`]; on CPU adapters [`CPU_WIDE_TILES`]) except where its columns would
-    /// sit idle, a tile whose width divides the class's N instead. lavapipe, 10000 rows
-    /// (docs/perf.md): N = 64, K = 512 at 6.4–6.9 GFLOP/s with 256×64/32×8 against 4.3–4.5 with
-    /// 128×128; N = 192, K = 256 at 8.4–9.2 with 128×192/16×12 against 6.4–7.2. The GPU choices
-    /// follow the same rule, unmeasured.
+    /// sit idle, a tile whose width divides the class's N instead: on lavapipe 256×64/32×8 for
+    /// N = 64 and 128×192/16×12 for N = 192 beat 128×128 (docs/perf.md, session 6). The GPU
+    /// choices follow the same rule, unmeasured.
     pub fn default_tiles(self, class: AdapterClass) -> Tiles {
         let t = |bm, bn, tm, tn| Tiles { bm, bn, bk: 8, tm, tn };
         match (self, class) {
@@ -103,16 +102,14 @@ impl MatmulClass {
 
 /// The CPU adapters' general tile ([`Tiles::for_class`]: the matmul classes whose N the 128
 /// columns divide, the 1×1 convs with C_out > 64): 32×32 blocks, 1024 accumulators per
-/// invocation. lavapipe, session 7 (docs/perf.md): 23–27.5 GFLOP/s on the tuning problems against
-/// 17 for the 128×128/16×16 tile it replaced; with [`CPU_WIDE_KXK_TILES`], 12.8–15.9 s per frame
-/// against 17.5–19.4 s. Each such pipeline takes ~1.3 s to JIT-compile (0.1–0.3 s for 16×16
-/// blocks), paid once per process;
+/// invocation. It beat the 128×128/16×16 tile it replaced on the tuning problems and on the whole
+/// frame (docs/perf.md, session 7). Such big blocks are slow to JIT-compile, once per process;
 /// [`KernelRegistry::precompile`](crate::kernels::registry::KernelRegistry::precompile) spreads
 /// the compiles over the cores.
 pub const CPU_WIDE_TILES: Tiles = Tiles { bm: 256, bn: 256, bk: 8, tm: 32, tn: 32 };
 
 /// The CPU tile of the k×k convs with C_out > 64 (the stride-2 3×3 convs and the Winograd
-/// GEMMs): 32×16 blocks, the tuner's winner there (21.5 against 17.4 GFLOP/s for 128×128/16×16).
+/// GEMMs): 32×16 blocks, the tuner's winner there against 128×128/16×16 (docs/perf.md, session 7).
 pub const CPU_WIDE_KXK_TILES: Tiles = Tiles { bm: 256, bn: 128, bk: 8, tm: 32, tn: 16 };
 
 /// Shape classes of the conv family. The model's convs: C_out = 64 (stem 7×7, layer1's 1×1 and
@@ -176,7 +173,7 @@ pub const SMALL_M: usize = 16;
 /// Tiles for a GEMM of at most [`SMALL_M`] rows on a CPU adapter, ahead of the class table: the
 /// planning head's token matmuls (M = 16 scene tokens: T = A·X with K = 10 000, the decoders'
 /// projections). One row of 8 invocations covers all rows, so no part of the tile idles and the
-/// A-row reads are uniform: 17.2 ms against 71.8 ms for the 128×128 tile at 16×256×10 000 on
+/// A-row reads are uniform: several times faster than the 128×128 tile at 16×256×10 000 on
 /// lavapipe (docs/perf.md). Not tuned (the class table is keyed by N and K); None elsewhere.
 pub fn small_m_tiles(class: AdapterClass, m: usize) -> Option<Tiles> {
     (class == AdapterClass::Cpu && m <= SMALL_M).then_some(Tiles { bm: 16, bn: 128, bk: 8, tm: 16, tn: 16 })
@@ -228,7 +225,7 @@ impl Candidates {
         let t = |bm, bn, tm, tn| Tiles { bm, bn, bk: 8, tm, tn };
         let list = match class {
             // One SIMD lane per invocation: big per-invocation blocks (docs/perf.md). The 16x32,
-            // 32x16 and 32x32 blocks win on the big GEMMs but compile in 1.1-1.4 s each; 32x32
+            // 32x16 and 32x32 blocks win on the big GEMMs but are slow to compile; 32x32
             // and 32x16 are the wide classes' defaults (CPU_WIDE_TILES, CPU_WIDE_KXK_TILES).
             AdapterClass::Cpu => vec![
                 t(128, 128, 16, 16),

@@ -1,0 +1,170 @@
+//! `ssr-gpu infer`: the model on frame bundles (`--tensors`) or on a scene directory (`--scene`).
+
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+
+use clap::Args;
+
+use ssr_gpu::io::frame_bundle::{output_path, read_frame_bundle, write_output_bundle};
+use ssr_gpu::io::scene::{can_bus_rotation_warning, Scene};
+use ssr_gpu::io::scene_run::run_scene;
+
+use super::{DeviceArgs, ModelOptions, PrecisionArg};
+
+/// Run the model on frame bundles or a scene directory.
+#[derive(Args)]
+pub struct InferArgs {
+    /// The weights (safetensors converted from the original checkpoint, io.md §1).
+    #[arg(long)]
+    weights: PathBuf,
+    /// Frame bundles (io.md §2), run through one session in the given order.
+    #[arg(long, num_args = 1.., conflicts_with = "scene")]
+    tensors: Vec<PathBuf>,
+    /// A scene directory (io.md §4), run through one session in its frame order.
+    #[arg(long)]
+    scene: Option<PathBuf>,
+    /// Output directory (created if missing).
+    #[arg(long)]
+    out: PathBuf,
+    /// Also write the Future Feature Predictor's `future_bev` (needs its weights).
+    #[arg(long)]
+    future_bev: bool,
+    /// Add intermediate tensors to each output bundle (comma-separated, e.g.
+    /// img_feats,bev_layer0,bev_layer1,scene_tokens_decoded).
+    #[arg(long, value_delimiter = ',')]
+    dump: Vec<String>,
+    /// With --scene: also write per frame the attention grid, BEV plot and front-camera PNGs.
+    #[arg(long)]
+    png: bool,
+    /// With --scene: no progress bar or progress lines (the JSON lines are still printed).
+    #[arg(long)]
+    quiet: bool,
+    #[command(flatten)]
+    precision: PrecisionArg,
+}
+
+pub fn run(dev: &DeviceArgs, a: InferArgs) -> anyhow::Result<()> {
+    let model =
+        ModelOptions { precision: a.precision.precision, future_bev: a.future_bev, dumps: super::clean_dumps(a.dump) };
+    match &a.scene {
+        Some(dir) => {
+            let opts = SceneOptions { png: a.png, quiet: a.quiet };
+            run_scene_dir(dev, &a.weights, dir, &a.out, model, &opts)
+        }
+        None if a.png => anyhow::bail!("--png draws the frames of a scene: it needs --scene DIR, not --tensors"),
+        None if a.tensors.is_empty() => {
+            anyhow::bail!("`infer` needs --tensors F1.safetensors [F2 …] or --scene DIR")
+        }
+        None => run_bundles(dev, &a.weights, &a.tensors, &a.out, model),
+    }
+}
+
+/// `infer --tensors F1 F2 … --out DIR`: one session over the frames in the given order, one
+/// `DIR/<stem>.out.safetensors` per frame (io.md §3, §5).
+fn run_bundles(
+    dev: &DeviceArgs,
+    weights: &Path,
+    tensors: &[PathBuf],
+    out: &Path,
+    model: ModelOptions,
+) -> anyhow::Result<()> {
+    std::fs::create_dir_all(out)
+        .map_err(|e| anyhow::anyhow!("cannot create output directory {}: {e}", out.display()))?;
+    let engine = dev.start_engine(weights, model, false)?;
+    let mut session = engine.session()?;
+    for f in tensors {
+        let frame = read_frame_bundle(f)?;
+        if let Some(w) = can_bus_rotation_warning(&f.display().to_string(), &frame.can_bus) {
+            eprintln!("warning: {w}");
+        }
+        let t = std::time::Instant::now();
+        let o = session.run(&frame).map_err(|e| anyhow::anyhow!("{}: {e}", f.display()))?;
+        let path = output_path(out, f);
+        write_output_bundle(&path, &o)?;
+        let end = &o.trajectory[10..12];
+        println!(
+            "{} -> {} ({:.1} s, command {}, history {}, plan end ({:.2}, {:.2}) m)",
+            f.display(),
+            path.display(),
+            t.elapsed().as_secs_f64(),
+            o.k_cmd,
+            o.history,
+            end[0],
+            end[1]
+        );
+    }
+    Ok(())
+}
+
+/// How a scene run reports and what it writes beside the bundles.
+pub struct SceneOptions {
+    /// Also write the per-frame PNGs.
+    pub png: bool,
+    /// No progress bar or progress lines (the JSON lines are still printed).
+    pub quiet: bool,
+}
+
+/// `infer --scene DIR --out OUT [--png] [--quiet]`: scene directory (io.md §4) → one session
+/// over its frames; a JSON line per frame on stdout, outputs as `ssr_gpu::io::scene_run` lists.
+pub fn run_scene_dir(
+    dev: &DeviceArgs,
+    weights: &Path,
+    dir: &Path,
+    out: &Path,
+    model: ModelOptions,
+    opts: &SceneOptions,
+) -> anyhow::Result<()> {
+    let quiet = opts.quiet;
+    let scene = Scene::load(dir)?;
+    let engine = dev.start_engine(weights, model, quiet)?;
+    let mut session = engine.session()?;
+    let n = scene.frames.len();
+    let bar = (!quiet && std::io::stderr().is_terminal()).then(|| {
+        let b = indicatif::ProgressBar::new(n as u64);
+        b.set_style(
+            indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} frames  {elapsed_precise}  {msg}")
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        );
+        b
+    });
+    let reports = run_scene(&mut session, &scene, out, opts.png, |r| {
+        let line = r.to_json().to_string();
+        if let Some(w) = &r.warning {
+            match &bar {
+                Some(b) => b.suspend(|| eprintln!("warning: {w}")),
+                None => eprintln!("warning: {w}"),
+            }
+        }
+        match &bar {
+            Some(b) => {
+                b.suspend(|| println!("{line}"));
+                b.set_message(format!("{} {:.0} ms", r.token, r.run_ms));
+                b.inc(1);
+            }
+            None => {
+                println!("{line}");
+                if !quiet {
+                    eprintln!(
+                        "frame {}/{n} {} ({}): {:.0} ms",
+                        r.index + 1,
+                        r.token,
+                        r.command,
+                        r.load_ms + r.run_ms + r.write_ms
+                    );
+                }
+            }
+        }
+    })?;
+    if let Some(b) = bar {
+        b.finish_and_clear();
+    }
+    if !quiet {
+        eprintln!(
+            "{} frames -> {} (results.jsonl, predictions.json{})",
+            reports.len(),
+            out.display(),
+            if opts.png { ", PNGs" } else { "" }
+        );
+    }
+    Ok(())
+}
