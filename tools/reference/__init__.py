@@ -1,2 +1,2 @@
-"""PyTorch reference of SSR inference, written from /work/shared/spec (see tools/README.md)."""
+"""PyTorch reference of SSR inference, written from the specification in docs/spec (see tools/README.md)."""
 from .model import SSR, SSRHead, SSRRunner, setup_device, load_safetensors_weights  # noqa: F401

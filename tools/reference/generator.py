@@ -1,6 +1,6 @@
 """Deterministic synthetic data generator (the cross-language "Generator contract").
 
-The contract is defined in tests/README.md ("Generator contract"); /work/main/src/synthetic.rs is
+The contract is defined in tests/README.md ("Generator contract"); src/synthetic.rs is
 the Rust twin. Everything here is vectorised numpy on uint64 (wrapping arithmetic) and float64.
 
 Public API:

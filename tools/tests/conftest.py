@@ -12,25 +12,19 @@ sys.path.insert(0, TOOLS)
 torch.set_num_threads(min(2, os.cpu_count() or 1))
 
 
-def spec_dir():
-    for cand in (os.environ.get("SSR_SPEC_DIR"), os.path.join(REPO, "..", "shared", "spec"),
-                 os.path.join(REPO, "shared", "spec"), "/work/shared/spec"):
-        if cand and os.path.isfile(os.path.join(cand, "bev-encoder.md")):
-            return cand
-    return None
+# The specification, part of the repository (docs/spec/bev-encoder.md, ssr-head.md, io.md).
+SPEC_DIR = os.path.join(REPO, "docs", "spec")
 
 
 def require_spec():
-    """The spec directory, for the tests that check the code against it. Without it they are
-    reported as skipped (pytest -rs prints why, see pytest.ini), never passed; with
-    SSR_REQUIRE_SPEC=1 (a run that must check the spec) a missing spec fails them."""
-    d = spec_dir()
-    if d is None:
-        why = "spec not found: set SSR_SPEC_DIR to the directory holding bev-encoder.md and ssr-head.md"
-        if os.environ.get("SSR_REQUIRE_SPEC") == "1":
-            pytest.fail(why + " (SSR_REQUIRE_SPEC=1)")
-        pytest.skip(why)
-    return d
+    """The spec directory, for the tests that check the code against it. These checks never
+    skip: a missing spec file is a failure."""
+    missing = [f for f in ("bev-encoder.md", "ssr-head.md", "io.md")
+               if not os.path.isfile(os.path.join(SPEC_DIR, f))]
+    if missing:
+        pytest.fail(f"specification files missing from {SPEC_DIR}: {', '.join(missing)} "
+                    "(they are part of the repository: restore docs/spec/)")
+    return SPEC_DIR
 
 
 SMALL_BEV = (10, 10)

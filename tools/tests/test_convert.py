@@ -185,7 +185,7 @@ def test_f32_to_f16_and_drop_unused(work, sd, engine_env):
 
 def test_unknown_extra_keys_are_warned_about_and_left_out(work, sd, engine_env):
     extras = {f"pts_bbox_head.extra_buffer_{i:02d}.weight": torch.zeros(3, 4) for i in range(12)}
-    extras["pts_bbox_head.cls_branches.1.0.weight"] = torch.zeros(256, 256)   # a §7.4 prefix, not a model key
+    extras["pts_bbox_head.cls_branches.1.0.weight"] = torch.zeros(256, 256)   # a ssr-head.md §7.4 prefix, not a model key
     extras["some_step_counter"] = 5                                            # not even a tensor
     pth = work / "in.pth"
     torch.save({"state_dict": {**sd, **extras}}, pth)
@@ -208,7 +208,7 @@ def test_unknown_extra_keys_are_warned_about_and_left_out(work, sd, engine_env):
 
 
 def test_never_read_keys_absent_or_misshaped(work, sd, engine_env):
-    """num_batches_tracked and §7.4 keys are never read: absent is fine, a wrong shape is left out."""
+    """num_batches_tracked and ssr-head.md §7.4 keys are never read: absent is fine, a wrong shape is left out."""
     bad = {k: v for k, v in sd.items() if not k.endswith("num_batches_tracked")}
     del bad["pts_bbox_head.query_embedding.weight"]
     bad["pts_bbox_head.map_pts_embedding.weight"] = torch.zeros(40, 512)   # model: [20, 512]

@@ -24,16 +24,12 @@ def test_key_counts(full_sd):
     assert len(wm) == 42
 
 
-def test_missing_spec_is_a_reported_skip_or_a_failure(monkeypatch):
-    """Without the spec its checks are skipped (listed by -rs), never passed; SSR_REQUIRE_SPEC=1
-    makes them fail."""
+def test_missing_spec_is_a_failure_never_a_skip(monkeypatch, tmp_path):
+    """The spec checks read docs/spec; without it they fail (naming the missing files), never skip."""
     import conftest
-    monkeypatch.setattr(conftest, "spec_dir", lambda: None)
-    monkeypatch.delenv("SSR_REQUIRE_SPEC", raising=False)
-    with pytest.raises(pytest.skip.Exception, match="SSR_SPEC_DIR"):
-        conftest.require_spec()
-    monkeypatch.setenv("SSR_REQUIRE_SPEC", "1")
-    with pytest.raises(pytest.fail.Exception, match="SSR_REQUIRE_SPEC=1"):
+    assert conftest.require_spec() == conftest.SPEC_DIR
+    monkeypatch.setattr(conftest, "SPEC_DIR", str(tmp_path))
+    with pytest.raises(pytest.fail.Exception, match="bev-encoder.md, ssr-head.md, io.md"):
         conftest.require_spec()
 
 
