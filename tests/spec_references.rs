@@ -32,7 +32,7 @@ fn repo() -> PathBuf {
 fn sections_of(text: &str) -> Result<BTreeSet<String>, Vec<String>> {
     let mut headings: Vec<(usize, String)> = Vec::new();
     let mut list_items: Vec<String> = Vec::new();
-    // Section of the last heading, and whether a heading intervened since its list started.
+    // Section of the last numbered heading (None after an unnumbered one): its list items are §N.k.
     let mut current: Option<String> = None;
     let mut in_fence = false;
     for (i, line) in text.lines().enumerate() {
