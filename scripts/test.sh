@@ -23,8 +23,9 @@ cargo test --locked --no-fail-fast
 # The main job (README's demo command, the bundled scene's 3 full frames with synthetic weights)
 # ran in the tests above: tests/export_scene.rs runs `ssr-gpu demo` as scripts/demo.sh does and
 # checks its JSON lines, bundles and pictures.
-# A short benchmark run: the per-stage table must come out on this adapter.
-./target/release/ssr-gpu bench --frames 1 --warmup 0
+# A short benchmark run: tools/bench_gpu.sh prepared here and run as on a GPU machine (a fresh copy,
+# no cargo or pip), 1 frame each of ssr-gpu bench f32 and f16 with their per-stage tables.
+bash tests/bench_gpu_dry_run.sh
 # The benchmarks must build: compiled in the test profile, whose dependencies cargo test built
 # (`cargo bench --no-run` would build them all again in the release profile with the
 # dev-dependencies' features, ~5 min on 2 cores, for the same source).
