@@ -7,7 +7,7 @@
 # python3 that refuses pip, lavapipe standing in for the GPU (found through a stand-in NVIDIA
 # driver folder, so the ICD and library look-up runs), the loader .debs unpacked into a scratch
 # root (this machine has libvulkan already), 1 frame per config (a lavapipe frame takes 10-70 s, so
-# the budget and the bench timeout are the GPU's 470 s and 210 s stretched). An impossible precision (f64)
+# up to 10 min in a saturated window here, so the budget and the bench timeout are far above the GPU run's). An impossible precision (f64)
 # first must fail alone: the f32 and f16 rows, the PyTorch row (no CUDA device here) and the
 # summary must all come out. A second, 25-second run with no Python and no driver folder checks
 # the other failure paths: a step killed at its timeout, one skipped for want of time, the
@@ -81,7 +81,7 @@ t0=$(date +%s)
 set +e
 (cd "$tmp/tree" && "${run_env[@]}" OUT="$tmp/out" bash tools/bench_gpu.sh run --frames 1 --warmup 0 \
     --python "$tmp/py/python3" --precisions f64,f32,f16 --unpack-root "$tmp/root" --force-unpack \
-    --nvidia-root "$tmp/nvidia" --budget 1500 --bench-timeout 600) >"$tmp/run.txt" 2>&1
+    --nvidia-root "$tmp/nvidia" --budget 3600 --bench-timeout 1500) >"$tmp/run.txt" 2>&1
 rc=$?
 set -e
 t_run=$(($(date +%s) - t0))

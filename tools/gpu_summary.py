@@ -153,11 +153,12 @@ def main(argv=None):
                 if s["stage"] not in names:
                     names.append(s["stage"])
         cols = list(benches)
-        p("| stage | GFLOP | " + " | ".join(f"{c} ms" for c in cols) + " | floor ms | "
+        p("| stage | GFLOP | " + " | ".join(f"{c} ms" for c in cols) + f" | floor ms ({cols[0]}) | "
           + " | ".join(f"{c} % of floor" for c in cols) + " |")
         p("|---|---|" + "---|" * (2 * len(cols) + 1))
         for n in names:
             rows = {c: next((s for s in benches[c].get("stages", []) if s["stage"] == n), None) for c in cols}
+            # The work (and the floor) of the first precision that has the stage.
             any_row = next(r for r in rows.values() if r is not None)
             times = " | ".join(ms(r.get("median_ms") if r else None, 3) for r in rows.values())
             pct = " | ".join(ms(100 * r["of_floor"] if r and r.get("of_floor") is not None else None, 1)
