@@ -6,9 +6,9 @@
 # folder, with an empty environment and a PATH without cargo, rustc, pip, apt or network tools, a
 # python3 that refuses pip, lavapipe standing in for the GPU (found through a stand-in NVIDIA
 # driver folder, so the ICD and library look-up runs), the loader .debs unpacked into a scratch
-# root (this machine has libvulkan already), 1 frame per config (a lavapipe frame takes 10-70 s, so
-# up to 10 min in a saturated window here, so the budget and the bench timeout are far above the GPU run's). An impossible precision (f64)
-# first must fail alone: the f32 and f16 rows, the PyTorch row (no CUDA device here) and the
+# root (this machine has libvulkan already), 1 frame per config. A lavapipe frame takes 10-70 s, and
+# up to 6 min in a saturated window here, so the budget and the bench timeout are far above the GPU
+# run's. An impossible precision (f64) first must fail alone: the f32 and f16 rows, the PyTorch row (no CUDA device here) and the
 # summary must all come out. A second, 25-second run with no Python and no driver folder checks
 # the other failure paths: a step killed at its timeout, one skipped for want of time, the
 # built-in case when make-case fails, and the summary without Python.
@@ -93,7 +93,7 @@ check "summary row: engine f32 with numbers" grep -E '^\| engine f32 \| ok \| [0
 check "summary row: engine f16 with numbers" grep -E '^\| engine f16 \| ok \| [0-9.]+ \| [0-9.]+ \|' "$S"
 check "summary row: engine f64 failed and says why" grep -E "^\| engine f64 \| failed \(exit 2\): .*invalid value 'f64'" "$S"
 check "summary row: PyTorch cuda missing a CUDA device (or measured)" \
-    grep -E '^\| PyTorch cuda .*\| (missing: no CUDA device|ok) \|' "$S"
+    grep -E '^\| PyTorch cuda [^|]*\| (missing: no CUDA device[^|]*|ok) \|' "$S"
 check "summary: per-stage table with f32 and f16 columns" grep -E '^\| stage \| GFLOP \| f32 ms \| f16 ms \|' "$S"
 check "summary: a backbone stage row" grep -E '^\| backbone\.[a-z0-9]+ \| [0-9.]+ \| [0-9.]+ \| [0-9.]+ \|' "$S"
 check "summary: the CPU-rasteriser warning" grep -F 'WARNING: the engine ran on a CPU rasteriser' "$S"
