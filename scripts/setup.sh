@@ -8,7 +8,9 @@
 #   bash scripts/setup.sh --python   also the Python tools: a virtual environment `.venv` at the
 #                                    repository root with tools/requirements.txt (torch, numpy,
 #                                    OpenCV, ...), and `.venv-devkit` with tools/requirements-devkit.txt
-#                                    (the nuscenes-devkit pins numpy < 2, so it gets its own)
+#                                    (the nuscenes-devkit pins numpy < 2, so it gets its own),
+#                                    and the Python module `ssr_gpu` (python/): maturin builds its
+#                                    abi3 wheel into target/wheels, pip installs it into .venv
 #
 # Nothing is ever installed into the system Python (PEP 668). The demo needs no Python at all.
 set -euo pipefail
@@ -95,12 +97,33 @@ make_venv() {  # make_venv DIR REQUIREMENTS DOWNLOAD-SIZE NEEDED-MIB
     "$dir/bin/python" -m pip install -q --no-cache-dir -r "$req"
     echo "$sum" > "$stamp"
 }
+# The Python module: one abi3 wheel (every CPython >= 3.9) by maturin (from PyPI, into .venv), then
+# pip-installed into .venv. Skipped when the installed wheel was built from the current sources
+# (stamp: a hash of the engine's and the module's sources, the shaders and Cargo.lock).
+build_python_module() {
+    local stamp=.venv/.ssr_gpu-wheel.sha256 sum wheel
+    "$(pwd)/.venv/bin/python" -m pip install -q --no-cache-dir -r python/requirements-build.txt
+    sum="$(find src shaders python/src python/ssr_gpu python/Cargo.toml python/pyproject.toml Cargo.toml \
+        Cargo.lock tests/golden/seed7/recipe.json -type f -not -path '*/__pycache__/*' | LC_ALL=C sort \
+        | xargs sha256sum | sha256sum | cut -d' ' -f1)"
+    if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$sum" ] && ls target/wheels/ssr_gpu-*.whl >/dev/null 2>&1 \
+        && .venv/bin/python -c 'import ssr_gpu' 2>/dev/null; then
+        return
+    fi
+    echo "setup: building the Python module ssr_gpu (maturin build --release) into .venv" >&2
+    rm -f target/wheels/ssr_gpu-*.whl
+    .venv/bin/maturin build --release --locked --quiet --manifest-path python/Cargo.toml --out target/wheels >&2
+    wheel="$(ls target/wheels/ssr_gpu-*.whl)"
+    .venv/bin/python -m pip install -q --no-cache-dir --no-deps --force-reinstall "$wheel"
+    echo "$sum" > "$stamp"
+}
 if [ "$python" = 1 ]; then
     # measured: 5.6 GiB installed, the largest wheel under 1 GiB
     make_venv .venv tools/requirements.txt "about 3 GB (torch with its CUDA libraries)" 7000
     if [ -f tools/requirements-devkit.txt ]; then
         make_venv .venv-devkit tools/requirements-devkit.txt "about 150 MB" 800
     fi
+    build_python_module
 fi
 
 # Mesa complains on every instance creation without a valid runtime dir.

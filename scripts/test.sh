@@ -32,3 +32,6 @@ cargo test --locked --benches --no-run
 if [ -d tools/tests ]; then
     (cd tools && "$PYTHON" -m pytest -q tests)
 fi
+# The Python module (installed into .venv by setup.sh) against the release CLI; run from the
+# repository root, so that python/ssr_gpu (the sources, without the compiled part) is not imported.
+"$PYTHON" -m pytest -q -p no:cacheprovider python/tests

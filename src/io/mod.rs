@@ -6,5 +6,6 @@ pub mod frame_bundle;
 pub mod image_decode;
 pub mod json_non_finite;
 pub mod preprocess;
+pub mod route;
 pub mod scene;
 pub mod scene_run;
