@@ -553,15 +553,26 @@ impl PySession {
                 Err(TryLockError::Poisoned(_)) => return Err(Err("poisoned".to_string())),
             };
             let session: &mut CoreSession = &mut guard;
-            catch_unwind(AssertUnwindSafe(|| session.run(&frame))).map_err(Ok)
+            let t = std::time::Instant::now();
+            let r = match catch_unwind(AssertUnwindSafe(|| session.run(&frame))) {
+                Ok(r) => r,
+                Err(p) => {
+                    // Whatever the frame left half-done, the next one starts without history.
+                    session.reset();
+                    return Err(Ok(p));
+                }
+            };
+            Ok((r, t.elapsed().as_secs_f64() * 1e3))
         });
-        let out = match res {
-            Ok(r) => r.map_err(|e| to_py(py, e))?,
+        let (out, engine_ms) = match res {
+            Ok((r, ms)) => (r.map_err(|e| to_py(py, e))?, ms),
             Err(Ok(p)) => return Err(panic_err(py, "Session.run", p)),
             Err(Err(kind)) => return Err(Self::lock_err(py, &kind)),
         };
-        let run_ms = t0.elapsed().as_secs_f64() * 1e3;
-        PyOutputs::new(py, out, &self.outputs, token, scene_token, run_ms)
+        let mut o = PyOutputs::new(py, out, &self.outputs, token, scene_token)?;
+        o.engine_ms = engine_ms;
+        o.wall_ms = t0.elapsed().as_secs_f64() * 1e3;
+        Ok(o)
     }
 
     /// reset() -> None: forget the temporal state (the next frame starts without history).
@@ -602,7 +613,8 @@ impl PySession {
 /// history: whether the frame used the previous frame's BEV.
 /// timing: {stage: GPU ms}, passes of one stage summed (as `ssr-gpu bench` reports them);
 ///   empty when profiling is off or the adapter has no timestamps.
-/// wall_ms: host wall-clock time of run() (conversion, validation, GPU, read-back).
+/// wall_ms: host wall-clock time of the whole run() call (input conversion, the engine, the
+///   output arrays); engine_ms: the part inside the engine (what `ssr-gpu infer` times).
 /// bev, scene_tokens, token_attention, ego_fut_preds, future_bev: when named in
 ///   Engine.session(outputs=...), else None.
 /// dumps: {name: array} of the requested intermediates (as --dump writes them).
@@ -616,6 +628,7 @@ struct PyOutputs {
     history: bool,
     timing: Py<PyDict>,
     wall_ms: f64,
+    engine_ms: f64,
     bev: Option<Py<PyAny>>,
     scene_tokens: Option<Py<PyAny>>,
     token_attention: Option<Py<PyAny>>,
@@ -633,7 +646,6 @@ impl PyOutputs {
         wanted: &[String],
         token: Option<String>,
         scene_token: Option<String>,
-        wall_ms: f64,
     ) -> PyResult<Self> {
         let want = |n: &str| wanted.iter().any(|w| w == n);
         let timing = PyDict::new(py);
@@ -677,7 +689,8 @@ impl PyOutputs {
             command_index: o.k_cmd,
             history: o.history,
             timing: timing.unbind(),
-            wall_ms,
+            wall_ms: 0.0,
+            engine_ms: 0.0,
             bev,
             scene_tokens,
             token_attention,

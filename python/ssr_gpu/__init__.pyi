@@ -91,6 +91,7 @@ class Outputs:
     history: bool
     timing: Dict[str, float]
     wall_ms: float
+    engine_ms: float
     bev: Optional[npt.NDArray[np.float32]]              # [10000, 256]
     scene_tokens: Optional[npt.NDArray[np.float32]]     # [16, 256]
     token_attention: Optional[npt.NDArray[np.float32]]  # [16, 10000]
