@@ -112,7 +112,7 @@ build_python_module() {
     fi
     echo "setup: building the Python module ssr_gpu (maturin build --release) into .venv" >&2
     rm -f target/wheels/ssr_gpu-*.whl
-    .venv/bin/maturin build --release --locked --quiet --manifest-path python/Cargo.toml --out target/wheels >&2
+    .venv/bin/python -m maturin build --release --locked --quiet --manifest-path python/Cargo.toml --out target/wheels >&2
     wheel="$(ls target/wheels/ssr_gpu-*.whl)"
     .venv/bin/python -m pip install -q --no-cache-dir --no-deps --force-reinstall "$wheel"
     echo "$sum" > "$stamp"
