@@ -2,7 +2,8 @@
 # Installs what ssr-gpu needs on a fresh Debian/Ubuntu machine. Idempotent; safe to re-run.
 #
 #   bash scripts/setup.sh            what building and running the engine needs: Mesa's software
-#                                    Vulkan (lavapipe, used when there is no GPU), a C toolchain,
+#                                    Vulkan (lavapipe, used when there is no GPU) and GL (llvmpipe,
+#                                    for the GL fallback's tests), a C toolchain,
 #                                    cmake and nasm (the vendored libjpeg-turbo is built from source),
 #                                    CA certificates (cargo downloads the crates over HTTPS)
 #   bash scripts/setup.sh --python   also the Python tools: a virtual environment `.venv` at the
@@ -51,6 +52,12 @@ need() {  # need PACKAGE [COMMAND-OR-FILE-TEST...]: missing when none of the tes
 need ca-certificates '[ -s /etc/ssl/certs/ca-certificates.crt ]'
 need libvulkan1 'ldconfig -p | grep -q libvulkan.so.1'
 need mesa-vulkan-drivers 'ls /usr/share/vulkan/icd.d/lvp_icd*.json'
+# The GL fallback on Mesa's llvmpipe (tests/gl_backend.rs): wgpu opens GL through EGL, i.e. the
+# libEGL.so.1 loader (libegl1), Mesa's EGL vendor library (libegl-mesa0) and llvmpipe itself
+# (swrast_dri.so, in libgl1-mesa-dri).
+need libegl1 'ldconfig -p | grep -q libEGL.so.1'
+need libegl-mesa0 'ls /usr/share/glvnd/egl_vendor.d/*mesa*.json'
+need libgl1-mesa-dri 'ls /usr/lib/*/dri/swrast_dri.so'
 need gcc 'command -v cc'
 need g++ 'command -v c++'
 need make 'command -v make'

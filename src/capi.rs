@@ -94,7 +94,9 @@ pub fn code_of(e: &Error) -> c_int {
         | Error::OutOfMemory(_)
         | Error::Shader { .. } => SSR_ERR_DEVICE,
         Error::Weights(_) | Error::Io { .. } => SSR_ERR_WEIGHTS_IO,
-        Error::Graph(_) | Error::NotImplemented(_) => SSR_ERR_INTERNAL,
+        Error::Graph(_) | Error::NotImplemented(_) | Error::WorkerPanic { .. } => SSR_ERR_INTERNAL,
+        // Only the scene runner stops on a request; the C API runs single frames.
+        Error::Interrupted(_) => SSR_ERR_INTERNAL,
     }
 }
 

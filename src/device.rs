@@ -45,6 +45,10 @@ pub struct DeviceOptions {
     /// that is not here. The other fields except `class` and `limits`, and the environment, are
     /// ignored.
     pub simulate: Option<SimulatedAdapter>,
+    /// The backend the picked adapter must be on (any other is an [`Error::NoAdapter`]); `None`
+    /// reads [`REQUIRE_BACKEND_ENV`]. A test that runs on a backend of its own choosing (GL) says
+    /// so here, since the suite's environment requires Vulkan of everything else.
+    pub required_backend: Option<BackendChoice>,
 }
 
 /// An adapter that is not there, stood in for by wgpu's noop backend. It reports this device type,
@@ -314,10 +318,14 @@ pub fn enumerate_adapters(backend: Option<BackendChoice>) -> Vec<AdapterSummary>
         .collect()
 }
 
-/// [`REQUIRE_BACKEND_ENV`], when set: the adapter must be on that backend.
-fn check_required_backend(info: &wgpu::AdapterInfo) -> Result<()> {
-    let Some(want) = env_nonempty(REQUIRE_BACKEND_ENV) else {
-        return Ok(());
+/// `required` (else [`REQUIRE_BACKEND_ENV`]), when set: the adapter must be on that backend.
+fn check_required_backend(info: &wgpu::AdapterInfo, required: Option<BackendChoice>) -> Result<()> {
+    let want = match required {
+        Some(b) => format!("{b:?}"),
+        None => match env_nonempty(REQUIRE_BACKEND_ENV) {
+            Some(w) => w,
+            None => return Ok(()),
+        },
     };
     let have = format!("{:?}", info.backend);
     if have.eq_ignore_ascii_case(want.trim()) {
@@ -371,7 +379,7 @@ impl GpuContext {
             }
             adapters.sort_by_key(|a| type_rank(a.get_info().device_type));
             if let Some(adapter) = adapters.into_iter().next() {
-                check_required_backend(&adapter.get_info())?;
+                check_required_backend(&adapter.get_info(), opts.required_backend)?;
                 if adapter.get_info().backend == wgpu::Backend::Gl && backend.is_none() {
                     log::warn!(
                         "no Vulkan/Metal/DX12 adapter found; falling back to GL ({}), which has no f16 \

@@ -278,6 +278,11 @@ impl Engine {
         self.inner.ffp.is_some()
     }
 
+    /// The intermediate tensors each frame's [`Outputs::dumps`] holds ([`EngineOptions::dumps`]).
+    pub fn dumps(&self) -> &[String] {
+        &self.inner.dumps
+    }
+
     /// Every kernel variant this engine can compile, with nothing compiled or run: the frame
     /// graphs of both history modes under the engine's tile table and, with `tuner`, also under
     /// every table the autotuner could pick
@@ -385,6 +390,33 @@ impl Session {
     /// Forget the temporal state (the next frame starts without history).
     pub fn reset(&mut self) {
         self.state.reset();
+    }
+
+    /// Continue a scene from a frame computed earlier, e.g. by a run that was stopped
+    /// ([`crate::io::scene_run`]'s resume): the session's temporal state becomes exactly what it was
+    /// right after that frame, with `bev` (the frame's [`Outputs::bev`], B_t) as the previous BEV,
+    /// `scene_token` as the current scene and the frame's absolute `can_bus` as the reference pose.
+    /// The next frame's outputs are then bit-identical to those of a session that ran the frame.
+    pub fn restore(&mut self, scene_token: &str, can_bus: &[f64; 18], bev: &[f32]) -> Result<()> {
+        let want = head::N_BEV * head::C;
+        if bev.len() != want {
+            return Err(Error::InvalidInput(format!("restored BEV has {} values, expected {want}", bev.len())));
+        }
+        if let Some(i) = bev.iter().position(|v| !v.is_finite()) {
+            return Err(Error::InvalidInput(format!("restored BEV value {i} is {} (must be finite)", bev[i])));
+        }
+        if let Some(i) = can_bus.iter().position(|v| !v.is_finite()) {
+            return Err(Error::InvalidInput(format!("restored can_bus[{i}] is {} (must be finite)", can_bus[i])));
+        }
+        self.state.reset();
+        self.prev_bev.write_f32(&self.engine.ctx, bev)?;
+        self.state = SceneState::after_frame(scene_token, can_bus);
+        Ok(())
+    }
+
+    /// The engine this session runs on.
+    pub fn engine(&self) -> Engine {
+        Engine { inner: self.engine.clone() }
     }
 
     /// Whether a stored BEV is valid, i.e. the next frame of the same scene would use history.

@@ -41,9 +41,31 @@ pub enum Error {
     },
     #[error("not implemented yet: {0}")]
     NotImplemented(String),
+    /// A thread the library started (a pipeline-compile worker, a camera decoder, the next frame's
+    /// loader) panicked. Its panic is caught at the join and reported here instead of unwinding
+    /// into the caller or aborting the process; it is a bug in ssr-gpu or in a driver.
+    #[error(
+        "internal error: the {what} thread panicked: {message}. This is a bug; please report it with this message"
+    )]
+    WorkerPanic { what: String, message: String },
+    /// The run was asked to stop (SIGINT / Ctrl-C, or [`crate::io::scene_run::StopFlag`]): the
+    /// frames before the message are complete on disk, nothing partial was written.
+    #[error("interrupted: {0}")]
+    Interrupted(String),
 }
 
 impl Error {
+    /// The [`Error::WorkerPanic`] of a thread named `what` whose join returned `payload`.
+    pub fn worker_panic(what: impl Into<String>, payload: Box<dyn std::any::Any + Send>) -> Self {
+        let message = match payload.downcast::<String>() {
+            Ok(s) => *s,
+            Err(p) => {
+                p.downcast_ref::<&str>().map_or_else(|| "(a panic without a message)".to_string(), |s| s.to_string())
+            }
+        };
+        Error::WorkerPanic { what: what.into(), message }
+    }
+
     pub fn io(context: impl Into<String>, source: std::io::Error) -> Self {
         Error::Io { context: context.into(), source }
     }
@@ -66,8 +88,73 @@ impl Error {
             Error::NonFiniteOutput(m) => Error::NonFiniteOutput(c(m)),
             Error::Io { context: inner, source } => Error::Io { context: c(inner), source },
             Error::NotImplemented(m) => Error::NotImplemented(c(m)),
+            Error::WorkerPanic { what, message } => Error::WorkerPanic { what: c(what), message },
+            Error::Interrupted(m) => Error::Interrupted(c(m)),
             // Weights errors carry their own path and key; they never come from a frame.
             e @ Error::Weights(_) => e,
+        }
+    }
+}
+
+/// Join every handle of a thread scope (so the scope never re-raises a panic) and return the first
+/// panic's payload, if any, for [`Error::worker_panic`].
+pub(crate) fn join_all<'s, T>(
+    handles: impl IntoIterator<Item = std::thread::ScopedJoinHandle<'s, T>>,
+) -> Option<Box<dyn std::any::Any + Send>> {
+    let mut first = None;
+    for h in handles {
+        if let Err(p) = h.join() {
+            first.get_or_insert(p);
+        }
+    }
+    first
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn worker_panic_keeps_the_message_of_either_payload_type() {
+        let e = Error::worker_panic("camera", Box::new("boom"));
+        assert!(matches!(&e, Error::WorkerPanic { what, message } if what == "camera" && message == "boom"), "{e:?}");
+        let e = Error::worker_panic("loader", Box::new(format!("index {}", 3)));
+        assert!(e.to_string().contains("the loader thread panicked: index 3"), "{e}");
+        let e = Error::worker_panic("x", Box::new(7u8));
+        assert!(e.to_string().contains("without a message"), "{e}");
+    }
+}
+
+/// Fault injection for the tests (tests/worker_panic.rs): arm a panic that the next thread of one
+/// kind the library starts raises as its first action, to check that the panic comes back as
+/// [`Error::WorkerPanic`]. Each arming fires once. Not part of the API.
+#[doc(hidden)]
+pub mod fault {
+    use std::sync::atomic::{AtomicU32, Ordering};
+
+    /// The library's worker threads.
+    #[derive(Clone, Copy, Debug, PartialEq, Eq)]
+    pub enum Worker {
+        /// `KernelRegistry::precompile`'s pipeline-compile threads.
+        PipelineCompile = 1,
+        /// `io::preprocess::load_frame_on`'s camera threads (not the calling thread's share).
+        Camera = 2,
+        /// `io::scene_run::run_scene`'s thread that loads the next frame.
+        FrameLoader = 4,
+    }
+
+    static ARMED: AtomicU32 = AtomicU32::new(0);
+
+    /// The next `worker` thread panics.
+    pub fn arm(worker: Worker) {
+        ARMED.fetch_or(worker as u32, Ordering::SeqCst);
+    }
+
+    /// Called first thing by each worker thread: panics if armed for its kind (and disarms).
+    pub fn hit(worker: Worker) {
+        let bit = worker as u32;
+        if ARMED.load(Ordering::Relaxed) & bit != 0 && ARMED.fetch_and(!bit, Ordering::SeqCst) & bit != 0 {
+            panic!("injected fault: {worker:?} worker panics");
         }
     }
 }

@@ -3,7 +3,10 @@
 //! A frame bundle holds `img` F32 [6, 3, 384, 640], `lidar2img` F32 or F64 [6, 4, 4], `can_bus`
 //! F32 or F64 [18] (absolute) and `command` F32 [3], with the optional metadata `scene_token`;
 //! other tensors are ignored. An output bundle is written to a temporary name and renamed into
-//! place, so a reader never sees half a file.
+//! place, so a reader never sees half a file. Its metadata key [`OUTPUT_META_KEY`] holds a CRC-32
+//! of its tensors and the frame's `history` and `k_cmd`, so that a resumed run
+//! ([`crate::io::scene_run::RunOptions::resume`]) can tell a complete bundle from a damaged one
+//! and continue the scene from its `bev`.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -83,6 +86,12 @@ fn frame_from_bundle(path: &Path, w: &Weights) -> Result<Frame> {
     }
 }
 
+/// The `scene_token` metadata of a frame bundle, without reading its tensors.
+pub fn frame_bundle_scene_token(path: &Path) -> Result<Option<String>> {
+    let w = Weights::open_unchecked(path).map_err(|e| bad_container(path, e))?;
+    Ok(w.metadata().get("scene_token").cloned())
+}
+
 /// Write a frame bundle (F64 lidar2img and can_bus), e.g. for tests and tools.
 pub fn write_frame_bundle(path: &Path, frame: &Frame) -> Result<()> {
     let l2i: Vec<u8> = frame.lidar2img.iter().flatten().flat_map(|v| v.to_le_bytes()).collect();
@@ -104,6 +113,96 @@ pub fn write_frame_bundle(path: &Path, frame: &Frame) -> Result<()> {
 pub fn output_path(out_dir: &Path, input: &Path) -> PathBuf {
     let stem = input.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "frame".into());
     out_dir.join(format!("{stem}.out.safetensors"))
+}
+
+/// The metadata key of an output bundle: a JSON object `{"crc32": "<8 hex digits>", "history":
+/// bool, "k_cmd": n}` (one key, so the header's bytes do not depend on a hash map's order).
+pub const OUTPUT_META_KEY: &str = "ssr_gpu";
+
+/// CRC-32 over (name, little-endian bytes) of each tensor, in name order.
+fn tensors_crc<'a>(mut tensors: Vec<(&'a str, &'a [u8])>) -> String {
+    tensors.sort_by_key(|(n, _)| *n);
+    let mut h = crc32fast::Hasher::new();
+    for (n, b) in tensors {
+        h.update(&(n.len() as u64).to_le_bytes());
+        h.update(n.as_bytes());
+        h.update(&(b.len() as u64).to_le_bytes());
+        h.update(b);
+    }
+    format!("{:08x}", h.finalize())
+}
+
+/// An output bundle read back and verified ([`read_output_bundle`]).
+#[derive(Clone, Debug)]
+pub struct SavedOutputs {
+    /// [6, 2] selected plan.
+    pub trajectory: Vec<f32>,
+    /// [3, 6, 2] all modes.
+    pub trajectories: Vec<f32>,
+    /// [10000, 256] the frame's B_t, what the next frame of the scene uses as its previous BEV.
+    pub bev: Vec<f32>,
+    pub history: bool,
+    pub k_cmd: usize,
+    /// The names of every tensor in the bundle, sorted.
+    pub tensors: Vec<String>,
+}
+
+/// Read an output bundle in full and check it: the container, the CRC-32 of every tensor against
+/// the one written with it, and the shapes of the io.md §3 tensors. An error says what is wrong
+/// (missing, damaged, written without a checksum); the file is then to be computed again.
+pub fn read_output_bundle(path: &Path) -> Result<SavedOutputs> {
+    let bad = |m: String| Error::InvalidInput(format!("output bundle {}: {m}", path.display()));
+    let w = Weights::open_unchecked(path).map_err(|e| bad(e.container_message()))?;
+    let meta = w
+        .metadata()
+        .get(OUTPUT_META_KEY)
+        .ok_or_else(|| bad(format!("no '{OUTPUT_META_KEY}' metadata (written by an older ssr-gpu?)")))?;
+    let meta: serde_json::Value =
+        serde_json::from_str(meta).map_err(|e| bad(format!("metadata '{OUTPUT_META_KEY}' is not JSON: {e}")))?;
+    let (Some(crc), Some(history), Some(k_cmd)) =
+        (meta["crc32"].as_str(), meta["history"].as_bool(), meta["k_cmd"].as_u64())
+    else {
+        return Err(bad(format!("metadata '{OUTPUT_META_KEY}' lacks crc32, history or k_cmd: {meta}")));
+    };
+    let mut tensors: Vec<String> = w.names().map(str::to_string).collect();
+    tensors.sort();
+    let mut views = Vec::with_capacity(tensors.len());
+    for n in &tensors {
+        views.push(w.get(n).map_err(|e| bad(e.to_string()))?);
+    }
+    let have = tensors_crc(views.iter().map(|v| (v.name, v.data)).collect());
+    if have != crc {
+        return Err(bad(format!("checksum mismatch (CRC-32 {have}, written {crc}): the file is damaged")));
+    }
+    let get = |name: &str, shape: &[usize]| -> Result<Vec<f32>> {
+        let v = views.iter().find(|v| v.name == name).ok_or_else(|| bad(format!("tensor '{name}' is missing")))?;
+        if v.shape != shape || v.dtype != Dtype::F32 {
+            return Err(bad(format!("tensor '{name}' is {} {:?}, expected F32 {shape:?}", v.dtype, v.shape)));
+        }
+        Ok(v.to_f32().into_owned())
+    };
+    Ok(SavedOutputs {
+        trajectory: get("trajectory", &[6, 2])?,
+        trajectories: get("trajectories", &[3, 6, 2])?,
+        bev: get("bev", &[10_000, 256])?,
+        history,
+        k_cmd: k_cmd as usize,
+        tensors,
+    })
+}
+
+/// The tensor names [`write_output_bundle`] writes for an engine with `future_bev` and `dumps`,
+/// sorted (what a resumed run expects of a bundle it keeps).
+pub fn output_tensor_names(future_bev: bool, dumps: &[String]) -> Vec<String> {
+    let mut n: Vec<String> =
+        ["trajectory", "trajectories", "bev", "scene_tokens", "token_attention"].map(String::from).to_vec();
+    if future_bev {
+        n.push("future_bev".into());
+    }
+    n.extend(dumps.iter().cloned());
+    n.sort();
+    n.dedup();
+    n
 }
 
 /// Write the output bundle of io.md §3 (plus requested dumps under their names).
@@ -134,6 +233,60 @@ pub fn write_output_bundle(path: &Path, out: &Outputs) -> Result<()> {
     }
     let tensors: Vec<(&str, &[usize], Dtype, &[u8])> =
         owned.iter().map(|(n, s, b)| (n.as_str(), s.as_slice(), Dtype::F32, b.as_slice())).collect();
-    write_safetensors(path, &tensors, None)?;
+    let crc = tensors_crc(owned.iter().map(|(n, _, b)| (n.as_str(), b.as_slice())).collect());
+    let meta = serde_json::json!({ "crc32": crc, "history": out.history, "k_cmd": out.k_cmd });
+    write_safetensors(path, &tensors, Some(HashMap::from([(OUTPUT_META_KEY.to_string(), meta.to_string())])))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn outputs() -> Outputs {
+        let v = |n: usize, k: f32| (0..n).map(|i| (i as f32 * k).sin()).collect::<Vec<f32>>();
+        Outputs {
+            trajectory: v(12, 0.1),
+            trajectories: v(36, 0.2),
+            bev: v(10_000 * 256, 0.3),
+            scene_tokens: v(16 * 256, 0.4),
+            token_attention: v(16 * 10_000, 0.5),
+            k_cmd: 1,
+            history: true,
+            ..Default::default()
+        }
+    }
+
+    /// A bundle reads back as written; one flipped bit, a cut-off end or a bundle without the
+    /// checksum (an older writer) is an error that says which.
+    #[test]
+    fn output_bundle_verifies_and_damage_is_detected() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("a.out.safetensors");
+        let o = outputs();
+        write_output_bundle(&p, &o).unwrap();
+        let s = read_output_bundle(&p).unwrap();
+        assert_eq!((s.trajectory, s.trajectories, s.history, s.k_cmd), (o.trajectory, o.trajectories, true, 1));
+        assert!(s.bev == o.bev);
+        assert_eq!(s.tensors, output_tensor_names(false, &[]));
+        // Written twice: the same bytes (the header has no map-order dependence).
+        let bytes = std::fs::read(&p).unwrap();
+        write_output_bundle(&p, &outputs()).unwrap();
+        assert!(std::fs::read(&p).unwrap() == bytes);
+
+        let mut flipped = bytes.clone();
+        let at = flipped.len() - 1000;
+        flipped[at] ^= 1;
+        std::fs::write(&p, &flipped).unwrap();
+        let e = read_output_bundle(&p).unwrap_err().to_string();
+        assert!(e.contains("checksum mismatch") && e.contains("a.out.safetensors"), "{e}");
+
+        std::fs::write(&p, &bytes[..bytes.len() - 4]).unwrap();
+        assert!(read_output_bundle(&p).is_err());
+
+        let plain: Vec<(&str, &[usize], Dtype, &[u8])> = vec![("trajectory", &[6, 2], Dtype::F32, &bytes[8..56])];
+        write_safetensors(&p, &plain, None).unwrap();
+        let e = read_output_bundle(&p).unwrap_err().to_string();
+        assert!(e.contains("older ssr-gpu"), "{e}");
+    }
 }

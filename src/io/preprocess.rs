@@ -214,16 +214,23 @@ pub fn load_frame_on(scene: &Scene, index: usize, keep_front: bool, workers: usi
         };
         let mut jobs = jobs.into_iter();
         let own = jobs.next().unwrap_or_default();
-        std::thread::scope(|s| {
-            let handles: Vec<_> = jobs.map(|list| s.spawn(move || run(list))).collect();
+        let panicked = std::thread::scope(|s| {
+            let handles: Vec<_> = jobs
+                .map(|list| {
+                    s.spawn(move || {
+                        crate::error::fault::hit(crate::error::fault::Worker::Camera);
+                        run(list)
+                    })
+                })
+                .collect();
             run(own);
-            for h in handles {
-                // a panic in a decoder is a bug: re-raise it here, as the sequential loop would
-                if let Err(p) = h.join() {
-                    std::panic::resume_unwind(p);
-                }
-            }
+            // Every worker is joined (so the scope does not re-raise); a panic in a decoder is a bug,
+            // reported as a typed error rather than unwinding into the caller.
+            crate::error::join_all(handles)
         });
+        if let Some(p) = panicked {
+            return Err(Error::worker_panic(format!("frame {index} (token '{}') camera loader", f.token), p));
+        }
     }
     // Same variant (a missing image stays an I/O error), with frame, token and camera in front.
     let ctx = |cam: &str, e: Error| e.context(format!("frame {index} (token '{}'), camera {cam}", f.token));

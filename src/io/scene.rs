@@ -104,7 +104,10 @@ pub fn can_bus_rotation_warning(what: &str, can_bus: &[f64; 18]) -> Option<Strin
         return None;
     }
     Some(format!(
-        "{what}: can_bus[3..7] = {r:?} is not [w, w, w, w]; the original model only ever saw the rotation's          w in all four slots (io.md §2, ssr-head.md §5.4), so this plan is computed on an input it was never          trained on. Re-export the scene with tools/export_nuscenes.py, which writes [w, w, w, w]"
+        "{what}: can_bus[3..7] = {r:?} is not [w, w, w, w]; the original model only ever saw the \
+         rotation's w in all four slots (io.md §2, ssr-head.md §5.4), so this plan is computed on an \
+         input it was never trained on. Re-export the scene with tools/export_nuscenes.py, which \
+         writes [w, w, w, w]"
     ))
 }
 
@@ -522,4 +525,21 @@ pub fn project(l2i: &Mat4, p: [f64; 3]) -> Option<(f64, f64, f64)> {
         return None;
     }
     Some((h[0] / d, h[1] / d, d))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The warning is one sentence with single spaces (its source string spans lines).
+    #[test]
+    fn can_bus_warning_reads_as_one_sentence() {
+        let mut cb = [0f64; 18];
+        cb[3..7].copy_from_slice(&[0.9, 0.1, 0.2, 0.3]);
+        let w = can_bus_rotation_warning("frame 2", &cb).unwrap();
+        assert!(!w.contains("  ") && !w.contains('\n'), "{w:?}");
+        assert!(w.starts_with("frame 2: can_bus[3..7] = [0.9, 0.1, 0.2, 0.3] is not [w, w, w, w]"), "{w}");
+        cb[3..7].copy_from_slice(&[0.5; 4]);
+        assert_eq!(can_bus_rotation_warning("frame 2", &cb), None);
+    }
 }

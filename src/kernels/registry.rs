@@ -308,11 +308,27 @@ impl KernelRegistry {
         self.len() == 0
     }
 
-    /// Compile every pipeline of `keys` that is not compiled yet, on up to
-    /// `available_parallelism` threads. Pipeline creation is CPU work in the driver (lavapipe
-    /// JIT-compiles each one with LLVM, 0.1–1.4 s), so a plan's first compile scales with the
-    /// cores. An error is the one [`get`](Self::get) gives for the first failing key in `keys`'
-    /// order, so a failure reads the same as when the keys are compiled one by one.
+    /// How many threads [`precompile`](Self::precompile) uses for `n` pipelines on `ctx`: up to
+    /// `available_parallelism` (at most 8), and 1 on GL. wgpu-hal's GLES backend funnels every call
+    /// into its one GL context through a lock that panics after a 6 s wait ("Could not lock adapter
+    /// context", CONTEXT_LOCK_TIMEOUT_SECS in wgpu-hal 30's gles/egl.rs), and one shader compile on
+    /// a busy machine with a cold Mesa cache can hold it longer. wgpu 30 reports no capability
+    /// that says whether pipeline creation may run in parallel (neither a Feature nor a
+    /// DownlevelFlag), so the backend decides; GL gains nothing from threads anyway, since that lock
+    /// serialises the compiles.
+    pub fn compile_threads(ctx: &GpuContext, n: usize) -> usize {
+        if ctx.adapter_info.backend == wgpu::Backend::Gl {
+            return 1.min(n);
+        }
+        std::thread::available_parallelism().map_or(1, |p| p.get()).min(n).min(8)
+    }
+
+    /// Compile every pipeline of `keys` that is not compiled yet, on
+    /// [`compile_threads`](Self::compile_threads) threads. Pipeline creation is CPU work in the
+    /// driver (lavapipe JIT-compiles each one with LLVM, 0.1–1.4 s), so a plan's first compile
+    /// scales with the cores. An error is the one [`get`](Self::get) gives for the first failing
+    /// key in `keys`' order, so a failure reads the same as when the keys are compiled one by one;
+    /// a worker that panics (a driver bug) is an [`Error::WorkerPanic`].
     pub fn precompile<'k>(&self, ctx: &GpuContext, keys: impl IntoIterator<Item = &'k KernelKey>) -> Result<()> {
         let mut todo: Vec<&KernelKey> = Vec::new();
         {
@@ -323,25 +339,35 @@ impl KernelRegistry {
                 }
             }
         }
-        let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(todo.len()).min(8);
+        let threads = Self::compile_threads(ctx, todo.len());
         if threads <= 1 {
             return todo.into_iter().try_for_each(|k| self.get(ctx, k).map(|_| ()));
         }
         let next = std::sync::atomic::AtomicUsize::new(0);
         let failures: Mutex<Vec<(usize, Error)>> = Mutex::new(Vec::new());
-        std::thread::scope(|s| {
-            for _ in 0..threads {
-                s.spawn(|| loop {
-                    let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                    let Some(k) = todo.get(i) else { break };
-                    if let Err(e) = self.get(ctx, k) {
-                        if let Ok(mut f) = failures.lock() {
-                            f.push((i, e));
+        let panicked = std::thread::scope(|s| {
+            let workers: Vec<_> = (0..threads)
+                .map(|_| {
+                    s.spawn(|| {
+                        crate::error::fault::hit(crate::error::fault::Worker::PipelineCompile);
+                        loop {
+                            let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                            let Some(k) = todo.get(i) else { break };
+                            if let Err(e) = self.get(ctx, k) {
+                                if let Ok(mut f) = failures.lock() {
+                                    f.push((i, e));
+                                }
+                            }
                         }
-                    }
-                });
-            }
+                    })
+                })
+                .collect();
+            // Every worker is joined here (a panicked one too), so the scope itself never panics.
+            crate::error::join_all(workers)
         });
+        if let Some(payload) = panicked {
+            return Err(Error::worker_panic("pipeline compile", payload));
+        }
         let mut failures = failures.into_inner().map_err(|_| poisoned())?;
         failures.sort_by_key(|(i, _)| *i);
         failures.into_iter().next().map_or(Ok(()), |(_, e)| Err(e))

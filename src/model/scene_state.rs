@@ -75,6 +75,16 @@ impl SceneState {
         }
     }
 
+    /// The state right after a committed frame of `scene_token` with absolute `can_bus` (what
+    /// [`begin_frame`](Self::begin_frame) then [`commit_frame`](Self::commit_frame) leave, from any
+    /// state): for resuming a scene from that frame's saved BEV.
+    pub fn after_frame(scene_token: &str, can_bus: &[f64; 18]) -> Self {
+        let mut s = Self::new();
+        s.begin_frame(scene_token, can_bus);
+        s.commit_frame();
+        s
+    }
+
     /// Forget everything (back to the initial state).
     pub fn reset(&mut self) {
         *self = Self::default();
@@ -147,6 +157,21 @@ mod tests {
         assert_eq!(f.can_bus[0], 1.0);
         assert_eq!(f.can_bus[1], 0.5);
         assert_eq!(f.can_bus[17], 1.5);
+    }
+
+    /// A resumed state continues exactly as the state that ran the frame.
+    #[test]
+    fn after_frame_is_the_state_a_run_leaves() {
+        let mut run = SceneState::new();
+        run.begin_frame("other", &cb([3.0, 4.0, 5.0], 6.0));
+        run.commit_frame();
+        let a = cb([1234.5678901, -987.25, 0.75], 359.0);
+        run.begin_frame("scene-a", &a);
+        run.commit_frame();
+        let mut resumed = SceneState::after_frame("scene-a", &a);
+        assert_eq!(resumed, run);
+        let b = cb([1236.0000001, -985.5, 0.5], 1.0);
+        assert_eq!(resumed.begin_frame("scene-a", &b), run.begin_frame("scene-a", &b));
     }
 
     #[test]

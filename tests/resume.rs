@@ -1,0 +1,215 @@
+//! A scene run stopped part-way and resumed (`RunOptions::resume`) writes exactly what an
+//! uninterrupted run writes, byte for byte; a SIGINT stops a run cleanly. On the demo scene (3
+//! frames, synthetic seed-7 weights), with the runs in child processes (this test binary again,
+//! `child_run`, through the library's `run_scene_with`, as `infer --scene --resume` calls it):
+//!
+//! 1. an uninterrupted run, in this process: the reference outputs;
+//! 2. a child sent SIGINT once frame 0 is written: it finishes frame 1 (in flight), writes no
+//!    results.jsonl / predictions.json and nothing partial, and exits with `Error::Interrupted`;
+//! 3. frame 1's bundle is damaged (one byte), and a resuming child is SIGKILLed at a random moment
+//!    after it started computing again (from frame 0's saved BEV);
+//! 4. a second resume finishes the run: every file equals the reference's (results.jsonl up to
+//!    its timings and `resumed` marks).
+//!
+//! Cost: 6–7 full frames (3 + 2 + what the killed and the final run compute).
+
+mod common;
+use common::listing;
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use ssr_gpu::engine::{CacheDir, Engine, EngineOptions};
+use ssr_gpu::io::scene::Scene;
+use ssr_gpu::io::scene_run::{file_stem_for, run_scene_with, stop_on_sigint, RunOptions};
+use ssr_gpu::synthetic::{write_weights_safetensors, Recipe};
+use ssr_gpu::Error;
+
+const CHILD_ENV: &str = "SSR_GPU_TEST_RESUME_CHILD";
+/// Exit status of a child whose run was interrupted.
+const INTERRUPTED: i32 = 3;
+
+fn demo_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/demo_scene")
+}
+
+fn engine_options(cache: &Path) -> EngineOptions {
+    EngineOptions { cache: CacheDir::Dir(cache.to_path_buf()), ..Default::default() }
+}
+
+/// The run of a child process: `CHILD_ENV` = "weights\ncache\nout\nresume" (0 or 1). Exits 0 when
+/// the run completes, [`INTERRUPTED`] on `Error::Interrupted`, 1 on any other error.
+#[test]
+#[ignore = "the child process of scene_run_resumes_bit_identically (run with SSR_GPU_TEST_RESUME_CHILD)"]
+fn child_run() {
+    let Ok(spec) = std::env::var(CHILD_ENV) else {
+        eprintln!("child_run is started by scene_run_resumes_bit_identically; nothing to do on its own");
+        return;
+    };
+    let parts: Vec<&str> = spec.lines().collect();
+    let [weights, cache, out, resume] = parts[..] else { panic!("bad {CHILD_ENV}: {spec:?}") };
+    let stop = stop_on_sigint().unwrap();
+    let engine = Engine::new(Path::new(weights), engine_options(Path::new(cache))).unwrap();
+    let mut session = engine.session().unwrap();
+    let scene = Scene::load(&demo_dir()).unwrap();
+    let opts = RunOptions { png: true, resume: resume == "1", stop: Some(stop) };
+    let r = run_scene_with(&mut session, &scene, Path::new(out), &opts, |r| {
+        eprintln!("child: frame {} written (resumed {})", r.index, r.resumed)
+    });
+    match r {
+        Ok(_) => std::process::exit(0),
+        Err(e) => {
+            eprintln!("error: {e}");
+            std::process::exit(if matches!(e, Error::Interrupted(_)) { INTERRUPTED } else { 1 })
+        }
+    }
+}
+
+struct Run {
+    child: Child,
+    stderr: PathBuf,
+}
+
+impl Run {
+    fn start(weights: &Path, cache: &Path, out: &Path, resume: bool, stderr: PathBuf) -> Run {
+        let spec = format!("{}\n{}\n{}\n{}", weights.display(), cache.display(), out.display(), resume as u8);
+        let child = Command::new(std::env::current_exe().unwrap())
+            .args(["--exact", "child_run", "--ignored", "--nocapture", "--test-threads=1"])
+            .env(CHILD_ENV, spec)
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(&stderr).unwrap())
+            .spawn()
+            .unwrap();
+        Run { child, stderr }
+    }
+
+    fn log(&self) -> String {
+        std::fs::read_to_string(&self.stderr).unwrap_or_default()
+    }
+
+    /// Wait (up to 10 min) until `cond` holds; panics with the child's log if it exits first.
+    fn wait_until(&mut self, what: &str, cond: impl Fn(&Run) -> bool) {
+        let t0 = Instant::now();
+        while !cond(self) {
+            if let Some(st) = self.child.try_wait().unwrap() {
+                panic!("child exited ({st}) before {what}:\n{}", self.log());
+            }
+            assert!(t0.elapsed() < Duration::from_secs(600), "timed out waiting for {what}:\n{}", self.log());
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
+    fn wait(mut self) -> (std::process::ExitStatus, String) {
+        let st = self.child.wait().unwrap();
+        (st, self.log())
+    }
+}
+
+/// results.jsonl without what differs between runs: the timings, the `resumed` marks and the
+/// output directory.
+fn comparable_jsonl(path: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(path)
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+            let o = v.as_object_mut().unwrap();
+            o.remove("timing_ms").expect("timing_ms");
+            o.remove("resumed");
+            let out = PathBuf::from(o["output"].as_str().unwrap());
+            o.insert("output".into(), out.file_name().unwrap().to_string_lossy().into_owned().into());
+            v
+        })
+        .collect()
+}
+
+/// Every file of `got` has the same bytes as in `want` (the frame outputs and PNGs named in
+/// `names`), both listings equal.
+fn assert_same_files(want: &Path, got: &Path, names: &[String]) {
+    for n in names {
+        let (a, b) = (std::fs::read(want.join(n)).unwrap(), std::fs::read(got.join(n)));
+        let b = b.unwrap_or_else(|e| panic!("{}: {e}", got.join(n).display()));
+        assert!(a == b, "{n} differs from the uninterrupted run's ({} vs {} bytes)", a.len(), b.len());
+    }
+}
+
+#[test]
+fn scene_run_resumes_bit_identically_after_sigkill_and_stops_cleanly_on_sigint() {
+    let tmp = tempfile::tempdir().unwrap();
+    let recipe = Recipe::load(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/golden/seed7/recipe.json")).unwrap();
+    let weights = tmp.path().join("weights.safetensors");
+    write_weights_safetensors(&recipe, &weights).unwrap();
+    let cache = tmp.path().join("cache");
+    let scene = Scene::load(&demo_dir()).unwrap();
+    let stems: Vec<String> = scene.frames.iter().map(|f| file_stem_for(&f.token)).collect();
+    let frame_files = |i: usize| -> Vec<String> {
+        ["out.safetensors", "attention.png", "bev.png", "front.png"]
+            .iter()
+            .map(|k| format!("{}.{k}", stems[i]))
+            .collect()
+    };
+
+    // 1. The reference: uninterrupted, in this process (its pipeline cache serves the children).
+    let reference = tmp.path().join("reference");
+    let engine = Engine::new(&weights, engine_options(&cache)).unwrap();
+    let mut session = engine.session().unwrap();
+    let opts = RunOptions { png: true, ..Default::default() };
+    let reports = run_scene_with(&mut session, &scene, &reference, &opts, |_| {}).unwrap();
+    drop(session);
+    drop(engine);
+    let frame_s = reports[1].run_ms / 1e3;
+    eprintln!("reference: frames {:?} ms", reports.iter().map(|r| r.run_ms.round()).collect::<Vec<_>>());
+    let mut all: Vec<String> = (0..3).flat_map(frame_files).collect();
+    all.extend(["predictions.json".to_string(), "results.jsonl".to_string()]);
+    all.sort();
+    assert_eq!(listing(&reference), all);
+
+    // 2. SIGINT while frame 1 runs: frame 1 is finished, then the run stops.
+    let out = tmp.path().join("out");
+    let mut run = Run::start(&weights, &cache, &out, false, tmp.path().join("sigint.log"));
+    let first = out.join(&frame_files(0)[0]);
+    run.wait_until("frame 0 is written", |_| first.exists());
+    let pid = run.child.id().to_string();
+    assert!(Command::new("kill").args(["-INT", &pid]).status().unwrap().success());
+    let (st, log) = run.wait();
+    eprintln!("SIGINT child:\n{log}");
+    assert_eq!(st.code(), Some(INTERRUPTED), "{st}:\n{log}");
+    assert!(log.contains("error: interrupted: stopped after 2 of 3 frames"), "{log}");
+    let mut two: Vec<String> = (0..2).flat_map(frame_files).collect();
+    two.sort();
+    assert_eq!(listing(&out), two, "after SIGINT: frames 0 and 1, nothing partial, no results");
+    assert_same_files(&reference, &out, &two);
+
+    // 3. Frame 1's bundle damaged, then a resume SIGKILLed at a random moment after it started
+    // computing again.
+    let bundle1 = out.join(&frame_files(1)[0]);
+    let mut bytes = std::fs::read(&bundle1).unwrap();
+    let at = bytes.len() / 2;
+    bytes[at] ^= 0x40;
+    std::fs::write(&bundle1, &bytes).unwrap();
+    let mut run = Run::start(&weights, &cache, &out, true, tmp.path().join("sigkill.log"));
+    run.wait_until("the resumed run starts computing", |r| r.log().contains("continues from"));
+    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().subsec_nanos();
+    let delay = frame_s * 1.5 * (nanos % 1000) as f64 / 1000.0;
+    eprintln!("SIGKILL in {delay:.1} s (a frame takes {frame_s:.1} s)");
+    std::thread::sleep(Duration::from_secs_f64(delay));
+    let _ = run.child.kill(); // an error only if it already finished
+    let (st, log) = run.wait();
+    eprintln!("SIGKILLed child ({st}):\n{log}");
+    assert!(log.contains("frame 1 (token 'demo-sample-0002')") && log.contains("checksum mismatch"), "{log}");
+    assert!(log.contains("computing it again"), "{log}");
+    assert!(log.contains("frame 1 (token 'demo-sample-0002') continues from frame 0"), "{log}");
+
+    // 4. Resume to the end.
+    let run = Run::start(&weights, &cache, &out, true, tmp.path().join("resume.log"));
+    let (st, log) = run.wait();
+    eprintln!("final resume:\n{log}");
+    assert!(st.success(), "{st}:\n{log}");
+    assert!(log.contains("frames verified and kept"), "{log}");
+    assert_eq!(listing(&out), all, "the resumed directory holds what the reference holds, no leftovers");
+    let files: Vec<String> = all.iter().filter(|n| *n != "results.jsonl").cloned().collect();
+    assert_same_files(&reference, &out, &files);
+    assert_eq!(comparable_jsonl(&out.join("results.jsonl")), comparable_jsonl(&reference.join("results.jsonl")));
+}
