@@ -4,14 +4,19 @@
 //! `child_run`, through the library's `run_scene_with`, as `infer --scene --resume` calls it):
 //!
 //! 1. an uninterrupted run, in this process: the reference outputs;
-//! 2. a child sent SIGINT once frame 0 is written: it finishes frame 1 (in flight), writes no
+//! 2. as `infer --tensors --resume`: the demo scene's exported frame bundles with frames 0 and 1's
+//!    outputs in place: frame 2, computed from frame 1's saved BEV, equals the reference's;
+//! 3. a child sent SIGINT once frame 0 is written: it finishes frame 1 (in flight), writes no
 //!    results.jsonl / predictions.json and nothing partial, and exits with `Error::Interrupted`;
-//! 3. frame 1's bundle is damaged (one byte), and a resuming child is SIGKILLed at a random moment
-//!    after it started computing again (from frame 0's saved BEV);
-//! 4. a second resume finishes the run: every file equals the reference's (results.jsonl up to
+//! 4. a resuming child (frames 0 and 1 kept) is SIGKILLed at a random moment after it started
+//!    computing frame 2 from frame 1's saved BEV;
+//! 5. a second resume finishes the run: every file equals the reference's (results.jsonl up to
 //!    its timings and `resumed` marks).
 //!
-//! Cost: 6–7 full frames (3 + 2 + what the killed and the final run compute).
+//! A damaged bundle is recomputed, not kept: `read_output_bundle`'s checksum is tested in
+//! src/io/frame_bundle.rs (a frame less here).
+//!
+//! Cost: 7 full frames and part of one (3 + 1 + 2, the killed run's frame 2, the final frame 2).
 
 mod common;
 use common::listing;
@@ -158,6 +163,28 @@ fn scene_run_resumes_bit_identically_after_sigkill_and_stops_cleanly_on_sigint()
     let opts = RunOptions { png: true, ..Default::default() };
     let reports = run_scene_with(&mut session, &scene, &reference, &opts, |_| {}).unwrap();
     drop(session);
+
+    // 2. Frame bundles (`infer --tensors --resume`): the demo scene exported (the same frames, bit
+    // for bit: tests/export_scene.rs), the reference's bundles of frames 0 and 1 in place; the
+    // resumed run computes frame 2 only, from frame 1's BEV and its bundle's pose and token.
+    let bundles = tmp.path().join("bundles");
+    let inputs: Vec<PathBuf> =
+        ssr_gpu::io::export::export_scene(&scene, &bundles, |_| {}).unwrap().into_iter().map(|r| r.output).collect();
+    let tensors_out = tmp.path().join("tensors_out");
+    std::fs::create_dir_all(&tensors_out).unwrap();
+    let outputs: Vec<PathBuf> =
+        inputs.iter().map(|f| ssr_gpu::io::frame_bundle::output_path(&tensors_out, f)).collect();
+    for i in 0..2 {
+        std::fs::copy(reference.join(format!("{}.out.safetensors", stems[i])), &outputs[i]).unwrap();
+    }
+    let mut session = engine.session().unwrap();
+    let opts = RunOptions { resume: true, ..Default::default() };
+    let r = ssr_gpu::io::scene_run::run_bundles(&mut session, &inputs, &tensors_out, &opts, |_| {}).unwrap();
+    assert_eq!(r.iter().map(|r| r.resumed).collect::<Vec<_>>(), [true, true, false]);
+    assert!(r[2].history, "frame 2 continues frame 1's scene");
+    let want = std::fs::read(reference.join(format!("{}.out.safetensors", stems[2]))).unwrap();
+    assert!(std::fs::read(&outputs[2]).unwrap() == want, "frame 2 resumed from bundles differs from the scene run's");
+    drop(session);
     drop(engine);
     let frame_s = reports[1].run_ms / 1e3;
     eprintln!("reference: frames {:?} ms", reports.iter().map(|r| r.run_ms.round()).collect::<Vec<_>>());
@@ -166,7 +193,7 @@ fn scene_run_resumes_bit_identically_after_sigkill_and_stops_cleanly_on_sigint()
     all.sort();
     assert_eq!(listing(&reference), all);
 
-    // 2. SIGINT while frame 1 runs: frame 1 is finished, then the run stops.
+    // 3. SIGINT while frame 1 runs: frame 1 is finished, then the run stops.
     let out = tmp.path().join("out");
     let mut run = Run::start(&weights, &cache, &out, false, tmp.path().join("sigint.log"));
     let first = out.join(&frame_files(0)[0]);
@@ -176,19 +203,14 @@ fn scene_run_resumes_bit_identically_after_sigkill_and_stops_cleanly_on_sigint()
     let (st, log) = run.wait();
     eprintln!("SIGINT child:\n{log}");
     assert_eq!(st.code(), Some(INTERRUPTED), "{st}:\n{log}");
-    assert!(log.contains("error: interrupted: stopped after 2 of 3 frames"), "{log}");
+    assert!(log.contains("error: interrupted: stopped before frame 2 of 3"), "{log}");
     let mut two: Vec<String> = (0..2).flat_map(frame_files).collect();
     two.sort();
     assert_eq!(listing(&out), two, "after SIGINT: frames 0 and 1, nothing partial, no results");
     assert_same_files(&reference, &out, &two);
 
-    // 3. Frame 1's bundle damaged, then a resume SIGKILLed at a random moment after it started
-    // computing again.
-    let bundle1 = out.join(&frame_files(1)[0]);
-    let mut bytes = std::fs::read(&bundle1).unwrap();
-    let at = bytes.len() / 2;
-    bytes[at] ^= 0x40;
-    std::fs::write(&bundle1, &bytes).unwrap();
+    // 4. A resume (frames 0 and 1 kept) SIGKILLed at a random moment within 1.5 frame times after
+    // it started computing frame 2 from frame 1's saved BEV.
     let mut run = Run::start(&weights, &cache, &out, true, tmp.path().join("sigkill.log"));
     run.wait_until("the resumed run starts computing", |r| r.log().contains("continues from"));
     let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().subsec_nanos();
@@ -198,11 +220,10 @@ fn scene_run_resumes_bit_identically_after_sigkill_and_stops_cleanly_on_sigint()
     let _ = run.child.kill(); // an error only if it already finished
     let (st, log) = run.wait();
     eprintln!("SIGKILLed child ({st}):\n{log}");
-    assert!(log.contains("frame 1 (token 'demo-sample-0002')") && log.contains("checksum mismatch"), "{log}");
-    assert!(log.contains("computing it again"), "{log}");
-    assert!(log.contains("frame 1 (token 'demo-sample-0002') continues from frame 0"), "{log}");
+    assert!(log.contains("resume: 2 of 3 frames verified and kept"), "{log}");
+    assert!(log.contains("frame 2 (token 'demo-sample-0003') continues from frame 1"), "{log}");
 
-    // 4. Resume to the end.
+    // 5. Resume to the end.
     let run = Run::start(&weights, &cache, &out, true, tmp.path().join("resume.log"));
     let (st, log) = run.wait();
     eprintln!("final resume:\n{log}");

@@ -161,8 +161,9 @@ impl RunOptions {
     fn check_stop(&self, done: usize, total: usize, out: &Path) -> Result<()> {
         match &self.stop {
             Some(s) if s.is_requested() => Err(Error::Interrupted(format!(
-                "stopped after {done} of {total} frames; their outputs in {} are complete, nothing partial was \
-                 written (no results.jsonl or predictions.json); run again with --resume to go on from there",
+                "stopped before frame {done} of {total}; the outputs of the frames before it in {} are complete, \
+                 nothing partial was written (no results.jsonl or predictions.json); run again with --resume to \
+                 go on from there",
                 out.display()
             ))),
             _ => Ok(()),
