@@ -133,9 +133,9 @@ fn empty_safetensors() -> Vec<u8> {
 }
 
 /// A whole frame (seed-7 frame 1, no history) on GL against the float64 golden, within the f32
-/// bounds of tests/end_to_end.rs. Ignored: minutes on llvmpipe. Measured once on the 2-core dev
-/// machine with the other core kept busy (`yes > /dev/null`) and MESA_SHADER_CACHE_DISABLE=true:
-/// see docs/reliability.md ("GL fallback") for the time and errors.
+/// bounds of tests/end_to_end.rs. Ignored: minutes on llvmpipe (a cold frame with
+/// MESA_SHADER_CACHE_DISABLE=true on a loaded machine; the time and errors go in
+/// docs/reliability.md, "The GL fallback").
 #[test]
 #[ignore = "a full frame on llvmpipe GL: minutes"]
 fn full_frame_on_gl_matches_the_golden() {
