@@ -264,11 +264,8 @@ fn check_outputs(
     let n_kept = kept.iter().filter(|k| k.is_some()).count();
     eprintln!("resume: {n_kept} of {} frames verified and kept", outputs.len());
     if !missing.is_empty() {
-        eprintln!(
-            "resume: no output yet for frame{} {}; computing them",
-            if missing.len() > 1 { "s" } else { "" },
-            ranges(&missing)
-        );
+        let (s, them) = if missing.len() > 1 { ("s", "them") } else { ("", "it") };
+        eprintln!("resume: no output yet for frame{s} {}; computing {them}", ranges(&missing));
     }
     for i in 0..kept.len() {
         let next_computed = kept.get(i + 1).is_some_and(|k| k.is_none());
