@@ -6,7 +6,7 @@
 //! 1. an uninterrupted run, in this process: the reference outputs;
 //! 2. as `infer --tensors --resume`: the demo scene's exported frame bundles with frames 0 and 1's
 //!    outputs in place: frame 2, computed from frame 1's saved BEV, equals the reference's;
-//! 3. a child sent SIGINT once frame 0 is written: it finishes frame 1 (in flight), writes no
+//! 3. a child sent SIGINT once frame 0 is reported: it finishes frame 1 (in flight), writes no
 //!    results.jsonl / predictions.json and nothing partial, and exits with `Error::Interrupted`;
 //! 4. a resuming child (frames 0 and 1 kept) is SIGKILLed at a random moment after it started
 //!    computing frame 2 from frame 1's saved BEV;
@@ -196,21 +196,23 @@ fn scene_run_resumes_bit_identically_after_sigkill_and_stops_cleanly_on_sigint()
     // 3. SIGINT while frame 1 runs: frame 1 is finished, then the run stops.
     let out = tmp.path().join("out");
     let mut run = Run::start(&weights, &cache, &out, false, tmp.path().join("sigint.log"));
-    let first = out.join(&frame_files(0)[0]);
-    run.wait_until("frame 0 is written", |_| first.exists());
+    // After frame 0 is reported (its bundle and PNGs written), so the signal lands in frame 1 (or,
+    // rarely, just before it: then the run stops before frame 1).
+    run.wait_until("frame 0 is written", |r| r.log().contains("child: frame 0 written"));
     let pid = run.child.id().to_string();
     assert!(Command::new("kill").args(["-INT", &pid]).status().unwrap().success());
     let (st, log) = run.wait();
     eprintln!("SIGINT child:\n{log}");
     assert_eq!(st.code(), Some(INTERRUPTED), "{st}:\n{log}");
-    assert!(log.contains("error: interrupted: stopped before frame 2 of 3"), "{log}");
-    let mut two: Vec<String> = (0..2).flat_map(frame_files).collect();
-    two.sort();
-    assert_eq!(listing(&out), two, "after SIGINT: frames 0 and 1, nothing partial, no results");
-    assert_same_files(&reference, &out, &two);
+    let done = if out.join(&frame_files(1)[0]).exists() { 2 } else { 1 };
+    assert!(log.contains(&format!("error: interrupted: stopped before frame {done} of 3")), "{log}");
+    let mut finished: Vec<String> = (0..done).flat_map(frame_files).collect();
+    finished.sort();
+    assert_eq!(listing(&out), finished, "after SIGINT: the finished frames, nothing partial, no results");
+    assert_same_files(&reference, &out, &finished);
 
-    // 4. A resume (frames 0 and 1 kept) SIGKILLed at a random moment within 1.5 frame times after
-    // it started computing frame 2 from frame 1's saved BEV.
+    // 4. A resume (the finished frames kept) SIGKILLed at a random moment within 1.5 frame times
+    // after it started computing the next frame from the last kept one's saved BEV.
     let mut run = Run::start(&weights, &cache, &out, true, tmp.path().join("sigkill.log"));
     run.wait_until("the resumed run starts computing", |r| r.log().contains("continues from"));
     let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().subsec_nanos();
@@ -220,8 +222,9 @@ fn scene_run_resumes_bit_identically_after_sigkill_and_stops_cleanly_on_sigint()
     let _ = run.child.kill(); // an error only if it already finished
     let (st, log) = run.wait();
     eprintln!("SIGKILLed child ({st}):\n{log}");
-    assert!(log.contains("resume: 2 of 3 frames verified and kept"), "{log}");
-    assert!(log.contains("frame 2 (token 'demo-sample-0003') continues from frame 1"), "{log}");
+    assert!(log.contains(&format!("resume: {done} of 3 frames verified and kept")), "{log}");
+    let token = &scene.frames[done].token;
+    assert!(log.contains(&format!("frame {done} (token '{token}') continues from frame {}", done - 1)), "{log}");
 
     // 5. Resume to the end.
     let run = Run::start(&weights, &cache, &out, true, tmp.path().join("resume.log"));
