@@ -4,6 +4,8 @@ use std::path::PathBuf;
 
 use clap::Args;
 
+use ssr_gpu::io::scene_run::{stop_on_sigint, RunOptions};
+
 use super::{infer, DeviceArgs, ModelOptions, PrecisionArg};
 
 /// The main job on the bundled default input: `infer --scene assets/demo_scene --png`.
@@ -35,6 +37,7 @@ pub fn run(dev: &DeviceArgs, a: DemoArgs) -> anyhow::Result<()> {
     };
     let weights = super::weights_or_synthetic(a.weights, a.quiet)?;
     let model = ModelOptions { precision: a.precision.precision, ..Default::default() };
-    let scene_opts = infer::SceneOptions { png: true, quiet: a.quiet };
+    let run = RunOptions { png: true, stop: Some(stop_on_sigint()?), ..Default::default() };
+    let scene_opts = infer::SceneOptions { run, quiet: a.quiet };
     infer::run_scene_dir(dev, &weights.path, &scene, &a.out, model, &scene_opts)
 }

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use clap::Args;
 
 use ssr_gpu::eval::{self, Predictions};
-use ssr_gpu::io::{preprocess::load_frame, scene::Scene};
+use ssr_gpu::io::scene_run::{predict_scenes, stop_on_sigint, RunOptions};
 
 use super::{DeviceArgs, ModelOptions, PrecisionArg};
 
@@ -32,13 +32,22 @@ pub struct EvalArgs {
     /// With --weights: numeric precision of the model run.
     #[command(flatten)]
     precision: PrecisionArg,
+    /// With --weights: write each scene's per-frame outputs (as `infer --scene`) to
+    /// DIR/<index>_<scene directory name>/, so that --resume can continue a stopped evaluation.
+    #[arg(long, requires = "weights")]
+    frames_out: Option<PathBuf>,
+    /// With --weights and --frames-out: keep the frames already written there and verified, compute
+    /// the rest (give the scenes in the same order as the first run).
+    #[arg(long, requires = "frames_out")]
+    resume: bool,
 }
 
 /// Score plans against the scenes' ground truth (ssr-head.md §6, io.md §5).
 pub fn run(dev: &DeviceArgs, a: EvalArgs) -> anyhow::Result<()> {
     let report = match (&a.weights, &a.predictions) {
         (Some(w), None) => {
-            let preds = predict_scenes(dev, w, &a.scene, a.precision)?;
+            let run = RunOptions { resume: a.resume, stop: Some(stop_on_sigint()?), ..Default::default() };
+            let preds = predict(dev, w, &a.scene, a.frames_out.as_deref(), a.precision, &run)?;
             eval::evaluate_predictions(&preds, &a.scene)?
         }
         (None, Some(p)) => eval::evaluate_files(p, &a.scene)?,
@@ -58,41 +67,29 @@ pub fn run(dev: &DeviceArgs, a: EvalArgs) -> anyhow::Result<()> {
 }
 
 /// `eval --weights`: one engine, a fresh session per scene directory (temporal state never crosses
-/// scene files), the selected plan of every frame.
-fn predict_scenes(
+/// scene files), the selected plan of every frame (`ssr_gpu::io::scene_run::predict_scenes`).
+fn predict(
     dev: &DeviceArgs,
     weights: &Path,
     scenes: &[PathBuf],
+    frames_out: Option<&Path>,
     p: PrecisionArg,
+    run: &RunOptions,
 ) -> anyhow::Result<Predictions> {
     let model = ModelOptions { precision: p.precision, ..Default::default() };
     let engine = dev.start_engine(weights, model, true)?;
-    let mut preds = Predictions { path: weights.to_path_buf(), ..Default::default() };
-    for dir in scenes {
-        let scene = Scene::load(dir)?;
-        let mut session = engine.session()?;
-        for i in 0..scene.frames.len() {
-            let token = scene.frames[i].token.clone();
-            let lf = load_frame(&scene, i, false)?;
-            let o = session.run(&lf.frame).map_err(|e| anyhow::anyhow!("{}: frame {token:?}: {e}", dir.display()))?;
-            anyhow::ensure!(
-                o.trajectory.len() == 12,
-                "frame {token:?}: the engine returned {} trajectory values, expected 12",
-                o.trajectory.len()
-            );
-            let traj: [[f64; 2]; 6] =
-                std::array::from_fn(|t| [o.trajectory[2 * t] as f64, o.trajectory[2 * t + 1] as f64]);
-            eprintln!(
-                "{} frame {}/{} {token}: plan end ({:.2}, {:.2}) m",
-                dir.display(),
-                i + 1,
-                scene.frames.len(),
-                traj[5][0],
-                traj[5][1]
-            );
-            preds.order.push(token.clone());
-            preds.by_token.insert(token, traj);
-        }
-    }
+    let mut preds = predict_scenes(&engine, scenes, frames_out, run, |dir, r| {
+        let end = &r.trajectory[10..12];
+        let how = if r.resumed { ", kept from an earlier run" } else { "" };
+        eprintln!(
+            "{} frame {} {}: plan end ({:.2}, {:.2}) m{how}",
+            dir.display(),
+            r.index + 1,
+            r.token,
+            end[0],
+            end[1]
+        );
+    })?;
+    preds.path = weights.to_path_buf();
     Ok(preds)
 }

@@ -5,9 +5,9 @@ use std::path::{Path, PathBuf};
 
 use clap::Args;
 
-use ssr_gpu::io::frame_bundle::{output_path, read_frame_bundle, write_output_bundle};
-use ssr_gpu::io::scene::{can_bus_rotation_warning, Scene};
-use ssr_gpu::io::scene_run::run_scene;
+use ssr_gpu::io::route::read_route;
+use ssr_gpu::io::scene::Scene;
+use ssr_gpu::io::scene_run::{run_bundles, run_scene_with, stop_on_sigint, RunOptions};
 
 use super::{DeviceArgs, ModelOptions, PrecisionArg};
 
@@ -41,65 +41,72 @@ pub struct InferArgs {
     quiet: bool,
     #[command(flatten)]
     precision: PrecisionArg,
+    /// Keep the frames whose output files in --out exist and verify (checksum, full read) and
+    /// compute the rest; each scene continues from its last kept frame's saved BEV, so the outputs
+    /// are those of an uninterrupted run, bit for bit.
+    #[arg(long)]
+    resume: bool,
+    /// Derive every frame's navigation command from this route and the frame's can_bus instead of
+    /// the frame's own: JSON {"route_xy": [[x, y], ...]}, metres in the global frame (io.md §6).
+    #[arg(long)]
+    route: Option<PathBuf>,
 }
 
 pub fn run(dev: &DeviceArgs, a: InferArgs) -> anyhow::Result<()> {
     let model =
         ModelOptions { precision: a.precision.precision, future_bev: a.future_bev, dumps: super::clean_dumps(a.dump) };
+    let route = a.route.as_deref().map(read_route).transpose()?;
+    let run = RunOptions { png: a.png, resume: a.resume, stop: Some(stop_on_sigint()?), route };
     match &a.scene {
         Some(dir) => {
-            let opts = SceneOptions { png: a.png, quiet: a.quiet };
+            let opts = SceneOptions { run, quiet: a.quiet };
             run_scene_dir(dev, &a.weights, dir, &a.out, model, &opts)
         }
         None if a.png => anyhow::bail!("--png draws the frames of a scene: it needs --scene DIR, not --tensors"),
         None if a.tensors.is_empty() => {
             anyhow::bail!("`infer` needs --tensors F1.safetensors [F2 …] or --scene DIR")
         }
-        None => run_bundles(dev, &a.weights, &a.tensors, &a.out, model),
+        None => infer_bundles(dev, &a.weights, &a.tensors, &a.out, model, &run),
     }
 }
 
 /// `infer --tensors F1 F2 … --out DIR`: one session over the frames in the given order, one
-/// `DIR/<stem>.out.safetensors` per frame (io.md §3, §5).
-fn run_bundles(
+/// `DIR/<stem>.out.safetensors` per frame (io.md §3, §5; `ssr_gpu::io::scene_run::run_bundles`).
+fn infer_bundles(
     dev: &DeviceArgs,
     weights: &Path,
     tensors: &[PathBuf],
     out: &Path,
     model: ModelOptions,
+    run: &RunOptions,
 ) -> anyhow::Result<()> {
     std::fs::create_dir_all(out)
         .map_err(|e| anyhow::anyhow!("cannot create output directory {}: {e}", out.display()))?;
     let engine = dev.start_engine(weights, model, false)?;
     let mut session = engine.session()?;
-    for f in tensors {
-        let frame = read_frame_bundle(f)?;
-        if let Some(w) = can_bus_rotation_warning(&f.display().to_string(), &frame.can_bus) {
+    run_bundles(&mut session, tensors, out, run, |r| {
+        if let Some(w) = &r.warning {
             eprintln!("warning: {w}");
         }
-        let t = std::time::Instant::now();
-        let o = session.run(&frame).map_err(|e| anyhow::anyhow!("{}: {e}", f.display()))?;
-        let path = output_path(out, f);
-        write_output_bundle(&path, &o)?;
-        let end = &o.trajectory[10..12];
+        let end = &r.trajectory[10..12];
+        let how = if r.resumed { "kept from an earlier run".to_string() } else { format!("{:.1} s", r.run_ms / 1e3) };
         println!(
-            "{} -> {} ({:.1} s, command {}, history {}, plan end ({:.2}, {:.2}) m)",
-            f.display(),
-            path.display(),
-            t.elapsed().as_secs_f64(),
-            o.k_cmd,
-            o.history,
+            "{} -> {} ({how}, command {}, history {}, plan end ({:.2}, {:.2}) m)",
+            r.input.display(),
+            r.output.display(),
+            r.k_cmd,
+            r.history,
             end[0],
             end[1]
         );
-    }
+    })?;
     Ok(())
 }
 
 /// How a scene run reports and what it writes beside the bundles.
 pub struct SceneOptions {
-    /// Also write the per-frame PNGs.
-    pub png: bool,
+    /// PNGs, resume, stop request, route.
+    pub run: RunOptions,
     /// No progress bar or progress lines (the JSON lines are still printed).
     pub quiet: bool,
 }
@@ -127,7 +134,7 @@ pub fn run_scene_dir(
         );
         b
     });
-    let reports = run_scene(&mut session, &scene, out, opts.png, |r| {
+    let reports = run_scene_with(&mut session, &scene, out, &opts.run, |r| {
         let line = r.to_json().to_string();
         if let Some(w) = &r.warning {
             match &bar {
@@ -163,7 +170,7 @@ pub fn run_scene_dir(
             "{} frames -> {} (results.jsonl, predictions.json{})",
             reports.len(),
             out.display(),
-            if opts.png { ", PNGs" } else { "" }
+            if opts.run.png { ", PNGs" } else { "" }
         );
     }
     Ok(())
