@@ -278,6 +278,26 @@ impl Engine {
         self.inner.ffp.is_some()
     }
 
+    /// The frame graphs [`Engine::kernel_variants`] walks, uncompiled: both history modes under the
+    /// engine's tile table and, with `tuner`, under every table the autotuner could pick.
+    /// tests/kernel_interfaces.rs checks every dispatch's params and bindings against its WGSL.
+    pub fn frame_graphs(&self, tuner: bool) -> Result<Vec<Graph>> {
+        let e = &*self.inner;
+        let session = self.session()?;
+        let mut tables = vec![e.tiles.clone()];
+        if tuner {
+            let opts = TuneOptions::for_class(e.ctx.class);
+            tables.extend(opts.candidates.tables(&TileTable::defaults(e.ctx.class)).into_iter().map(Arc::new));
+        }
+        let mut graphs = Vec::new();
+        for table in tables {
+            for history in [false, true] {
+                graphs.push(session.frame_graph(history, table.clone())?.graph);
+            }
+        }
+        Ok(graphs)
+    }
+
     /// Every kernel variant this engine can compile, with nothing compiled or run: the frame
     /// graphs of both history modes under the engine's tile table and, with `tuner`, also under
     /// every table the autotuner could pick
@@ -287,21 +307,12 @@ impl Engine {
     /// and its Metal, HLSL and SPIR-V back ends, on simulated adapters
     /// ([`crate::device::SimulatedAdapter`]) of each class.
     pub fn kernel_variants(&self, tuner: bool) -> Result<Vec<KernelKey>> {
-        let e = &*self.inner;
-        let session = self.session()?;
-        let mut tables = vec![e.tiles.clone()];
-        let opts = TuneOptions::for_class(e.ctx.class);
-        if tuner {
-            tables.extend(opts.candidates.tables(&TileTable::defaults(e.ctx.class)).into_iter().map(Arc::new));
-        }
         let mut keys = std::collections::HashSet::new();
-        for table in tables {
-            for history in [false, true] {
-                keys.extend(session.frame_graph(history, table.clone())?.graph.kernel_keys().cloned());
-            }
+        for graph in self.frame_graphs(tuner)? {
+            keys.extend(graph.kernel_keys().cloned());
         }
         if tuner {
-            keys.extend(candidate_variants(&e.ctx, &opts));
+            keys.extend(candidate_variants(&self.inner.ctx, &TuneOptions::for_class(self.inner.ctx.class)));
         }
         let mut keys: Vec<KernelKey> = keys.into_iter().collect();
         keys.sort_by_cached_key(|k| k.label());

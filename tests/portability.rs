@@ -654,3 +654,182 @@ fn adapter_class_names() {
         assert_eq!(AdapterClass::of(t), AdapterClass::Gpu);
     }
 }
+
+/// What a shader declares at one `@binding` its entry point uses: the address space, and the
+/// scalar and byte size of one array element (`None` for the uniform).
+#[derive(Clone, Debug, PartialEq)]
+enum Declared {
+    Uniform { size: u32 },
+    Storage { writable: bool, scalar: naga::Scalar, stride: u32 },
+}
+
+/// naga's reflection of a kernel variant's final WGSL: every `@group(0) @binding` global its
+/// entry point uses.
+fn interface(key: &KernelKey) -> Result<BTreeMap<u32, Declared>, String> {
+    let src = key.source().map_err(|e| format!("source: {e}"))?;
+    let module = naga::front::wgsl::parse_str(&src).map_err(|e| format!("WGSL parse: {}", e.emit_to_string(&src)))?;
+    let caps = Capabilities::all();
+    let info = Validator::new(ValidationFlags::all(), caps)
+        .validate(&module)
+        .map_err(|e| format!("validation: {}", e.emit_to_string(&src)))?;
+    let (ei, _) = module
+        .entry_points
+        .iter()
+        .enumerate()
+        .find(|(_, e)| e.name == key.entry)
+        .ok_or_else(|| format!("no entry point '{}'", key.entry))?;
+    let used = info.get_entry_point(ei);
+    let mut layouter = naga::proc::Layouter::default();
+    layouter.update(module.to_ctx()).map_err(|e| format!("layout: {e}"))?;
+    let mut out = BTreeMap::new();
+    for (h, g) in module.global_variables.iter() {
+        let Some(b) = g.binding else { continue };
+        if used[h].is_empty() {
+            continue;
+        }
+        if b.group != 0 {
+            return Err(format!("binding {} is in group {}, the executor binds group 0 only", b.binding, b.group));
+        }
+        let d = match g.space {
+            AddressSpace::Uniform => Declared::Uniform { size: layouter[g.ty].size },
+            AddressSpace::Storage { access } => {
+                let naga::TypeInner::Array { base, stride, .. } = module.types[g.ty].inner else {
+                    return Err(format!("binding {}: storage that is not an array", b.binding));
+                };
+                let scalar = match module.types[base].inner {
+                    naga::TypeInner::Scalar(s) | naga::TypeInner::Vector { scalar: s, .. } => s,
+                    ref t => return Err(format!("binding {}: array of {t:?}", b.binding)),
+                };
+                Declared::Storage { writable: access.contains(StorageAccess::STORE), scalar, stride }
+            }
+            s => return Err(format!("binding {}: address space {s:?}", b.binding)),
+        };
+        out.insert(b.binding, d);
+    }
+    Ok(out)
+}
+
+/// One dispatch against its shader's interface: the params at binding 0 are exactly the size of
+/// the WGSL `struct Params`; every other binding the entry point uses is bound once, as a storage
+/// buffer whose `Access` matches the declaration (Read: `read`; Write, ReadWrite: `read_write`),
+/// holding a tensor of the declared element type (an `array<u32>` may view any tensor's bits)
+/// and a whole number of elements.
+fn check_dispatch(
+    g: &ssr_gpu::graph::Graph,
+    d: &ssr_gpu::graph::Dispatch,
+    declared: &BTreeMap<u32, Declared>,
+) -> Result<(), String> {
+    use ssr_gpu::graph::{Access, Storage};
+    use ssr_gpu::tensor::DType;
+    let mut errors = Vec::new();
+    match declared.get(&0) {
+        Some(Declared::Uniform { size }) if *size as usize == d.params.len() => {}
+        Some(Declared::Uniform { size }) => {
+            errors.push(format!("params are {} bytes, the WGSL struct Params {size}", d.params.len()))
+        }
+        other => errors.push(format!("binding 0 is {other:?}, not the uniform Params")),
+    }
+    let mut bound = std::collections::BTreeSet::new();
+    for b in &d.bindings {
+        let t = &g.tensors()[b.tensor.0];
+        if b.slot == 0 || !bound.insert(b.slot) {
+            errors.push(format!("slot {} ('{}') bound twice", b.slot, t.name));
+            continue;
+        }
+        let Some(Declared::Storage { writable, scalar, stride }) = declared.get(&b.slot) else {
+            errors.push(format!("slot {} ('{}'): the shader declares {:?}", b.slot, t.name, declared.get(&b.slot)));
+            continue;
+        };
+        if *writable != matches!(b.access, Access::Write | Access::ReadWrite) {
+            let decl = if *writable { "read_write" } else { "read" };
+            errors.push(format!(
+                "slot {} ('{}'): Access::{:?}, but the shader declares var<storage, {decl}>",
+                b.slot, t.name, b.access
+            ));
+        }
+        // A placeholder is never read: any type fills the slot.
+        if matches!(t.storage, Storage::Placeholder) {
+            continue;
+        }
+        let want = match t.dtype {
+            DType::F32 => naga::Scalar::F32,
+            DType::F16 => naga::Scalar::F16,
+            DType::U32 => naga::Scalar::U32,
+        };
+        if *scalar != want && *scalar != naga::Scalar::U32 {
+            errors.push(format!(
+                "slot {} ('{}'): a {:?} tensor, but the shader's elements are {scalar:?}",
+                b.slot, t.name, t.dtype
+            ));
+        }
+        if t.byte_len() % *stride as usize != 0 {
+            errors.push(format!(
+                "slot {} ('{}'): {} bytes are not whole {stride}-byte elements",
+                b.slot,
+                t.name,
+                t.byte_len()
+            ));
+        }
+    }
+    for (slot, decl) in declared {
+        if *slot != 0 && !bound.contains(slot) {
+            errors.push(format!("slot {slot} ({decl:?}) is used by the shader but not bound"));
+        }
+    }
+    if errors.is_empty() {
+        Ok(())
+    } else {
+        Err(errors.join("; "))
+    }
+}
+
+/// Every dispatch of the frame graphs (both adapter classes, f32 and f16, every conv algorithm,
+/// every tile table the tuner could pick, with and without history) against naga's reflection of
+/// its final WGSL: the params size and each binding's slot, access and element type. The params
+/// bytes and the `Access` of each binding are written by hand in the kernel modules; the planner
+/// reuses a buffer by `Access`, so a wrong one would alias a live tensor without any error.
+#[test]
+fn every_dispatch_matches_its_wgsl_interface() {
+    use ssr_gpu::graph::OpKind;
+    let t0 = Instant::now();
+    let dir = tempfile::tempdir().unwrap();
+    let weights = case_weights(dir.path());
+    let profiles = profiles();
+    let jobs: Vec<(usize, (&str, Precision, ConvAlgo))> =
+        (0..profiles.len()).flat_map(|p| configurations().into_iter().map(move |c| (p, c))).collect();
+    let per_job = par_map(&jobs, |(p, (_, precision, algo))| {
+        let e = engine(&weights, &profiles[*p].1, None, (*precision, *algo));
+        let classes = e.context().class;
+        let mut dispatches = 0usize;
+        let mut reflected: HashMap<KernelKey, Result<BTreeMap<u32, Declared>, String>> = HashMap::new();
+        let mut failures = std::collections::BTreeSet::new();
+        for g in e.frame_graphs(true).unwrap() {
+            for op in g.ops() {
+                let OpKind::Dispatch(d) = &op.kind else { continue };
+                dispatches += 1;
+                let declared = reflected.entry(d.key.clone()).or_insert_with(|| interface(&d.key));
+                let r = declared.as_ref().map_err(Clone::clone).and_then(|decl| check_dispatch(&g, d, decl));
+                if let Err(e) = r {
+                    failures.insert(format!("{} ({}): {e}", op.label, d.key.label()));
+                }
+            }
+        }
+        (classes, dispatches, reflected.len(), failures)
+    });
+    let mut classes = std::collections::BTreeSet::new();
+    let mut failures = Vec::new();
+    let (mut dispatches, mut keys) = (0, 0);
+    for ((p, (c, _, _)), (class, n, k, f)) in jobs.iter().zip(per_job) {
+        classes.insert(format!("{class:?}"));
+        dispatches += n;
+        keys += k;
+        failures.extend(f.into_iter().map(|f| format!("[{}, {c}] {f}", profiles[*p].0)));
+    }
+    eprintln!(
+        "{dispatches} dispatches of {} engines ({keys} kernel variants, counted per engine) in {:.1} s",
+        jobs.len(),
+        t0.elapsed().as_secs_f64()
+    );
+    assert_eq!(classes.len(), 2, "both adapter classes: {classes:?}");
+    assert!(failures.is_empty(), "{} dispatches disagree with their WGSL:\n{}", failures.len(), failures.join("\n"));
+}

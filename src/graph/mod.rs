@@ -299,31 +299,10 @@ impl Graph {
     }
 }
 
-/// Pack `u32`/`f32` values as uniform parameters (std140-compatible when all are 4-byte scalars
-/// and the struct has no vec members).
-#[derive(Default, Clone, Debug)]
-pub struct Params(Vec<u8>);
-
-impl Params {
-    pub fn new() -> Self {
-        Self::default()
-    }
-    pub fn u32(mut self, v: u32) -> Self {
-        self.0.extend_from_slice(&v.to_le_bytes());
-        self
-    }
-    pub fn usize(self, v: usize) -> Self {
-        self.u32(v as u32)
-    }
-    pub fn f32(mut self, v: f32) -> Self {
-        self.0.extend_from_slice(&v.to_le_bytes());
-        self
-    }
-    /// Pad to a multiple of 16 bytes (uniform struct size rule).
-    pub fn build(mut self) -> Vec<u8> {
-        while self.0.is_empty() || self.0.len() % 16 != 0 {
-            self.0.push(0);
-        }
-        self.0
-    }
+/// The bytes of a kernel's uniform parameters: its `#[repr(C)]` params struct, which mirrors the
+/// WGSL `struct Params` field for field (4-byte scalars and `vec4<u32>`s, explicit padding to a
+/// multiple of 16 bytes); tests/kernel_interfaces.rs checks each against naga's layout of the
+/// shader.
+pub fn params<P: bytemuck::Pod>(p: &P) -> Vec<u8> {
+    bytemuck::bytes_of(p).to_vec()
 }

@@ -4,9 +4,27 @@
 //! [`crate::model::planning_head`]).
 
 use crate::error::{Error, Result};
-use crate::graph::{Access, Binding, Dispatch, Graph, Params, TensorId};
+use crate::graph::{params, Access, Binding, Dispatch, Graph, TensorId};
 use crate::kernels::registry::{Define, KernelKey};
 use crate::tensor::DType;
+
+/// `struct Params` of shaders/attention.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct AttentionParams {
+    lq: u32,
+    heads: u32,
+    head_dim: u32,
+    scale: f32,
+    q_stride: u32,
+    q_off: u32,
+    k_stride: u32,
+    k_off: u32,
+    v_stride: u32,
+    v_off: u32,
+    o_stride: u32,
+    _pad0: u32,
+}
 
 /// Longest key sequence the fused kernel accepts (its scores live in workgroup memory).
 pub const MAX_KEYS: usize = 1024;
@@ -98,20 +116,20 @@ pub fn attention_into(
     }
     let wg = 32u32;
     let key = KernelKey::new("attention", "main", vec![Define::U32("LK", lk as u32), Define::U32("WG", wg)]);
-    let params = Params::new()
-        .usize(lq)
-        .usize(heads)
-        .usize(head_dim)
-        .f32(scale)
-        .usize(qs)
-        .usize(q.col)
-        .usize(ks)
-        .usize(k.col)
-        .usize(vs)
-        .usize(v.col)
-        .usize(e)
-        .u32(0)
-        .build();
+    let params = params(&AttentionParams {
+        lq: lq as u32,
+        heads: heads as u32,
+        head_dim: head_dim as u32,
+        scale,
+        q_stride: qs as u32,
+        q_off: q.col as u32,
+        k_stride: ks as u32,
+        k_off: k.col as u32,
+        v_stride: vs as u32,
+        v_off: v.col as u32,
+        o_stride: e as u32,
+        _pad0: 0,
+    });
     let bindings = vec![
         Binding { slot: 1, tensor: q.tensor, access: Access::Read },
         Binding { slot: 2, tensor: k.tensor, access: Access::Read },

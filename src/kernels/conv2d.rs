@@ -12,12 +12,29 @@
 
 use crate::device::AdapterClass;
 use crate::error::{Error, Result};
-use crate::graph::{Access, Binding, Dispatch, Graph, Params, TensorId};
+use crate::graph::{params, Access, Binding, Dispatch, Graph, TensorId};
 use crate::kernels::matmul::{conv1x1_into, quad_loads_fit, register_tile_code, tile_load_calls, Activation, Tiles};
 use crate::kernels::registry::{Define, KernelKey};
 use crate::kernels::tuning::{CPU_WIDE_KXK_TILES, CPU_WIDE_TILES};
 use crate::kernels::winograd::{self, WinogradTile};
 use crate::tensor::DType;
+
+/// `struct Params` of shaders/conv2d.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Conv2dParams {
+    m: u32,
+    n: u32,
+    k: u32,
+    cin: u32,
+    h: u32,
+    w: u32,
+    ho: u32,
+    wo: u32,
+    k_begin: u32,
+    k_end: u32,
+    _pad: [u32; 2],
+}
 
 /// Memory layout of a feature map.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -306,18 +323,19 @@ pub fn conv2d(
             .with_generated("b_load", tile_load_calls(&tiles, tiles.bn, vec4_b, "load_b_elem", "col0, k0"))
             .with_generated("acc_step", acc_step)
             .with_generated("acc_store", acc_store);
-        let params = Params::new()
-            .usize(m)
-            .usize(cout)
-            .usize(k)
-            .usize(x.c)
-            .usize(x.h)
-            .usize(x.w)
-            .usize(ho)
-            .usize(wo)
-            .usize(kb)
-            .usize(ke)
-            .build();
+        let params = params(&Conv2dParams {
+            m: m as u32,
+            n: cout as u32,
+            k: k as u32,
+            cin: x.c as u32,
+            h: x.h as u32,
+            w: x.w as u32,
+            ho: ho as u32,
+            wo: wo as u32,
+            k_begin: kb as u32,
+            k_end: ke as u32,
+            _pad: [0; 2],
+        });
         let ph = g.placeholder();
         let bindings = vec![
             Binding { slot: 1, tensor: x.id, access: Access::Read },

@@ -21,9 +21,21 @@
 
 use crate::device::AdapterClass;
 use crate::error::{Error, Result};
-use crate::graph::{Access, Binding, Dispatch, Graph, Params, TensorId};
+use crate::graph::{params, Access, Binding, Dispatch, Graph, TensorId};
 use crate::kernels::registry::{Define, KernelKey};
 use crate::tensor::{numel, DType};
+
+/// `struct Params` of shaders/deformable_sampling.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct DeformableParams {
+    n: u32,
+    h: u32,
+    w: u32,
+    cams: u32,
+    map4: u32,
+    _pad: [u32; 3],
+}
 
 /// Offsets + logits per head in an `offlog` row.
 pub const ROW_PER_HEAD: usize = 24;
@@ -122,7 +134,14 @@ fn dispatch(
             Define::U32("WG", wg),
         ],
     );
-    let params = Params::new().usize(s.n).usize(s.h).usize(s.w).usize(cams).usize(s.h * s.w * c / 4).build();
+    let params = params(&DeformableParams {
+        n: s.n as u32,
+        h: s.h as u32,
+        w: s.w as u32,
+        cams: cams as u32,
+        map4: (s.h * s.w * c / 4) as u32,
+        _pad: [0; 3],
+    });
     let [offlog, refs, v0, v1, hit, count] = bind;
     let bindings = vec![
         Binding { slot: 1, tensor: offlog, access: Access::Read },

@@ -7,10 +7,22 @@
 
 use crate::device::AdapterClass;
 use crate::error::{Error, Result};
-use crate::graph::{Access, Binding, Dispatch, Graph, Params, TensorId};
+use crate::graph::{params, Access, Binding, Dispatch, Graph, TensorId};
 use crate::kernels::matmul::Activation;
 use crate::kernels::registry::{Define, KernelKey};
 use crate::tensor::{numel, DType};
+
+/// `struct Params` of shaders/elementwise.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct ElementwiseParams {
+    n: u32,
+    scale: f32,
+    _pad: [u32; 2],
+    shape: [u32; 4],
+    sa: [u32; 4],
+    sb: [u32; 4],
+}
 
 /// The binary operation.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -246,10 +258,7 @@ fn ew_dispatch(
             Define::U32("ACT", act.code()),
         ],
     );
-    let mut p = Params::new().u32(n32).f32(scale).u32(0).u32(0);
-    for v in shape.iter().chain(&sa4).chain(&sb4) {
-        p = p.u32(*v);
-    }
+    let params = params(&ElementwiseParams { n: n32, scale, _pad: [0; 2], shape, sa: sa4, sb: sb4 });
     let ph = g.placeholder();
     let bindings = vec![
         Binding { slot: 1, tensor: a, access: Access::Read },
@@ -259,10 +268,7 @@ fn ew_dispatch(
     let groups = n32.div_ceil(wg * per);
     let workgroups = g.grid_1d(groups);
     let reads = numel(g.shape(a)) + b.map_or(0, |b| numel(g.shape(b)));
-    g.dispatch(
-        label,
-        Dispatch { key, params: p.build(), bindings, workgroups, flops: n as u64, bytes: 4 * (reads + n) as u64 },
-    )
+    g.dispatch(label, Dispatch { key, params, bindings, workgroups, flops: n as u64, bytes: 4 * (reads + n) as u64 })
 }
 
 /// CPU reference of [`binary`]: `act(op(a, b))` with broadcasting (f64 arithmetic).

@@ -2,9 +2,22 @@
 
 use crate::device::AdapterClass;
 use crate::error::{Error, Result};
-use crate::graph::{Access, Binding, Dispatch, Graph, Params, TensorId};
+use crate::graph::{params, Access, Binding, Dispatch, Graph, TensorId};
 use crate::kernels::registry::{Define, KernelKey};
 use crate::tensor::DType;
+
+/// `struct Params` of shaders/matmul.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct MatmulParams {
+    m: u32,
+    n: u32,
+    k: u32,
+    stride_a: u32,
+    stride_b: u32,
+    stride_c: u32,
+    _pad: [u32; 2],
+}
 
 /// Activation applied in a kernel epilogue (`shaders/activation.wgsl`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -360,14 +373,15 @@ fn matmul_into(
         .with_generated("acc_step", step)
         .with_generated("acc_store", store);
 
-    let params = Params::new()
-        .usize(m)
-        .usize(n)
-        .usize(k)
-        .usize(m * k)
-        .usize(if b_batched { n * k } else { 0 })
-        .usize(m * n)
-        .build();
+    let params = params(&MatmulParams {
+        m: m as u32,
+        n: n as u32,
+        k: k as u32,
+        stride_a: (m * k) as u32,
+        stride_b: if b_batched { n * k } else { 0 } as u32,
+        stride_c: (m * n) as u32,
+        _pad: [0; 2],
+    });
     let ph = g.placeholder();
     let bindings = vec![
         Binding { slot: 1, tensor: a, access: Access::Read },

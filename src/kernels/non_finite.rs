@@ -3,10 +3,20 @@
 //! is not finite by reading back a few u32s instead of scanning every output on the host.
 
 use crate::error::{Error, Result};
-use crate::graph::{Access, Binding, Dispatch, Graph, Params, TensorId};
+use crate::graph::{params, Access, Binding, Dispatch, Graph, TensorId};
 use crate::kernels::norm::reduce_wg;
 use crate::kernels::registry::{Define, KernelKey};
 use crate::tensor::{numel, DType};
+
+/// `struct Params` of shaders/non_finite.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct NonFiniteParams {
+    n: u32,
+    chunk: u32,
+    n_partials: u32,
+    slot: u32,
+}
 
 /// At most this many per-workgroup counts per tensor, so that one workgroup sums them quickly.
 const MAX_PARTIALS: usize = 1024;
@@ -33,7 +43,12 @@ pub fn count_non_finite(g: &mut Graph, label: &str, tensors: &[TensorId]) -> Res
         let chunk = n.div_ceil(MAX_PARTIALS).max(wg as usize);
         let n_partials = n.div_ceil(chunk);
         let partials = g.tensor(&format!("{label}.partials[{name}]"), &[n_partials], DType::U32);
-        let params = Params::new().usize(n).usize(chunk).usize(n_partials).usize(slot).build();
+        let params = params(&NonFiniteParams {
+            n: n as u32,
+            chunk: chunk as u32,
+            n_partials: n_partials as u32,
+            slot: slot as u32,
+        });
         let defines = vec![Define::U32("WG", wg), Define::Bool("F16", f16)];
         let bytes = (n * g.dtype(x).size()) as u64;
         g.dispatch(

@@ -3,10 +3,33 @@
 
 use crate::device::AdapterClass;
 use crate::error::{Error, Result};
-use crate::graph::{Access, Binding, Dispatch, Graph, Params, TensorId};
+use crate::graph::{params, Access, Binding, Dispatch, Graph, TensorId};
 use crate::kernels::elementwise::launch_shape;
 use crate::kernels::registry::{Define, KernelKey};
 use crate::tensor::{numel, DType};
+
+/// `struct Params` of shaders/layer_norm.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct LayerNormParams {
+    rows: u32,
+    c: u32,
+    eps: f32,
+    _pad0: u32,
+}
+
+/// `struct Params` of shaders/group_norm.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct GroupNormParams {
+    n_a: u32,
+    n: u32,
+    c_a: u32,
+    c: u32,
+    n_partials: u32,
+    eps: f32,
+    _pad: [u32; 2],
+}
 
 /// Workgroup size of the row reductions (power of two). A CPU rasteriser runs a workgroup as
 /// loops over SIMD lanes with barriers between segments, so small workgroups with long
@@ -90,7 +113,7 @@ pub fn layer_norm_into(
             Define::Bool("VEC4", c.is_multiple_of(4)),
         ],
     );
-    let params = Params::new().usize(rows).usize(c).f32(eps).u32(0).build();
+    let params = params(&LayerNormParams { rows: rows as u32, c: c as u32, eps, _pad0: 0 });
     let ph = g.placeholder();
     let bindings = vec![
         Binding { slot: 1, tensor: x, access: Access::Read },
@@ -205,14 +228,15 @@ fn group_norm_dispatches(
             Define::Bool("HAS_BETA", beta.is_some()),
         ]
     };
-    let params = Params::new()
-        .usize(n_a / lanes)
-        .usize(n / lanes)
-        .usize(ca / lanes)
-        .usize(c / lanes)
-        .usize(n_partials)
-        .f32(eps)
-        .build();
+    let params = params(&GroupNormParams {
+        n_a: (n_a / lanes) as u32,
+        n: (n / lanes) as u32,
+        c_a: (ca / lanes) as u32,
+        c: (c / lanes) as u32,
+        n_partials: n_partials as u32,
+        eps,
+        _pad: [0; 2],
+    });
     let ph = g.placeholder();
     let xb = b.unwrap_or(ph);
     let partials = g.tensor(&format!("{label} partial stats"), &[n_partials * 4], DType::F32);

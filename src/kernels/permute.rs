@@ -5,10 +5,22 @@
 //! as the batched 2-D transpose [6, 3, 245760] → [6, 245760, 3].
 
 use crate::error::{Error, Result};
-use crate::graph::{Access, Binding, Dispatch, Graph, Params, TensorId};
+use crate::graph::{params, Access, Binding, Dispatch, Graph, TensorId};
 use crate::kernels::elementwise::{collapse_dims, launch_shape, pad4};
 use crate::kernels::registry::{Define, KernelKey};
 use crate::tensor::{numel, DType};
+
+/// `struct Params` of shaders/permute.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct PermuteParams {
+    n: u32,
+    rows: u32,
+    cols: u32,
+    _pad0: u32,
+    shape: [u32; 4],
+    stride: [u32; 4],
+}
 
 const TILE: u32 = 32;
 
@@ -141,15 +153,13 @@ pub fn permute_into(
         entry,
         vec![Define::U32("WG", wg_def), Define::U32("PER", per), Define::U32("TILE", TILE)],
     );
-    let mut p = Params::new().u32(n32).usize(rows).usize(cols).u32(0);
-    for v in shape4.iter().chain(&st4) {
-        p = p.u32(*v);
-    }
+    let params =
+        params(&PermuteParams { n: n32, rows: rows as u32, cols: cols as u32, _pad0: 0, shape: shape4, stride: st4 });
     let bindings = vec![
         Binding { slot: 1, tensor: x, access: Access::Read },
         Binding { slot: 2, tensor: y, access: Access::Write },
     ];
-    g.dispatch(label, Dispatch { key, params: p.build(), bindings, workgroups, flops: 0, bytes: 8 * n as u64 })
+    g.dispatch(label, Dispatch { key, params, bindings, workgroups, flops: 0, bytes: 8 * n as u64 })
 }
 
 /// CPU reference of [`permute`]: `x` of `shape`, output axis d = input axis `perm[d]`.

@@ -1,9 +1,22 @@
 //! Max-pooling over NHWC feature maps (`shaders/max_pool.wgsl`) and its CPU reference.
 
 use crate::error::{Error, Result};
-use crate::graph::{Access, Binding, Dispatch, Graph, Params};
+use crate::graph::{params, Access, Binding, Dispatch, Graph};
 use crate::kernels::conv2d::{out_size, FeatureMap, Layout};
 use crate::kernels::registry::{Define, KernelKey};
+
+/// `struct Params` of shaders/max_pool.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct MaxPoolParams {
+    total: u32,
+    c: u32,
+    h: u32,
+    w: u32,
+    ho: u32,
+    wo: u32,
+    _pad: [u32; 2],
+}
 
 const WG: u32 = 64;
 
@@ -45,7 +58,15 @@ pub fn max_pool2d(
             Define::Bool("VEC4", lanes == 4),
         ],
     );
-    let params = Params::new().usize(units).usize(c_units).usize(x.h).usize(x.w).usize(ho).usize(wo).build();
+    let params = params(&MaxPoolParams {
+        total: units as u32,
+        c: c_units as u32,
+        h: x.h as u32,
+        w: x.w as u32,
+        ho: ho as u32,
+        wo: wo as u32,
+        _pad: [0; 2],
+    });
     let bindings = vec![
         Binding { slot: 1, tensor: x.id, access: Access::Read },
         Binding { slot: 2, tensor: y, access: Access::Write },

@@ -1,10 +1,20 @@
 //! Row softmax over the last axis with an optional pre-scale (`shaders/softmax.wgsl`).
 
 use crate::error::{Error, Result};
-use crate::graph::{Access, Binding, Dispatch, Graph, Params, TensorId};
+use crate::graph::{params, Access, Binding, Dispatch, Graph, TensorId};
 use crate::kernels::norm::reduce_wg;
 use crate::kernels::registry::{Define, KernelKey};
 use crate::tensor::{numel, DType};
+
+/// `struct Params` of shaders/softmax.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct SoftmaxParams {
+    rows: u32,
+    len: u32,
+    scale: f32,
+    _pad0: u32,
+}
 
 /// Rows at most this long get one invocation per row; longer rows one workgroup per row.
 pub const SHORT_ROW_MAX: usize = 64;
@@ -71,7 +81,7 @@ pub fn softmax_into(
     let wg = if per_thread { 64 } else { reduce_wg(g.class) };
     let (entry, groups) = if per_thread { ("row_thread", (rows as u32).div_ceil(wg)) } else { ("row_wg", rows as u32) };
     let key = KernelKey::new("softmax", entry, vec![Define::U32("WG", wg)]);
-    let params = Params::new().usize(rows).usize(len).f32(scale).u32(0).build();
+    let params = params(&SoftmaxParams { rows: rows as u32, len: len as u32, scale, _pad0: 0 });
     let bindings = vec![
         Binding { slot: 1, tensor: x, access: Access::Read },
         Binding { slot: 2, tensor: y, access: Access::Write },

@@ -23,11 +23,38 @@ use std::fmt::Write as _;
 
 use crate::device::AdapterClass;
 use crate::error::{Error, Result};
-use crate::graph::{Access, Binding, Dispatch, Graph, Params, TensorId};
+use crate::graph::{self, params, Access, Binding, Dispatch, Graph, TensorId};
 use crate::kernels::conv2d::{out_size, Conv2dOptions, FeatureMap, Layout};
 use crate::kernels::matmul::{matmul_to, Activation, BLayout, MatmulOptions};
 use crate::kernels::registry::{Define, KernelKey};
 use crate::tensor::DType;
+
+/// `struct Params` of shaders/winograd_input.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct WinogradInputParams {
+    h: u32,
+    w: u32,
+    c4: u32,
+    tiles_h: u32,
+    tiles_w: u32,
+    tiles: u32,
+    _pad: [u32; 2],
+}
+
+/// `struct Params` of shaders/winograd_output.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct WinogradOutputParams {
+    ho: u32,
+    wo: u32,
+    c4: u32,
+    cout: u32,
+    tiles_h: u32,
+    tiles_w: u32,
+    tiles: u32,
+    _pad0: u32,
+}
 
 /// Output tile size of a Winograd F(m×m, 3×3) convolution.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -421,7 +448,15 @@ pub fn conv3x3(
         Define::Type("V_T", inter),
     ];
     let key = KernelKey::new("winograd_input", "main", defines).with_generated("transform", code);
-    let params = Params::new().usize(x.h).usize(x.w).usize(x.c / 4).usize(th).usize(tw).usize(tiles).build();
+    let params = params(&WinogradInputParams {
+        h: x.h as u32,
+        w: x.w as u32,
+        c4: (x.c / 4) as u32,
+        tiles_h: th as u32,
+        tiles_w: tw as u32,
+        tiles: tiles as u32,
+        _pad: [0; 2],
+    });
     let bytes = (x.numel() * size(g, x.id) + a2 * tiles * x.c * inter.size()) as u64;
     let bindings = vec![
         Binding { slot: 1, tensor: x.id, access: Access::Read },
@@ -454,7 +489,16 @@ pub fn conv3x3(
         Define::Type("Y_T", opts.out_dtype),
     ];
     let key = KernelKey::new("winograd_output", "main", defines).with_generated("transform", code);
-    let params = Params::new().usize(ho).usize(wo).usize(cout / 4).usize(cout).usize(th).usize(tw).usize(tiles).build();
+    let params = graph::params(&WinogradOutputParams {
+        ho: ho as u32,
+        wo: wo as u32,
+        c4: (cout / 4) as u32,
+        cout: cout as u32,
+        tiles_h: th as u32,
+        tiles_w: tw as u32,
+        tiles: tiles as u32,
+        _pad0: 0,
+    });
     let ph = g.placeholder();
     let bindings = vec![
         Binding { slot: 1, tensor: mm, access: Access::Read },
