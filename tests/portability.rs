@@ -655,8 +655,10 @@ fn adapter_class_names() {
     }
 }
 
-/// What a shader declares at one `@binding` its entry point uses: the address space, and the
-/// scalar and byte size of one array element (`None` for the uniform).
+/// What a shader declares at one `@binding` its entry point uses: the uniform's size, or for a
+/// storage array whether the entry point writes it (a module's entry points share one
+/// `read_write` declaration, which some of them only read) and the scalar and byte size of one
+/// element.
 #[derive(Clone, Debug, PartialEq)]
 enum Declared {
     Uniform { size: u32 },
@@ -700,7 +702,8 @@ fn interface(key: &KernelKey) -> Result<BTreeMap<u32, Declared>, String> {
                     naga::TypeInner::Scalar(s) | naga::TypeInner::Vector { scalar: s, .. } => s,
                     ref t => return Err(format!("binding {}: array of {t:?}", b.binding)),
                 };
-                Declared::Storage { writable: access.contains(StorageAccess::STORE), scalar, stride }
+                let writes = access.contains(StorageAccess::STORE) && used[h].contains(naga::valid::GlobalUse::WRITE);
+                Declared::Storage { writable: writes, scalar, stride }
             }
             s => return Err(format!("binding {}: address space {s:?}", b.binding)),
         };
@@ -711,7 +714,8 @@ fn interface(key: &KernelKey) -> Result<BTreeMap<u32, Declared>, String> {
 
 /// One dispatch against its shader's interface: the params at binding 0 are exactly the size of
 /// the WGSL `struct Params`; every other binding the entry point uses is bound once, as a storage
-/// buffer whose `Access` matches the declaration (Read: `read`; Write, ReadWrite: `read_write`),
+/// buffer whose `Access` matches what the entry point does with it (Read: never written; Write,
+/// ReadWrite: written; WGSL cannot say write-only, so Write and ReadWrite are not told apart),
 /// holding a tensor of the declared element type (an `array<u32>` may view any tensor's bits)
 /// and a whole number of elements.
 fn check_dispatch(
@@ -731,7 +735,7 @@ fn check_dispatch(
     }
     let mut bound = std::collections::BTreeSet::new();
     for b in &d.bindings {
-        let t = &g.tensors()[b.tensor.0];
+        let t = g.info(b.tensor).map_err(|e| e.to_string())?;
         if b.slot == 0 || !bound.insert(b.slot) {
             errors.push(format!("slot {} ('{}') bound twice", b.slot, t.name));
             continue;
@@ -741,11 +745,9 @@ fn check_dispatch(
             continue;
         };
         if *writable != matches!(b.access, Access::Write | Access::ReadWrite) {
-            let decl = if *writable { "read_write" } else { "read" };
-            errors.push(format!(
-                "slot {} ('{}'): Access::{:?}, but the shader declares var<storage, {decl}>",
-                b.slot, t.name, b.access
-            ));
+            let does = if *writable { "writes" } else { "never writes" };
+            errors
+                .push(format!("slot {} ('{}'): Access::{:?}, but the entry point {does} it", b.slot, t.name, b.access));
         }
         // A placeholder is never read: any type fills the slot.
         if matches!(t.storage, Storage::Placeholder) {
@@ -797,18 +799,28 @@ fn every_dispatch_matches_its_wgsl_interface() {
     let profiles = profiles();
     let jobs: Vec<(usize, (&str, Precision, ConvAlgo))> =
         (0..profiles.len()).flat_map(|p| configurations().into_iter().map(move |c| (p, c))).collect();
+    type Reflected = std::sync::Arc<Result<BTreeMap<u32, Declared>, String>>;
+    let cache: Mutex<HashMap<KernelKey, Reflected>> = Mutex::new(HashMap::new());
+    let reflect = |key: &KernelKey| -> Reflected {
+        if let Some(r) = cache.lock().unwrap().get(key) {
+            return r.clone();
+        }
+        let r = std::sync::Arc::new(interface(key));
+        cache.lock().unwrap().insert(key.clone(), r.clone());
+        r
+    };
     let per_job = par_map(&jobs, |(p, (_, precision, algo))| {
         let e = engine(&weights, &profiles[*p].1, None, (*precision, *algo));
         let classes = e.context().class;
         let mut dispatches = 0usize;
-        let mut reflected: HashMap<KernelKey, Result<BTreeMap<u32, Declared>, String>> = HashMap::new();
+        let mut reflected: HashMap<KernelKey, Reflected> = HashMap::new();
         let mut failures = std::collections::BTreeSet::new();
         for g in e.frame_graphs(true).unwrap() {
             for op in g.ops() {
                 let OpKind::Dispatch(d) = &op.kind else { continue };
                 dispatches += 1;
-                let declared = reflected.entry(d.key.clone()).or_insert_with(|| interface(&d.key));
-                let r = declared.as_ref().map_err(Clone::clone).and_then(|decl| check_dispatch(&g, d, decl));
+                let declared = reflected.entry(d.key.clone()).or_insert_with(|| reflect(&d.key));
+                let r = declared.as_ref().as_ref().map_err(Clone::clone).and_then(|decl| check_dispatch(&g, d, decl));
                 if let Err(e) = r {
                     failures.insert(format!("{} ({}): {e}", op.label, d.key.label()));
                 }
@@ -826,8 +838,9 @@ fn every_dispatch_matches_its_wgsl_interface() {
         failures.extend(f.into_iter().map(|f| format!("[{}, {c}] {f}", profiles[*p].0)));
     }
     eprintln!(
-        "{dispatches} dispatches of {} engines ({keys} kernel variants, counted per engine) in {:.1} s",
+        "{dispatches} dispatches of {} engines ({keys} kernel variants counted per engine, {} distinct) in {:.1} s",
         jobs.len(),
+        cache.lock().unwrap().len(),
         t0.elapsed().as_secs_f64()
     );
     assert_eq!(classes.len(), 2, "both adapter classes: {classes:?}");
