@@ -49,7 +49,12 @@ fn bench(c: &mut Criterion) {
         let a = g.input("a", &[m, k], DType::F32);
         let w = g.input("w", &[n, k], DType::F32);
         let bias = g.input("bias", &[n], DType::F32);
-        let opts = MatmulOptions { b_layout: BLayout::NK, act: Activation::Relu, tiles: tiles_override() };
+        let opts = MatmulOptions {
+            b_layout: BLayout::NK,
+            act: Activation::Relu,
+            tiles: tiles_override(),
+            ..Default::default()
+        };
         // The result stays on the GPU: the benchmark times the kernel, not a readback.
         matmul::matmul(&mut g, "c", a, w, Some(bias), None, opts).unwrap();
         let plan = g.compile(&ctx, &registry).unwrap();

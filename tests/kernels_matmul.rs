@@ -7,7 +7,7 @@ use common::*;
 
 use ssr_gpu::graph::Graph;
 use ssr_gpu::kernels::matmul::{self, matmul_reference, Activation, BLayout, MatmulOptions, Tiles};
-use ssr_gpu::kernels::tuning::CPU_WIDE_TILES;
+use ssr_gpu::kernels::tiles::CPU_WIDE_TILES;
 use ssr_gpu::tensor::DType;
 
 #[allow(clippy::too_many_arguments)]
@@ -88,8 +88,8 @@ fn check_typed(
     let tbias = bias.then(|| g.input("bias", &[n], DType::F32));
     let c_shape: Vec<usize> = if batch > 1 { vec![batch, m, n] } else { vec![m, n] };
     let tres = residual.then(|| g.input("res", &c_shape, ty.r));
-    let opts = MatmulOptions { b_layout: layout, act, tiles };
-    let c = matmul::matmul_to(&mut g, "c", ta, tb, tbias, tres, opts, ty.c).unwrap();
+    let opts = MatmulOptions { b_layout: layout, act, tiles, out_dtype: ty.c };
+    let c = matmul::matmul(&mut g, "c", ta, tb, tbias, tres, opts).unwrap();
     g.mark_output(c).unwrap();
     let mut inputs: Vec<(&str, &[f32])> = vec![("a", &a), ("b", &b)];
     if bias {

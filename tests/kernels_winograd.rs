@@ -13,7 +13,7 @@ use common::*;
 use ssr_gpu::graph::Graph;
 use ssr_gpu::kernels::conv2d::{self, conv2d_reference, Conv2dOptions, FeatureMap, Layout, RefConv};
 use ssr_gpu::kernels::matmul::{Activation, Tiles};
-use ssr_gpu::kernels::tuning::CPU_WIDE_KXK_TILES;
+use ssr_gpu::kernels::tiles::CPU_WIDE_KXK_TILES;
 use ssr_gpu::kernels::winograd::{transform_weights, ConvAlgo, WinogradTile};
 use ssr_gpu::tensor::DType;
 
@@ -52,23 +52,6 @@ fn case(n: usize, h: usize, w: usize, cin: usize, cout: usize) -> Case {
         tiles: None,
         dtype: DType::F32,
     }
-}
-
-/// max|a − b| / max|b|; infinite on any non-finite value (NaN never passes).
-fn max_rel(a: &[f32], b: &[f32]) -> f64 {
-    let mut worst = 0f64;
-    let mut scale = 0f64;
-    for (&x, &y) in a.iter().zip(b) {
-        if !x.is_finite() || !y.is_finite() {
-            return f64::INFINITY;
-        }
-        worst = worst.max((x as f64 - y as f64).abs());
-        scale = scale.max((y as f64).abs());
-    }
-    if a.len() != b.len() || scale == 0.0 {
-        return f64::INFINITY;
-    }
-    worst / scale
 }
 
 /// Run `c` by Winograd `tile` and compare with the direct reference; both relative errors must be
@@ -122,7 +105,8 @@ fn check(seed: u64, c: Case, tile: WinogradTile, bound: f64) -> (f64, f64) {
     };
     let want = conv2d_reference(&x, &w, c.bias.then_some(&b[..]), c.residual.then_some(&r[..]), geo);
     let got = &out.tensors["y"];
-    let (l2, mx) = (rel_error(got, &want), max_rel(got, &want));
+    let e = errors(got, &want);
+    let (l2, mx) = (e.l2, e.max);
     let what = format!(
         "winograd {} n{} {}x{} {}->{} p{} {:?} {:?} bias={} res={} tiles={:?} {:?}",
         tile.name(),

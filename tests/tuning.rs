@@ -11,12 +11,13 @@ use std::sync::Arc;
 
 use ssr_gpu::device::AdapterClass;
 use ssr_gpu::graph::Graph;
-use ssr_gpu::kernels::conv2d::{self, conv2d_reference, conv_tiles, Conv2dOptions, FeatureMap, Layout, RefConv};
+use ssr_gpu::kernels::conv2d::{self, conv2d_reference, Conv2dOptions, FeatureMap, Layout, RefConv};
 use ssr_gpu::kernels::matmul::{self, matmul_reference, Activation, BLayout, MatmulOptions, Tiles};
 use ssr_gpu::kernels::registry::KernelRegistry;
+use ssr_gpu::kernels::tiles::{ConvClass, MatmulClass, TileTable, CPU_WIDE_KXK_TILES, CPU_WIDE_TILES};
 use ssr_gpu::kernels::tuning::{
-    cache_path, load_cached, load_or_tune, save_cached, tune_class, Autotune, Candidates, ConvClass, MatmulClass,
-    ShapeClass, TileSource, TileTable, TuneKey, TuneOptions, TuneReport, CPU_WIDE_TILES,
+    cache_path, load_cached, load_or_tune, save_cached, tune_class, Autotune, Candidates, ShapeClass, TileSource,
+    TuneKey, TuneOptions, TuneReport,
 };
 use ssr_gpu::tensor::DType;
 
@@ -51,7 +52,15 @@ fn default_table_is_the_hand_picked_tiles() {
             }
         }
         for (cout, kk) in [(64, 1), (64, 3), (64, 7), (1, 3), (65, 1), (128, 3), (256, 1), (2048, 1)] {
-            assert_eq!(d.conv(cout, kk, kk), conv_tiles(class, cout, kk, kk), "{class:?} conv C_out={cout} {kk}x{kk}");
+            // The hand-picked conv tiles, as they were chosen before the table held them.
+            let want = match (class, cout <= 64) {
+                (AdapterClass::Cpu, false) if kk == 1 => CPU_WIDE_TILES,
+                (AdapterClass::Cpu, false) => CPU_WIDE_KXK_TILES,
+                (AdapterClass::Cpu, true) => t(256, 64, 32, 8),
+                (AdapterClass::Gpu, false) => t(128, 128, 8, 8),
+                (AdapterClass::Gpu, true) => t(128, 64, 8, 8),
+            };
+            assert_eq!(d.conv(cout, kk, kk), want, "{class:?} conv C_out={cout} {kk}x{kk}");
         }
     }
     let gpu = gpu();
@@ -61,7 +70,7 @@ fn default_table_is_the_hand_picked_tiles() {
 /// GEMMs of at most 16 rows (the head's token matmuls) get one-row tiles on CPU adapters only.
 #[test]
 fn small_m_rule_is_cpu_only() {
-    use ssr_gpu::kernels::tuning::{small_m_tiles, SMALL_M};
+    use ssr_gpu::kernels::tiles::{small_m_tiles, SMALL_M};
     let t = small_m_tiles(AdapterClass::Cpu, 16).expect("CPU, M = 16");
     assert_eq!((t.bm, t.tm), (16, 16), "one row of invocations covers all 16 rows");
     assert_eq!(small_m_tiles(AdapterClass::Cpu, 1), Some(t));
@@ -103,7 +112,7 @@ fn graph_with_non_default_table_matches_reference() {
         let ai = g.input("a", &[m, k], DType::F32);
         let bi = g.input("b", &[n, k], DType::F32);
         let bb = g.input("bias", &[n], DType::F32);
-        let opts = MatmulOptions { b_layout: BLayout::NK, act: Activation::Gelu, tiles: None };
+        let opts = MatmulOptions { b_layout: BLayout::NK, act: Activation::Gelu, ..Default::default() };
         let c = matmul::matmul(&mut g, "c", ai, bi, Some(bb), None, opts).unwrap();
         g.mark_output(c).unwrap();
         let plan = g.compile(&gpu.ctx, &registry).unwrap();

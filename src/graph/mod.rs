@@ -117,12 +117,12 @@ pub struct Graph {
     pub class: AdapterClass,
     /// Tiles per shape class of the matmul and conv kernels (the class defaults unless the engine
     /// sets a tuned table with [`Graph::set_tile_table`]).
-    pub tiles: std::sync::Arc<crate::kernels::tuning::TileTable>,
+    pub tiles: std::sync::Arc<crate::kernels::tiles::TileTable>,
     /// Whether f16 kernels may be used.
     pub shader_f16: bool,
     pub max_workgroups_per_dim: u32,
     /// [`crate::device::Capabilities::fixed_subgroup_size`], on CPU adapters only (see
-    /// [`Graph::uniform_rows`]).
+    /// [`crate::kernels::tiles::uniform_rows`]).
     pub cpu_subgroup_size: Option<u32>,
 }
 
@@ -133,7 +133,7 @@ impl Graph {
             ops: Vec::new(),
             stage: "main".into(),
             class: ctx.class,
-            tiles: std::sync::Arc::new(crate::kernels::tuning::TileTable::defaults(ctx.class)),
+            tiles: std::sync::Arc::new(crate::kernels::tiles::TileTable::defaults(ctx.class)),
             shader_f16: ctx.caps.shader_f16,
             max_workgroups_per_dim: ctx.caps.max_compute_workgroups_per_dimension,
             // The CPU class on a CPU device only: forcing the class on a GPU does not make its
@@ -145,16 +145,8 @@ impl Graph {
         }
     }
 
-    /// Whether a register-tiled kernel (matmul, conv2d) with these tiles may treat its A-tile row
-    /// offset as uniform per subgroup: true where each row of the workgroup (BN / TN invocations)
-    /// is a whole number of subgroups. Only CPU adapters qualify: there a subgroup is a SIMD vector
-    /// of consecutive invocations (lavapipe: 8), which Vulkan does not promise in general.
-    pub fn uniform_rows(&self, t: &crate::kernels::matmul::Tiles) -> bool {
-        self.cpu_subgroup_size.is_some_and(|s| (t.bn / t.tn) % s == 0)
-    }
-
     /// Use `table` for every later matmul / conv without explicit tiles.
-    pub fn set_tile_table(&mut self, table: std::sync::Arc<crate::kernels::tuning::TileTable>) {
+    pub fn set_tile_table(&mut self, table: std::sync::Arc<crate::kernels::tiles::TileTable>) {
         self.tiles = table;
     }
 

@@ -10,12 +10,11 @@
 //! ([`relayout_oihw_to_ohwi`]). The kernel can also read an NCHW input (the camera images as
 //! delivered, so the stem needs no permute) and write an NCHW output (the FPN's img_feats).
 
-use crate::device::AdapterClass;
 use crate::error::{Error, Result};
 use crate::graph::{params, Access, Binding, Dispatch, Graph, TensorId};
 use crate::kernels::matmul::{conv1x1_into, quad_loads_fit, register_tile_code, tile_load_calls, Activation, Tiles};
 use crate::kernels::registry::{Define, KernelKey};
-use crate::kernels::tuning::{CPU_WIDE_KXK_TILES, CPU_WIDE_TILES};
+use crate::kernels::tiles::uniform_rows;
 use crate::kernels::winograd::{self, WinogradTile};
 use crate::tensor::DType;
 
@@ -110,7 +109,7 @@ pub struct Conv2dOptions {
     pub act: Activation,
     /// Layout of the output (and of the residual).
     pub output: Layout,
-    /// Override the graph's tile table (whose default is [`conv_tiles`]).
+    /// Override the graph's tile table (defaults: [`crate::kernels::tiles::TileTable::defaults`]).
     pub tiles: Option<Tiles>,
     /// Most K summed by one dispatch (default [`MAX_K_PER_DISPATCH`]); a longer K is split.
     pub max_k_per_dispatch: usize,
@@ -171,26 +170,6 @@ impl Conv2dOptions {
 /// most this length that chain through the residual input: chunk i adds chunk i−1's partial sum,
 /// only the last adds the bias and applies the activation. Costs one extra M×N write + read.
 pub const MAX_K_PER_DISPATCH: usize = 2304;
-
-/// Tile shape of a conv with `cout` output channels. On a CPU rasteriser each invocation is one
-/// SIMD lane, so blocks of 16x16 outputs per invocation win (as for the matmul); narrow layers
-/// (C_out ≤ 64: the stem and layer1's 64-channel convs) get a 256x64 tile instead of 128x128, so
-/// half of every tile is not spent on columns past C_out. That tile keeps 8 invocations across
-/// (32x8 blocks): lavapipe packs 8 consecutive invocations of a row into one SIMD batch, so they
-/// share their A-tile reads (broadcast loads); with 16x16 blocks (4 across) each batch straddled
-/// two rows and every A read became a gather — 6.0 vs 9.0 GFLOP/s on layer1's 3x3, 5.6 vs 7.7 on
-/// the stem (docs/perf.md). The wider CPU layers take bigger blocks: 32×32 for the 1×1 convs
-/// ([`CPU_WIDE_TILES`], as the big matmuls), 32×16 for the k×k ones ([`CPU_WIDE_KXK_TILES`]).
-/// GPUs get 8x8 blocks.
-pub fn conv_tiles(class: AdapterClass, cout: usize, kh: usize, kw: usize) -> Tiles {
-    match (class, cout <= 64) {
-        (AdapterClass::Cpu, false) if kh * kw == 1 => CPU_WIDE_TILES,
-        (AdapterClass::Cpu, false) => CPU_WIDE_KXK_TILES,
-        (AdapterClass::Cpu, true) => Tiles { bm: 256, bn: 64, bk: 8, tm: 32, tn: 8 },
-        (AdapterClass::Gpu, false) => Tiles { bm: 128, bn: 128, bk: 8, tm: 8, tn: 8 },
-        (AdapterClass::Gpu, true) => Tiles { bm: 128, bn: 64, bk: 8, tm: 8, tn: 8 },
-    }
-}
 
 fn validate_tiles(t: &Tiles) -> Result<()> {
     let threads = (t.bm / t.tm.max(1)) * (t.bn / t.tn.max(1));
@@ -296,7 +275,7 @@ pub fn conv2d(
         let out = if last { y } else { g.tensor(&format!("{label} (K {kb}..{ke})"), &out_shape, DType::F32) };
         let res_dtype = prev.map_or(DType::F32, |r| g.dtype(r));
         let (row_decl, a_load) = im2col_code(&tiles, vec4_a);
-        let (acc_decl, acc_step, acc_store) = register_tile_code(&tiles, g.uniform_rows(&tiles), "");
+        let (acc_decl, acc_step, acc_store) = register_tile_code(&tiles, uniform_rows(g.cpu_subgroup_size, &tiles), "");
         let mut defines = tiles.defines();
         defines.extend([
             Define::U32("KH", opts.kh as u32),

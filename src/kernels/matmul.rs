@@ -1,9 +1,9 @@
 //! Matrix multiply / linear layer with fused bias, activation and residual (`shaders/matmul.wgsl`).
 
-use crate::device::AdapterClass;
 use crate::error::{Error, Result};
 use crate::graph::{params, Access, Binding, Dispatch, Graph, TensorId};
 use crate::kernels::registry::{Define, KernelKey};
+use crate::kernels::tiles::uniform_rows;
 use crate::tensor::DType;
 
 /// `struct Params` of shaders/matmul.wgsl.
@@ -105,39 +105,9 @@ pub enum BLayout {
     NK,
 }
 
-/// Tile configuration: workgroup tile BM x BN, K step BK, per-invocation block TM x TN.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-pub struct Tiles {
-    pub bm: u32,
-    pub bn: u32,
-    pub bk: u32,
-    pub tm: u32,
-    pub tn: u32,
-}
-
-/// `BMxBN/TMxTN`, with `kBK` when BK is not 8: e.g. `128x128/16x16`.
-impl std::fmt::Display for Tiles {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "{}x{}/{}x{}", self.bm, self.bn, self.tm, self.tn)?;
-        if self.bk != 8 {
-            write!(f, " k{}", self.bk)?;
-        }
-        Ok(())
-    }
-}
+pub use crate::kernels::tiles::Tiles;
 
 impl Tiles {
-    /// The general tiles for an adapter class. On a CPU rasteriser (lavapipe) each invocation is
-    /// one SIMD lane, so big blocks amortise the barriers: 32x32 blocks in a 256x256 tile
-    /// ([`CPU_WIDE_TILES`](crate::kernels::tuning::CPU_WIDE_TILES), measured there). GPUs get 8x8
-    /// blocks in 16x16 workgroups (a 128x128 tile, 64 accumulators per thread).
-    pub fn for_class(class: AdapterClass) -> Self {
-        match class {
-            AdapterClass::Cpu => crate::kernels::tuning::CPU_WIDE_TILES,
-            AdapterClass::Gpu => Tiles { bm: 128, bn: 128, bk: 8, tm: 8, tn: 8 },
-        }
-    }
-
     /// The header constants BM, BN, BK, TM, TN of a kernel variant using these tiles.
     pub fn defines(&self) -> Vec<Define> {
         vec![
@@ -149,12 +119,7 @@ impl Tiles {
         ]
     }
 
-    /// Invocations per workgroup: (BM / TM) · (BN / TN).
-    pub fn threads(&self) -> u32 {
-        (self.bm / self.tm) * (self.bn / self.tn)
-    }
-
-    fn validate(&self) -> Result<()> {
+    pub(crate) fn validate(&self) -> Result<()> {
         let threads = self.threads();
         let ok = self.bm % self.tm == 0
             && self.tm % 4 == 0
@@ -179,11 +144,13 @@ pub struct MatmulOptions {
     pub act: Activation,
     /// Override the graph's tile table (benchmarks, tests, the tuner).
     pub tiles: Option<Tiles>,
+    /// Element type of C (default f32).
+    pub out_dtype: DType,
 }
 
 impl Default for MatmulOptions {
     fn default() -> Self {
-        Self { b_layout: BLayout::NK, act: Activation::None, tiles: None }
+        Self { b_layout: BLayout::NK, act: Activation::None, tiles: None, out_dtype: DType::F32 }
     }
 }
 
@@ -210,7 +177,9 @@ fn dims(g: &Graph, a: TensorId, b: TensorId, layout: BLayout) -> Result<(usize, 
 }
 
 /// C = act(A·op(B) + bias) + residual. A is [M, K] or [batch, M, K]; B per `b_layout`, optionally
-/// batched; bias [N]; residual has C's shape. Returns C ([M, N] or [batch, M, N]), f32.
+/// batched; bias [N]; residual has C's shape. Returns C ([M, N] or [batch, M, N]) of element type
+/// `opts.out_dtype`. A, B and the residual may each be f32 or f16 (their tensors say which); the
+/// bias is f32 and the sums are f32.
 pub fn matmul(
     g: &mut Graph,
     label: &str,
@@ -220,22 +189,6 @@ pub fn matmul(
     residual: Option<TensorId>,
     opts: MatmulOptions,
 ) -> Result<TensorId> {
-    matmul_to(g, label, a, b, bias, residual, opts, DType::F32)
-}
-
-/// [`matmul`] with a C of element type `out`. A, B and the residual may each be f32 or f16 (their
-/// tensors say which); the bias is f32 and the sums are f32.
-#[allow(clippy::too_many_arguments)]
-pub fn matmul_to(
-    g: &mut Graph,
-    label: &str,
-    a: TensorId,
-    b: TensorId,
-    bias: Option<TensorId>,
-    residual: Option<TensorId>,
-    opts: MatmulOptions,
-    out: DType,
-) -> Result<TensorId> {
     let (batch, m, n, k, b_batched) = dims(g, a, b, opts.b_layout)?;
     let out_shape: Vec<usize> = if g.shape(a).len() == 3 { vec![batch, m, n] } else { vec![m, n] };
     if let Some(r) = residual {
@@ -243,7 +196,7 @@ pub fn matmul_to(
             return Err(Error::Graph(format!("{label}: residual shape {:?}, expected {out_shape:?}", g.shape(r))));
         }
     }
-    let c = g.tensor(label, &out_shape, out);
+    let c = g.tensor(label, &out_shape, opts.out_dtype);
     matmul_into(g, label, a, b, bias, residual, c, opts, (batch, m, n, k, b_batched), Epilogue::ResidualAfterAct)?;
     Ok(c)
 }
@@ -286,7 +239,7 @@ pub fn linear_residual(
         }
     }
     let y = g.tensor(label, &out_shape, DType::F32);
-    let opts = MatmulOptions { b_layout: BLayout::NK, act, tiles: None };
+    let opts = MatmulOptions { b_layout: BLayout::NK, act, ..Default::default() };
     matmul_into(g, label, x, w, bias, residual, y, opts, (1, m, n, k, false), Epilogue::ResidualAfterAct)?;
     Ok(y)
 }
@@ -316,7 +269,7 @@ pub(crate) fn conv1x1_into(
     tiles: Tiles,
 ) -> Result<()> {
     let (m, k, n) = (g.shape(a)[0], g.shape(a)[1], g.shape(w)[0]);
-    let opts = MatmulOptions { b_layout: BLayout::NK, act, tiles: Some(tiles) };
+    let opts = MatmulOptions { b_layout: BLayout::NK, act, tiles: Some(tiles), ..Default::default() };
     matmul_into(g, label, a, w, bias, residual, c, opts, (1, m, n, k, false), Epilogue::ResidualBeforeAct)
 }
 
@@ -339,10 +292,8 @@ fn matmul_into(
             return Err(Error::Graph(format!("{label}: bias shape {shape:?} ({dtype:?}), expected [{n}] f32")));
         }
     }
-    let tiles = opts
-        .tiles
-        .or_else(|| crate::kernels::tuning::small_m_tiles(g.class, m))
-        .unwrap_or_else(|| g.tiles.matmul(n, k));
+    let tiles =
+        opts.tiles.or_else(|| crate::kernels::tiles::small_m_tiles(g.class, m)).unwrap_or_else(|| g.tiles.matmul(n, k));
     tiles.validate()?;
     let mut defines = tiles.defines();
     // vec4 tile loads along k: K % 4 == 0 keeps every quad (and every batch base) 4-aligned, and
@@ -364,7 +315,7 @@ fn matmul_into(
         Define::Type("C_T", g.dtype(c)),
     ]);
     let key = KernelKey::new("matmul", "main", defines);
-    let (decl, step, store) = register_tile_code(&tiles, g.uniform_rows(&tiles), "c_base, ");
+    let (decl, step, store) = register_tile_code(&tiles, uniform_rows(g.cpu_subgroup_size, &tiles), "c_base, ");
     let loads = tile_load_calls(&tiles, tiles.bm, vec4_a, "load_a_elem", "row0, k0, a_base")
         + &tile_load_calls(&tiles, tiles.bn, vec4_b, "load_b_elem", "col0, k0, b_base");
     let key = key
@@ -440,7 +391,7 @@ fn bias_loads_code(t: &Tiles) -> String {
 }
 
 /// `a_r` / `b_r`: the invocation's first vec4 of an `a_tile` / `b_tile` row. With `uniform_rows`
-/// (see [`crate::graph::Graph::uniform_rows`]: a row of the workgroup is exactly one subgroup) `a_r`
+/// (see [`crate::kernels::tiles::uniform_rows`]: a row of the workgroup is exactly one subgroup) `a_r`
 /// is taken through `subgroupBroadcastFirst`, which tells the compiler it is the same for every
 /// lane: lavapipe then reads each A value once for all 8 lanes of its SIMD vector (a scalar load and
 /// a broadcast) instead of one lane at a time (docs/perf.md).

@@ -25,7 +25,7 @@ use crate::device::AdapterClass;
 use crate::error::{Error, Result};
 use crate::graph::{self, params, Access, Binding, Dispatch, Graph, TensorId};
 use crate::kernels::conv2d::{out_size, Conv2dOptions, FeatureMap, Layout};
-use crate::kernels::matmul::{matmul_to, Activation, BLayout, MatmulOptions};
+use crate::kernels::matmul::{matmul, Activation, BLayout, MatmulOptions};
 use crate::kernels::registry::{Define, KernelKey};
 use crate::tensor::DType;
 
@@ -470,8 +470,9 @@ pub fn conv3x3(
 
     // 2. M[ξ] = V[ξ]·U[ξ]ᵀ, batched over ξ; the conv k×k class's tiles.
     let gemm_tiles = opts.tiles.unwrap_or_else(|| g.tiles.conv(cout, 3, 3));
-    let mm_opts = MatmulOptions { b_layout: BLayout::NK, act: Activation::None, tiles: Some(gemm_tiles) };
-    let mm = matmul_to(g, &format!("{label} (winograd gemm)"), v, u, None, None, mm_opts, inter)?;
+    let mm_opts =
+        MatmulOptions { b_layout: BLayout::NK, act: Activation::None, tiles: Some(gemm_tiles), out_dtype: inter };
+    let mm = matmul(g, &format!("{label} (winograd gemm)"), v, u, None, None, mm_opts)?;
 
     // 3. Y = act(Aᵀ·M·A + bias + residual)
     let y = g.tensor(label, &out_shape, opts.out_dtype);

@@ -1,90 +1,34 @@
 //! Tile choice per shape class, and the per-adapter autotuner that fills it.
 //!
 //! A [`TileTable`] maps a few **shape classes** of the matmul and conv families to [`Tiles`]. The
-//! default table is exactly the hand-picked choice ([`Tiles::for_class`], [`conv_tiles`]), so an
-//! untuned engine is unchanged. [`tune`] times a fixed candidate list per class on a reduced
+//! default table is exactly the hand-picked choice ([`TileTable::defaults`], in
+//! [`crate::kernels::tiles`] with the classes), so an untuned engine is unchanged. [`tune`] times a fixed candidate list per class on a reduced
 //! problem of that class, checks every candidate's output against the CPU reference (a candidate
 //! that is wrong, fails validation or fails to compile is never chosen), and keeps the fastest.
 //! [`load_or_tune`] caches the result as JSON, keyed by adapter, driver, crate version and a hash
 //! of the candidate lists and problems: anything that does not match is re-tuned, never an error.
 
-use std::path::{Path, PathBuf};
 use std::time::Instant;
+
+use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
 
 use crate::device::{AdapterClass, GpuContext};
 use crate::error::Result;
 use crate::graph::Graph;
-use crate::kernels::conv2d::{self, conv_tiles, Conv2dOptions, FeatureMap, Layout, RefConv};
-use crate::kernels::matmul::{self, Activation, BLayout, MatmulOptions, Tiles};
+use crate::kernels::conv2d::{self, Conv2dOptions, FeatureMap, Layout, RefConv};
+use crate::kernels::matmul::{self, Activation, BLayout, MatmulOptions};
 use crate::kernels::registry::KernelRegistry;
+pub use crate::kernels::tiles::{
+    small_m_tiles, ConvClass, MatmulClass, TileTable, Tiles, CPU_WIDE_KXK_TILES, CPU_WIDE_TILES, SMALL_M,
+};
 use crate::tensor::DType;
 
-/// Shape classes of the matmul family (`C[M, N] = A[M, K]·B`). The model's GEMMs: N = 192/256
-/// with K = 256 (TSA/SCA offsets+logits, value and output projections), N = 256 with K = 512 (FFN
-/// down), N = 512 with K = 256 (FFN up), and the planning head's narrow ones (N ≤ 64).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-pub enum MatmulClass {
-    /// N ≤ 64.
-    NarrowN,
-    /// 64 < N ≤ 256, K ≤ 256, N a multiple of 128.
-    MidNShortK,
-    /// 64 < N ≤ 256, N not a multiple of 128 (the 192-column offsets + logits GEMMs, which a
-    /// 128-column tile covers with a quarter of its columns idle).
-    MidNOdd,
-    /// 64 < N ≤ 256, K > 256, N a multiple of 128.
-    MidNLongK,
-    /// N > 256.
-    WideN,
-}
+mod cache;
+pub use cache::{cache_path, load_cached, load_or_tune, save_cached, TuneKey};
 
 impl MatmulClass {
-    pub const ALL: [MatmulClass; 5] = [
-        MatmulClass::NarrowN,
-        MatmulClass::MidNShortK,
-        MatmulClass::MidNOdd,
-        MatmulClass::MidNLongK,
-        MatmulClass::WideN,
-    ];
-
-    pub fn of(n: usize, k: usize) -> Self {
-        match (n, k) {
-            (n, _) if n <= 64 => MatmulClass::NarrowN,
-            (n, _) if n <= 256 && !n.is_multiple_of(128) => MatmulClass::MidNOdd,
-            (n, k) if n <= 256 && k <= 256 => MatmulClass::MidNShortK,
-            (n, _) if n <= 256 => MatmulClass::MidNLongK,
-            _ => MatmulClass::WideN,
-        }
-    }
-
-    pub fn name(self) -> &'static str {
-        match self {
-            MatmulClass::NarrowN => "matmul N<=64",
-            MatmulClass::MidNShortK => "matmul N<=256 K<=256",
-            MatmulClass::MidNOdd => "matmul N<=256 N%128!=0",
-            MatmulClass::MidNLongK => "matmul N<=256 K>256",
-            MatmulClass::WideN => "matmul N>256",
-        }
-    }
-
-    /// The hand-picked tiles of this class on an adapter class: the general tile
-    /// ([`Tiles::for_class`]; on CPU adapters [`CPU_WIDE_TILES`]) except where its columns would
-    /// sit idle, a tile whose width divides the class's N instead. lavapipe, 10000 rows
-    /// (docs/perf.md): N = 64, K = 512 at 6.4–6.9 GFLOP/s with 256×64/32×8 against 4.3–4.5 with
-    /// 128×128; N = 192, K = 256 at 8.4–9.2 with 128×192/16×12 against 6.4–7.2. The GPU choices
-    /// follow the same rule, unmeasured.
-    pub fn default_tiles(self, class: AdapterClass) -> Tiles {
-        let t = |bm, bn, tm, tn| Tiles { bm, bn, bk: 8, tm, tn };
-        match (self, class) {
-            (MatmulClass::NarrowN, AdapterClass::Cpu) => t(256, 64, 32, 8),
-            (MatmulClass::NarrowN, AdapterClass::Gpu) => t(128, 64, 8, 8),
-            (MatmulClass::MidNOdd, AdapterClass::Cpu) => t(128, 192, 16, 12),
-            (MatmulClass::MidNOdd, AdapterClass::Gpu) => t(128, 64, 8, 8),
-            _ => Tiles::for_class(class),
-        }
-    }
-
     /// The reduced problem (M, N, K) the tuner times: M is kept moderate so a run is ~0.13 GFLOP.
     fn problem(self) -> (usize, usize, usize) {
         match self {
@@ -95,67 +39,13 @@ impl MatmulClass {
             MatmulClass::WideN => (512, 512, 256),
         }
     }
-
-    fn index(self) -> usize {
-        Self::ALL.iter().position(|&c| c == self).expect("listed in ALL")
-    }
-}
-
-/// The CPU adapters' general tile ([`Tiles::for_class`]: the matmul classes whose N the 128
-/// columns divide, the 1×1 convs with C_out > 64): 32×32 blocks, 1024 accumulators per
-/// invocation. lavapipe, session 7 (docs/perf.md): 23–27.5 GFLOP/s on the tuning problems against
-/// 17 for the 128×128/16×16 tile it replaced; with [`CPU_WIDE_KXK_TILES`], 12.8–15.9 s per frame
-/// against 17.5–19.4 s. Each such pipeline takes ~1.3 s to JIT-compile (0.1–0.3 s for 16×16
-/// blocks), paid once per process;
-/// [`KernelRegistry::precompile`](crate::kernels::registry::KernelRegistry::precompile) spreads
-/// the compiles over the cores.
-pub const CPU_WIDE_TILES: Tiles = Tiles { bm: 256, bn: 256, bk: 8, tm: 32, tn: 32 };
-
-/// The CPU tile of the k×k convs with C_out > 64 (the stride-2 3×3 convs and the Winograd
-/// GEMMs): 32×16 blocks, the tuner's winner there (21.5 against 17.4 GFLOP/s for 128×128/16×16).
-pub const CPU_WIDE_KXK_TILES: Tiles = Tiles { bm: 256, bn: 128, bk: 8, tm: 32, tn: 16 };
-
-/// Shape classes of the conv family. The model's convs: C_out = 64 (stem 7×7, layer1's 1×1 and
-/// 3×3) and C_out ≥ 128 (layers 2–4, FPN), each as 1×1 and k×k.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-pub enum ConvClass {
-    Narrow1x1,
-    NarrowKxK,
-    Wide1x1,
-    WideKxK,
 }
 
 /// Geometry of a tuning conv: (h, w, c_in, c_out, k), batch 1, stride 1, "same" padding.
 type ConvProblem = (usize, usize, usize, usize, usize);
 
 impl ConvClass {
-    pub const ALL: [ConvClass; 4] =
-        [ConvClass::Narrow1x1, ConvClass::NarrowKxK, ConvClass::Wide1x1, ConvClass::WideKxK];
-
-    pub fn of(cout: usize, kh: usize, kw: usize) -> Self {
-        match (cout <= 64, kh * kw == 1) {
-            (true, true) => ConvClass::Narrow1x1,
-            (true, false) => ConvClass::NarrowKxK,
-            (false, true) => ConvClass::Wide1x1,
-            (false, false) => ConvClass::WideKxK,
-        }
-    }
-
-    pub fn name(self) -> &'static str {
-        match self {
-            ConvClass::Narrow1x1 => "conv Cout<=64 1x1",
-            ConvClass::NarrowKxK => "conv Cout<=64 kxk",
-            ConvClass::Wide1x1 => "conv Cout>64 1x1",
-            ConvClass::WideKxK => "conv Cout>64 kxk",
-        }
-    }
-
-    /// The hand-picked tiles of this class on an adapter class (see [`conv_tiles`]).
-    pub fn default_tiles(self, class: AdapterClass) -> Tiles {
-        let (_, _, _, cout, k) = self.problem();
-        conv_tiles(class, cout, k, k)
-    }
-
+    /// The reduced problem the tuner times.
     fn problem(self) -> ConvProblem {
         match self {
             ConvClass::Narrow1x1 => (48, 64, 256, 64, 1),
@@ -163,56 +53,6 @@ impl ConvClass {
             ConvClass::Wide1x1 => (32, 32, 256, 256, 1),
             ConvClass::WideKxK => (16, 32, 128, 128, 3),
         }
-    }
-
-    fn index(self) -> usize {
-        Self::ALL.iter().position(|&c| c == self).expect("listed in ALL")
-    }
-}
-
-/// Most rows of a GEMM that [`small_m_tiles`] covers.
-pub const SMALL_M: usize = 16;
-
-/// Tiles for a GEMM of at most [`SMALL_M`] rows on a CPU adapter, ahead of the class table: the
-/// planning head's token matmuls (M = 16 scene tokens: T = A·X with K = 10 000, the decoders'
-/// projections). One row of 8 invocations covers all rows, so no part of the tile idles and the
-/// A-row reads are uniform: 17.2 ms against 71.8 ms for the 128×128 tile at 16×256×10 000 on
-/// lavapipe (docs/perf.md). Not tuned (the class table is keyed by N and K); None elsewhere.
-pub fn small_m_tiles(class: AdapterClass, m: usize) -> Option<Tiles> {
-    (class == AdapterClass::Cpu && m <= SMALL_M).then_some(Tiles { bm: 16, bn: 128, bk: 8, tm: 16, tn: 16 })
-}
-
-/// Tiles per shape class; graphs look their kernels' tiles up here.
-#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
-pub struct TileTable {
-    /// Indexed like [`MatmulClass::ALL`].
-    pub matmul: [Tiles; 5],
-    /// Indexed like [`ConvClass::ALL`].
-    pub conv: [Tiles; 4],
-}
-
-impl TileTable {
-    /// The hand-picked tiles of an adapter class (what the engine used before tuning existed).
-    pub fn defaults(class: AdapterClass) -> Self {
-        Self {
-            matmul: MatmulClass::ALL.map(|c| c.default_tiles(class)),
-            conv: ConvClass::ALL.map(|c| c.default_tiles(class)),
-        }
-    }
-
-    pub fn matmul(&self, n: usize, k: usize) -> Tiles {
-        self.matmul[MatmulClass::of(n, k).index()]
-    }
-
-    pub fn conv(&self, cout: usize, kh: usize, kw: usize) -> Tiles {
-        self.conv[ConvClass::of(cout, kh, kw).index()]
-    }
-
-    /// (class name, tiles) rows for reports.
-    pub fn rows(&self) -> Vec<(String, String)> {
-        let m = MatmulClass::ALL.iter().map(|c| (c.name().to_string(), self.matmul[c.index()].to_string()));
-        let c = ConvClass::ALL.iter().map(|c| (c.name().to_string(), self.conv[c.index()].to_string()));
-        m.chain(c).collect()
     }
 }
 
@@ -477,7 +317,12 @@ fn matmul_problem(c: MatmulClass) -> Problem {
             let a = g.input("a", &[m, k], DType::F32);
             let b = g.input("b", &[n, k], DType::F32);
             let bias = g.input("bias", &[n], DType::F32);
-            let opts = MatmulOptions { b_layout: BLayout::NK, act: Activation::Relu, tiles: Some(tiles) };
+            let opts = MatmulOptions {
+                b_layout: BLayout::NK,
+                act: Activation::Relu,
+                tiles: Some(tiles),
+                ..Default::default()
+            };
             let c = matmul::matmul(g, "tune.matmul", a, b, Some(bias), None, opts)?;
             g.mark_output(c)
         }),
@@ -641,88 +486,4 @@ pub fn tune(ctx: &GpuContext, registry: &KernelRegistry, opts: &TuneOptions) -> 
     ctx.check_errors()?;
     let compile_seconds = registry.compile_times().iter().skip(compiled_before).map(|c| c.1).sum();
     Ok(TuneReport { table, classes, seconds: t0.elapsed().as_secs_f64(), compile_seconds })
-}
-
-/// What a cached result is valid for.
-#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
-pub struct TuneKey {
-    pub adapter: String,
-    pub backend: String,
-    pub driver: String,
-    pub driver_info: String,
-    pub crate_version: String,
-    pub candidates: String,
-}
-
-impl TuneKey {
-    pub fn new(ctx: &GpuContext, candidates: &Candidates) -> Self {
-        let i = &ctx.adapter_info;
-        Self {
-            adapter: i.name.clone(),
-            backend: format!("{:?}", i.backend),
-            driver: i.driver.clone(),
-            driver_info: i.driver_info.clone(),
-            crate_version: env!("CARGO_PKG_VERSION").to_string(),
-            candidates: candidates.hash(),
-        }
-    }
-}
-
-#[derive(Serialize, Deserialize)]
-struct CacheFile {
-    key: TuneKey,
-    report: TuneReport,
-}
-
-/// The cache file of an adapter in `dir` (one per adapter name, so two GPUs don't evict each other).
-pub fn cache_path(dir: &Path, ctx: &GpuContext) -> PathBuf {
-    let name: String =
-        ctx.adapter_info.name.chars().map(|c| if c.is_ascii_alphanumeric() { c } else { '_' }).take(64).collect();
-    dir.join(format!("tiles-{name}.json"))
-}
-
-/// The cached report in `file` if it exists, parses and was made for `key`; None otherwise.
-pub fn load_cached(file: &Path, key: &TuneKey) -> Option<TuneReport> {
-    let text = std::fs::read_to_string(file).ok()?;
-    let c: CacheFile = serde_json::from_str(&text).ok()?;
-    (c.key == *key).then_some(c.report)
-}
-
-/// Write `report` for `key` to `file` (atomically).
-pub fn save_cached(file: &Path, key: &TuneKey, report: &TuneReport) -> std::io::Result<()> {
-    if let Some(dir) = file.parent() {
-        std::fs::create_dir_all(dir)?;
-    }
-    let c = CacheFile { key: key.clone(), report: report.clone() };
-    let text = serde_json::to_string_pretty(&c).map_err(std::io::Error::other)?;
-    crate::io::atomic::write_atomic(file, text.as_bytes())
-}
-
-/// The tile table for `mode`: defaults (Off), the cached result in `dir` when it matches this
-/// adapter (Cached), or a fresh tune saved to `dir`. Without a `dir` nothing is cached. A cache
-/// that cannot be written is a warning on stderr.
-pub fn load_or_tune(
-    ctx: &GpuContext,
-    registry: &KernelRegistry,
-    mode: Autotune,
-    dir: Option<&Path>,
-    opts: &TuneOptions,
-) -> Result<(TileTable, TileSource, Option<TuneReport>)> {
-    if mode == Autotune::Off {
-        return Ok((TileTable::defaults(ctx.class), TileSource::Defaults, None));
-    }
-    let key = TuneKey::new(ctx, &opts.candidates);
-    let file = dir.map(|d| cache_path(d, ctx));
-    if mode == Autotune::Cached {
-        if let Some(r) = file.as_deref().and_then(|f| load_cached(f, &key)) {
-            return Ok((r.table.clone(), TileSource::Cache(file.expect("loaded from it")), Some(r)));
-        }
-    }
-    let report = tune(ctx, registry, opts)?;
-    if let Some(f) = &file {
-        if let Err(e) = save_cached(f, &key, &report) {
-            eprintln!("warning: could not save the tile tuning result to {}: {e}", f.display());
-        }
-    }
-    Ok((report.table.clone(), TileSource::Tuned { seconds: report.seconds }, Some(report)))
 }
