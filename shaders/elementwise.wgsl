@@ -9,6 +9,7 @@
 // OP, ACT. Workgroups are spread over x and y (`Graph::grid_1d`).
 
 //!include activation
+//!include grid_index
 
 struct Params {
     n: u32,
@@ -39,20 +40,12 @@ fn main(
     @builtin(workgroup_id) wg: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let wgi = wg.y * nwg.x + wg.x;
-    let start = (wgi * WG + lid.x) * PER;
+    let start = linear_invocation(lid, wg, nwg) * PER;
     if start >= p.n {
         return;
     }
     let end = min(start + PER, p.n);
-    var i: vec4<u32>;
-    var r = start;
-    i.w = r % p.shape.w;
-    r = r / p.shape.w;
-    i.z = r % p.shape.z;
-    r = r / p.shape.z;
-    i.y = r % p.shape.y;
-    i.x = r / p.shape.y;
+    var i = unravel4(start, p.shape);
     var oa = dot(i, p.sa);
     var ob = dot(i, p.sb);
     for (var e = start; e < end; e++) {

@@ -17,6 +17,8 @@ struct Params {
     stride: vec4<u32>,
 }
 
+//!include grid_index
+
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x: array<f32>;
 @group(0) @binding(2) var<storage, read_write> y: array<f32>;
@@ -27,20 +29,12 @@ fn main(
     @builtin(workgroup_id) wg: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let wgi = wg.y * nwg.x + wg.x;
-    let start = (wgi * WG + lid.x) * PER;
+    let start = linear_invocation(lid, wg, nwg) * PER;
     if start >= p.n {
         return;
     }
     let end = min(start + PER, p.n);
-    var i: vec4<u32>;
-    var r = start;
-    i.w = r % p.shape.w;
-    r = r / p.shape.w;
-    i.z = r % p.shape.z;
-    r = r / p.shape.z;
-    i.y = r % p.shape.y;
-    i.x = r / p.shape.y;
+    var i = unravel4(start, p.shape);
     var o = dot(i, p.stride);
     for (var e = start; e < end; e++) {
         y[e] = x[o];

@@ -21,6 +21,8 @@ struct Params {
     _pad1: u32,
 }
 
+//!include winograd_tile
+
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x: array<vec4<X_T>>;
 @group(0) @binding(2) var<storage, read_write> v: array<vec4<V_T>>;
@@ -48,13 +50,12 @@ fn main(
     if (idx >= p.tiles * p.c4) {
         return;
     }
-    let cg = idx % p.c4;
-    let tile = idx / p.c4;
-    let per_img = p.tiles_h * p.tiles_w;
-    let img = tile / per_img;
-    let t = tile % per_img;
-    let iy0 = i32((t / p.tiles_w) * M) - PAD;
-    let ix0 = i32((t % p.tiles_w) * M) - PAD;
+    let wt = winograd_tile(idx);
+    let cg = wt.cg;
+    let tile = wt.tile;
+    let img = wt.img;
+    let iy0 = i32(wt.y0) - PAD;
+    let ix0 = i32(wt.x0) - PAD;
     let img_base = img * p.h * p.w;
     // d_<r>_<c> = load_x(..), t_<r>_<c> = (Bᵀ·d), store_v(ξ, ..) of (Bᵀ·d)·B (generated).
     //!gen transform

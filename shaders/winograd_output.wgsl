@@ -22,6 +22,8 @@ struct Params {
     _pad0: u32,
 }
 
+//!include winograd_tile
+
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> mm: array<vec4<M_T>>;
 @group(0) @binding(2) var<storage, read> bias: array<vec4<f32>>;
@@ -84,13 +86,12 @@ fn main(
     if (idx >= p.tiles * p.c4) {
         return;
     }
-    let cg = idx % p.c4;
-    let tile = idx / p.c4;
-    let per_img = p.tiles_h * p.tiles_w;
-    let img = tile / per_img;
-    let t = tile % per_img;
-    let oy0 = (t / p.tiles_w) * M;
-    let ox0 = (t % p.tiles_w) * M;
+    let wt = winograd_tile(idx);
+    let cg = wt.cg;
+    let tile = wt.tile;
+    let img = wt.img;
+    let oy0 = wt.y0;
+    let ox0 = wt.x0;
     var b = vec4<f32>(0.0);
     if (HAS_BIAS) {
         b = bias[cg];

@@ -80,27 +80,8 @@ pub fn attention(
     if heads == 0 || head_dim == 0 {
         return Err(Error::Graph(format!("{label}: attention with {heads} heads of dimension {head_dim}")));
     }
-    let (lq, _) = rows_cols(g, label, "q", q, e)?;
-    let o = g.tensor(label, &[lq, e], DType::F32);
-    attention_into(g, label, q, k, v, heads, head_dim, scale, o)?;
-    Ok(o)
-}
-
-/// As [`attention`], writing into an existing `o` of shape `[Lq, H·D]`.
-#[allow(clippy::too_many_arguments)]
-pub fn attention_into(
-    g: &mut Graph,
-    label: &str,
-    q: Cols,
-    k: Cols,
-    v: Cols,
-    heads: usize,
-    head_dim: usize,
-    scale: f32,
-    o: TensorId,
-) -> Result<()> {
-    let e = heads * head_dim;
     let (lq, qs) = rows_cols(g, label, "q", q, e)?;
+    let o = g.tensor(label, &[lq, e], DType::F32);
     let (lk, ks) = rows_cols(g, label, "k", k, e)?;
     let (lv, vs) = rows_cols(g, label, "v", v, e)?;
     if lv != lk {
@@ -110,9 +91,6 @@ pub fn attention_into(
         return Err(Error::Graph(format!(
             "{label}: attention of {lq} queries over {lk} keys (1..={MAX_KEYS} keys supported)"
         )));
-    }
-    if g.shape(o) != [lq, e] {
-        return Err(Error::Graph(format!("{label}: output shape {:?}, expected [{lq}, {e}]", g.shape(o))));
     }
     let wg = 32u32;
     let key = KernelKey::new("attention", "main", vec![Define::U32("LK", lk as u32), Define::U32("WG", wg)]);
@@ -142,7 +120,8 @@ pub fn attention_into(
     let workgroups = [lq as u32, heads as u32, 1];
     let flops = (4 * lq * lk * e + 3 * lq * lk * heads) as u64;
     let bytes = 4 * (lq * e * 2 + 2 * lk * e) as u64;
-    g.dispatch(label, Dispatch { key, params, bindings, workgroups, flops, bytes })
+    g.dispatch(label, Dispatch { key, params, bindings, workgroups, flops, bytes })?;
+    Ok(o)
 }
 
 /// CPU reference (f64) on contiguous q `[lq, H·D]`, k and v `[lk, H·D]`.

@@ -79,29 +79,10 @@ pub fn layer_norm(
     beta: Option<TensorId>,
     eps: f32,
 ) -> Result<TensorId> {
-    let shape = g.shape(x).to_vec();
-    check_x(g, label, x)?;
-    let y = g.tensor(label, &shape, DType::F32);
-    layer_norm_into(g, label, x, gamma, beta, eps, y)?;
-    Ok(y)
-}
-
-/// As [`layer_norm`], writing into an existing `y` of x's shape.
-pub fn layer_norm_into(
-    g: &mut Graph,
-    label: &str,
-    x: TensorId,
-    gamma: Option<TensorId>,
-    beta: Option<TensorId>,
-    eps: f32,
-    y: TensorId,
-) -> Result<()> {
     let (rows, c) = check_x(g, label, x)?;
+    let y = g.tensor(label, &g.shape(x).to_vec(), DType::F32);
     check_vec(g, label, "gamma", gamma, c)?;
     check_vec(g, label, "beta", beta, c)?;
-    if g.shape(y) != g.shape(x) || g.dtype(y) != DType::F32 {
-        return Err(Error::Graph(format!("{label}: output shape {:?}, expected {:?}", g.shape(y), g.shape(x))));
-    }
     let wg = if g.class == AdapterClass::Cpu { 8 } else { reduce_wg(g.class) };
     let key = KernelKey::new(
         "layer_norm",
@@ -123,7 +104,8 @@ pub fn layer_norm_into(
     ];
     let workgroups = g.grid_1d(rows as u32);
     let n = (rows * c) as u64;
-    g.dispatch(label, Dispatch { key, params, bindings, workgroups, flops: 8 * n, bytes: 8 * n })
+    g.dispatch(label, Dispatch { key, params, bindings, workgroups, flops: 8 * n, bytes: 8 * n })?;
+    Ok(y)
 }
 
 /// CPU reference of [`layer_norm`] (f64): `x` is [rows, c] row-major.

@@ -15,6 +15,8 @@ fn shader_source(name: &str) -> Option<&'static str> {
         "activation" => include_str!("../../shaders/activation.wgsl"),
         "block_bias" => include_str!("../../shaders/block_bias.wgsl"),
         "tile_quads" => include_str!("../../shaders/tile_quads.wgsl"),
+        "grid_index" => include_str!("../../shaders/grid_index.wgsl"),
+        "winograd_tile" => include_str!("../../shaders/winograd_tile.wgsl"),
         "matmul" => include_str!("../../shaders/matmul.wgsl"),
         "elementwise" => include_str!("../../shaders/elementwise.wgsl"),
         "layer_norm" => include_str!("../../shaders/layer_norm.wgsl"),
