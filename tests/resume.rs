@@ -58,7 +58,7 @@ fn child_run() {
     let engine = Engine::new(Path::new(weights), engine_options(Path::new(cache))).unwrap();
     let mut session = engine.session().unwrap();
     let scene = Scene::load(&demo_dir()).unwrap();
-    let opts = RunOptions { png: true, resume: resume == "1", stop: Some(stop) };
+    let opts = RunOptions { png: true, resume: resume == "1", stop: Some(stop), ..Default::default() };
     let r = run_scene_with(&mut session, &scene, Path::new(out), &opts, |r| {
         eprintln!("child: frame {} written (resumed {})", r.index, r.resumed)
     });

@@ -4,9 +4,27 @@
 //! [`crate::model::planning_head`]).
 
 use crate::error::{Error, Result};
-use crate::graph::{Access, Binding, Dispatch, Graph, Params, TensorId};
+use crate::graph::{params, Access, Binding, Dispatch, Graph, TensorId};
 use crate::kernels::registry::{Define, KernelKey};
 use crate::tensor::DType;
+
+/// `struct Params` of shaders/attention.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct AttentionParams {
+    lq: u32,
+    heads: u32,
+    head_dim: u32,
+    scale: f32,
+    q_stride: u32,
+    q_off: u32,
+    k_stride: u32,
+    k_off: u32,
+    v_stride: u32,
+    v_off: u32,
+    o_stride: u32,
+    _pad0: u32,
+}
 
 /// Longest key sequence the fused kernel accepts (its scores live in workgroup memory).
 pub const MAX_KEYS: usize = 1024;
@@ -62,27 +80,8 @@ pub fn attention(
     if heads == 0 || head_dim == 0 {
         return Err(Error::Graph(format!("{label}: attention with {heads} heads of dimension {head_dim}")));
     }
-    let (lq, _) = rows_cols(g, label, "q", q, e)?;
-    let o = g.tensor(label, &[lq, e], DType::F32);
-    attention_into(g, label, q, k, v, heads, head_dim, scale, o)?;
-    Ok(o)
-}
-
-/// As [`attention`], writing into an existing `o` of shape `[Lq, H·D]`.
-#[allow(clippy::too_many_arguments)]
-pub fn attention_into(
-    g: &mut Graph,
-    label: &str,
-    q: Cols,
-    k: Cols,
-    v: Cols,
-    heads: usize,
-    head_dim: usize,
-    scale: f32,
-    o: TensorId,
-) -> Result<()> {
-    let e = heads * head_dim;
     let (lq, qs) = rows_cols(g, label, "q", q, e)?;
+    let o = g.tensor(label, &[lq, e], DType::F32);
     let (lk, ks) = rows_cols(g, label, "k", k, e)?;
     let (lv, vs) = rows_cols(g, label, "v", v, e)?;
     if lv != lk {
@@ -93,25 +92,22 @@ pub fn attention_into(
             "{label}: attention of {lq} queries over {lk} keys (1..={MAX_KEYS} keys supported)"
         )));
     }
-    if g.shape(o) != [lq, e] {
-        return Err(Error::Graph(format!("{label}: output shape {:?}, expected [{lq}, {e}]", g.shape(o))));
-    }
     let wg = 32u32;
     let key = KernelKey::new("attention", "main", vec![Define::U32("LK", lk as u32), Define::U32("WG", wg)]);
-    let params = Params::new()
-        .usize(lq)
-        .usize(heads)
-        .usize(head_dim)
-        .f32(scale)
-        .usize(qs)
-        .usize(q.col)
-        .usize(ks)
-        .usize(k.col)
-        .usize(vs)
-        .usize(v.col)
-        .usize(e)
-        .u32(0)
-        .build();
+    let params = params(&AttentionParams {
+        lq: lq as u32,
+        heads: heads as u32,
+        head_dim: head_dim as u32,
+        scale,
+        q_stride: qs as u32,
+        q_off: q.col as u32,
+        k_stride: ks as u32,
+        k_off: k.col as u32,
+        v_stride: vs as u32,
+        v_off: v.col as u32,
+        o_stride: e as u32,
+        _pad0: 0,
+    });
     let bindings = vec![
         Binding { slot: 1, tensor: q.tensor, access: Access::Read },
         Binding { slot: 2, tensor: k.tensor, access: Access::Read },
@@ -124,7 +120,8 @@ pub fn attention_into(
     let workgroups = [lq as u32, heads as u32, 1];
     let flops = (4 * lq * lk * e + 3 * lq * lk * heads) as u64;
     let bytes = 4 * (lq * e * 2 + 2 * lk * e) as u64;
-    g.dispatch(label, Dispatch { key, params, bindings, workgroups, flops, bytes })
+    g.dispatch(label, Dispatch { key, params, bindings, workgroups, flops, bytes })?;
+    Ok(o)
 }
 
 /// CPU reference (f64) on contiguous q `[lq, H·D]`, k and v `[lk, H·D]`.
