@@ -53,7 +53,7 @@ fn to_py(py: Python<'_>, e: ssr_gpu::Error) -> PyErr {
         | E::Shader { .. } => "DeviceError",
         E::NonFiniteOutput(_) => "NonFiniteOutputError",
         E::Io { .. } => "FileError",
-        E::Graph(_) | E::NotImplemented(_) => "Error",
+        E::Graph(_) | E::WorkerPanic { .. } | E::Interrupted(_) => "Error",
     };
     exc(py, class, e.to_string())
 }
