@@ -1,8 +1,19 @@
 #!/usr/bin/env bash
 # The test suite: set-up, then the Rust tests on the Vulkan adapter (software lavapipe on a machine
 # without a GPU; the tests fail if another backend is picked) and the Python tools' tests.
+#
+#   bash scripts/test.sh          the default suite (what CI runs)
+#   bash scripts/test.sh --full   also the checks kept out of it for CI's time limit (issue 27): the
+#                                 SIGKILL/SIGINT resume test and the Python module's f32 frame tests
 set -euo pipefail
 cd "$(dirname "$0")/.."
+full=0
+for a in "$@"; do
+    case "$a" in
+        --full) full=1 ;;
+        *) echo "test.sh: unknown option $a (use --full)" >&2; exit 2 ;;
+    esac
+done
 bash scripts/setup.sh --python
 # The Python tools and every test that calls Python use the virtual environment setup.sh made.
 export PYTHON="$(pwd)/.venv/bin/python"
@@ -35,4 +46,9 @@ if [ -d tools/tests ]; then
 fi
 # The Python module (installed into .venv by setup.sh) against the release CLI; run from the
 # repository root, so that python/ssr_gpu (the sources, without the compiled part) is not imported.
-"$PYTHON" -m pytest -q -p no:cacheprovider python/tests
+if [ "$full" = 1 ]; then
+    cargo test --locked --test resume -- --ignored
+    "$PYTHON" -m pytest -q -p no:cacheprovider python/tests
+else
+    "$PYTHON" -m pytest -q -p no:cacheprovider -m "not full" python/tests
+fi

@@ -141,6 +141,7 @@ fn assert_same_files(want: &Path, got: &Path, names: &[String]) {
 }
 
 #[test]
+#[ignore = "7 full frames: run by `bash scripts/test.sh --full` (out of the default suite until it is trimmed under CI's limit, issue 27)"]
 fn scene_run_resumes_bit_identically_after_sigkill_and_stops_cleanly_on_sigint() {
     let tmp = tempfile::tempdir().unwrap();
     let recipe = Recipe::load(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/golden/seed7/recipe.json")).unwrap();

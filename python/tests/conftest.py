@@ -62,3 +62,7 @@ def bundle_digests(path, dumps=()):
     d = {n: digest(b[n]) for n in ("trajectory", "trajectories", "bev", "scene_tokens", "token_attention")}
     d.update({f"dump:{k}": digest(b[k]) for k in dumps})
     return d
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "full: many full model frames; run by `scripts/test.sh --full`")

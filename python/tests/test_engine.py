@@ -17,6 +17,10 @@ import pytest
 import ssr_gpu
 from conftest import bundle_digests, cli, digest, output_digests, write_bundle
 
+# 7 full frames: in `bash scripts/test.sh --full`, out of the default run until the suite is trimmed
+# under CI's limit (issue 27); test_f16.py keeps one frame-level bit-identity check in it.
+pytestmark = pytest.mark.full
+
 DUMPS = ["q0", "can_bus_mlp"]
 OUTPUTS = ["bev", "scene_tokens", "token_attention", "ego_fut_preds", *DUMPS]
 
