@@ -4,7 +4,8 @@
 #
 #   bash scripts/test.sh          the default suite (what CI runs)
 #   bash scripts/test.sh --full   also the checks kept out of it for CI's time limit (issue 27): the
-#                                 SIGKILL/SIGINT resume test and the Python module's f32 frame tests
+#                                 SIGKILL/SIGINT resume test, the Python module's frame tests and the
+#                                 GPU run's dry run (tests/bench_gpu_dry_run.sh)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 full=0
@@ -34,9 +35,14 @@ cargo test --locked --no-fail-fast
 # The main job (README's demo command, the bundled scene's 3 full frames with synthetic weights)
 # ran in the tests above: tests/export_scene.rs runs `ssr-gpu demo` as scripts/demo.sh does and
 # checks its JSON lines, bundles and pictures.
-# A short benchmark run: tools/bench_gpu.sh prepared here and run as on a GPU machine (a fresh copy,
-# no cargo or pip), 1 frame each of ssr-gpu bench f32 and f16 with their per-stage tables.
-bash tests/bench_gpu_dry_run.sh
+# A short benchmark run: the per-stage table must come out on this adapter. With --full (marked slow:
+# 4 full frames and the case), tools/bench_gpu.sh prepared here and run as on a GPU machine instead (a
+# fresh copy, no cargo or pip), 1 frame each of ssr-gpu bench f32 and f16 with their per-stage tables.
+if [ "$full" = 1 ]; then
+    bash tests/bench_gpu_dry_run.sh
+else
+    ./target/release/ssr-gpu bench --frames 1 --warmup 0
+fi
 # The benchmarks must build: compiled in the test profile, whose dependencies cargo test built
 # (`cargo bench --no-run` would build them all again in the release profile with the
 # dev-dependencies' features, ~5 min on 2 cores, for the same source).

@@ -18,7 +18,7 @@ import ssr_gpu
 from conftest import bundle_digests, cli, digest, output_digests, write_bundle
 
 # 7 full frames: in `bash scripts/test.sh --full`, out of the default run until the suite is trimmed
-# under CI's limit (issue 27); test_f16.py keeps one frame-level bit-identity check in it.
+# under CI's limit (issue 27).
 pytestmark = pytest.mark.full
 
 DUMPS = ["q0", "can_bus_mlp"]

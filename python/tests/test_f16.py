@@ -4,6 +4,9 @@ import pytest
 import ssr_gpu
 from conftest import bundle_digests, cli, output_digests, write_bundle
 
+# 2 full f16 frames and two f16 engine builds: in `bash scripts/test.sh --full` (issue 27).
+pytestmark = pytest.mark.full
+
 
 @pytest.fixture(scope="module")
 def engine():
