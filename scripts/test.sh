@@ -4,8 +4,8 @@
 #
 #   bash scripts/test.sh          the default suite (what CI runs)
 #   bash scripts/test.sh --full   also the checks kept out of it for CI's time limit (issue 27): the
-#                                 SIGKILL/SIGINT resume test, the Python module's frame tests and the
-#                                 GPU run's dry run (tests/bench_gpu_dry_run.sh)
+#                                 SIGKILL/SIGINT resume test and the GPU run's dry run
+#                                 (tests/bench_gpu_dry_run.sh)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 full=0
@@ -24,6 +24,10 @@ fi
 export SSR_GPU_BACKEND="${SSR_GPU_BACKEND:-vulkan}"
 # Engines built by the tests keep their pipeline cache in a fresh directory, not in ~/.cache.
 export SSR_GPU_CACHE_DIR="${SSR_GPU_CACHE_DIR:-$(mktemp -d)}"
+# Command-line reference runs made once and shared by the test binaries of this run
+# (tests/shared_runs.json): end_to_end.rs checks them against the goldens, the Python module's
+# tests compare with them bit for bit. Fresh per run, so a reused run is always of this tree.
+export SSR_GPU_SUITE_DIR="$(mktemp -d)"
 export SSR_GPU_REQUIRE_BACKEND="${SSR_GPU_REQUIRE_BACKEND:-Vulkan}"
 cargo build --release --locked
 ./target/release/ssr-gpu info
@@ -52,9 +56,7 @@ if [ -d tools/tests ]; then
 fi
 # The Python module (installed into .venv by setup.sh) against the release CLI; run from the
 # repository root, so that python/ssr_gpu (the sources, without the compiled part) is not imported.
+"$PYTHON" -m pytest -q -p no:cacheprovider python/tests
 if [ "$full" = 1 ]; then
     cargo test --locked --test resume -- --ignored
-    "$PYTHON" -m pytest -q -p no:cacheprovider python/tests
-else
-    "$PYTHON" -m pytest -q -p no:cacheprovider -m "not full" python/tests
 fi

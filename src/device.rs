@@ -582,6 +582,32 @@ impl GpuContext {
         format!("{} ({:?}, {:?}, driver {} {})", i.name, i.backend, i.device_type, i.driver, i.driver_info)
     }
 
+    /// The chosen adapter, its class, features and limits as one JSON object: what
+    /// `ssr-gpu info --json` prints and the Python module's `Engine.info()` returns.
+    pub fn summary_json(&self) -> serde_json::Value {
+        let c = &self.caps;
+        let adapter = AdapterSummary::from(&self.adapter_info);
+        serde_json::json!({
+            "backend": adapter.backend,
+            "chosen": adapter,
+            "description": self.describe(),
+            "class": self.class.name(),
+            "class_forced": self.class_forced(),
+            "features": {
+                "shader_f16": c.shader_f16, "subgroups": c.subgroups, "timestamps": c.timestamps,
+                "timestamps_inside_passes": c.timestamps_inside_passes, "pipeline_cache": c.pipeline_cache,
+            },
+            "limits": {
+                "max_storage_buffer_binding_size": c.max_storage_buffer_binding_size,
+                "max_buffer_size": c.max_buffer_size,
+                "max_storage_buffers_per_shader_stage": c.max_storage_buffers_per_shader_stage,
+                "max_compute_workgroup_storage_size": c.max_compute_workgroup_storage_size,
+                "max_compute_invocations_per_workgroup": c.max_compute_invocations_per_workgroup,
+                "max_compute_workgroups_per_dimension": c.max_compute_workgroups_per_dimension,
+            },
+        })
+    }
+
     /// Turn any error wgpu reported asynchronously since the last check into an [`Error`].
     pub fn check_errors(&self) -> Result<()> {
         if self.lost_flag.load(Ordering::SeqCst) {

@@ -1,8 +1,9 @@
 //! The whole model through the public API against the seed-7 goldens (tests/README.md): frames 1,
 //! 2, 3 through ONE session (frame 2 uses frame 1's BEV, frame 3 resets the scene), a second
 //! session interleaved in the same engine (sessions must not share state), input validation with
-//! typed errors, and the `ssr-gpu infer` command line; frames 1 and 2 through an f16 engine
-//! (`Precision::F16`) against the same goldens with the f16 bounds.
+//! typed errors, and the `ssr-gpu infer` command line; frames 1 and 2 through
+//! `ssr-gpu infer --precision f16` against the same goldens with the f16 bounds. The two
+//! command-line runs are shared with the Python module's tests (tests/shared_runs.json).
 //!
 //! Every tensor of a golden frame is compared (the engine dumps the encoder intermediates too), or
 //! the test fails: only the CPU-side geometry keys are left to tests/bev_encoder.rs. Bounds are a
@@ -10,7 +11,7 @@
 //! whole-tensor L2 ratio and max|err| / max|ref|.
 //!
 //! Cost: the tests run 8 full frames (~286 GFLOP each; 30–90 s per frame on lavapipe): 4 through
-//! the library, 2 through the `infer --tensors` command line, 2 through the f16 engine.
+//! the library, 2 through the `infer --tensors` command line, 2 through `infer --precision f16`.
 
 mod common;
 use common::{errors, Errors};
@@ -213,7 +214,12 @@ fn output_tensors(out: &ssr_gpu::engine::Outputs) -> Vec<(&str, &[f32])> {
 /// Every bound of [`compare`] on every tensor the golden has for frame `name`, a golden tensor
 /// without an engine output and a required tensor missing from the golden, as failure lines.
 fn golden_failures(g: &Goldens, name: &str, out: &ssr_gpu::engine::Outputs, bounds: Bounds) -> Vec<String> {
-    let tensors = output_tensors(out);
+    golden_failures_of(g, name, &output_tensors(out), bounds, true)
+}
+
+/// [`golden_failures`] of `tensors` (name, values); with `every` false, a golden tensor that
+/// `tensors` lacks is not a failure (a bundle written with some of the dumps).
+fn golden_failures_of(g: &Goldens, name: &str, tensors: &[(&str, &[f32])], bounds: Bounds, every: bool) -> Vec<String> {
     let golden = g.names(name);
     let mut failures: Vec<String> = REQUIRED_KEYS
         .iter()
@@ -223,10 +229,48 @@ fn golden_failures(g: &Goldens, name: &str, out: &ssr_gpu::engine::Outputs, boun
     for t in golden.iter().filter(|t| !CPU_SIDE_KEYS.contains(&t.as_str())) {
         match tensors.iter().find(|(n, _)| n == t) {
             Some((_, full)) => failures.extend(compare(g, name, t, full, bounds).err()),
-            None => failures.push(format!("{name}.{t}: in the golden, but the engine returned no such tensor")),
+            None if every => {
+                failures.push(format!("{name}.{t}: in the golden, but the engine returned no such tensor"))
+            }
+            None => {}
         }
     }
     failures
+}
+
+/// Shared command-line run `run` (tests/shared_runs.json: `ssr-gpu infer --tensors` on the seed-7
+/// frames, reused by the Python module's tests of this suite run) against the goldens: every tensor
+/// of every bundle that the golden has, within `bounds`; with `every`, also every golden tensor of
+/// the frame. Returns the bundles' metadata, per frame.
+fn shared_cli_run_failures(run: &str, bounds: Bounds, every: bool) -> (Vec<String>, Vec<serde_json::Value>) {
+    let case = case();
+    let g = Goldens::load();
+    let frames_dir = case.dir.path().join(format!("{run}-frames"));
+    std::fs::create_dir_all(&frames_dir).unwrap();
+    let (names, _) = common::shared_run::run_spec(run);
+    for name in &names {
+        let f = generate_frame(case.recipe.frame(name).unwrap(), case.recipe.seed).unwrap();
+        write_frame_safetensors(&f, &frames_dir.join(format!("{name}.safetensors"))).unwrap();
+    }
+    let out_dir =
+        common::shared_run::infer_tensors(env!("CARGO_BIN_EXE_ssr-gpu"), run, &case.weights_path(), &frames_dir);
+    let (mut failures, mut meta) = (Vec::new(), Vec::new());
+    for name in &names {
+        let w = Weights::open_unchecked(&out_dir.join(format!("{name}.out.safetensors"))).unwrap();
+        let values: Vec<(String, Vec<f32>)> =
+            w.names().map(|t| (t.to_string(), w.get_f32(t).unwrap().into_owned())).collect();
+        let tensors: Vec<(&str, &[f32])> = values.iter().map(|(n, v)| (n.as_str(), v.as_slice())).collect();
+        for t in REQUIRED_KEYS {
+            if !tensors.iter().any(|(n, _)| *n == t) {
+                failures.push(format!("cli {run} {name}: {t} not in the bundle"));
+            }
+        }
+        failures.extend(
+            golden_failures_of(&g, name, &tensors, bounds, every).into_iter().map(|f| format!("cli {run} {f}")),
+        );
+        meta.push(serde_json::to_value(w.metadata()).unwrap());
+    }
+    (failures, meta)
 }
 
 /// Run frame `name` (exactly one queue submit on the device) and compare every tensor the golden
@@ -350,20 +394,27 @@ fn seed7_one_session_matches_goldens_and_sessions_are_independent() {
     assert_ne!(std::fs::read(&file).unwrap(), b"not a pipeline cache", "the session replaced the corrupt file");
 }
 
-/// The f16 path: frame 1 (no history) and frame 2 (history: frame 1's f16-path BEV) through one
-/// session of an f16 engine, every golden tensor within [`F16_BOUNDS`] of the float64 reference.
+/// The f16 path: frame 1 (no history) and frame 2 (history: frame 1's f16-path BEV) through
+/// `ssr-gpu infer --precision f16` (shared run `seed7-f16`, which the Python module's f16 test
+/// compares with bit for bit), every golden tensor within [`F16_BOUNDS`] of the float64 reference.
 /// Two full frames.
 #[test]
-fn seed7_f16_engine_within_f16_bounds() {
-    let case = case();
-    let g = Goldens::load();
-    // The default cache directory, not the case engine's: the other test checks what that holds.
-    let opts = EngineOptions { cache: CacheDir::Default, ..case_options(case.dir.path(), Precision::F16) };
-    let engine = Engine::new(&case.weights_path(), opts).unwrap();
-    assert_eq!(engine.precision(), Precision::F16);
-    let mut s = engine.session().unwrap();
-    check_frame_within(&g, &engine, &mut s, case, "frame1", false, F16_BOUNDS);
-    check_frame_within(&g, &engine, &mut s, case, "frame2", true, F16_BOUNDS);
+fn seed7_f16_cli_within_f16_bounds() {
+    let (failures, meta) = shared_cli_run_failures("seed7-f16", F16_BOUNDS, true);
+    assert!(failures.is_empty(), "{failures:#?}");
+    assert_history(&meta, &[false, true]);
+}
+
+/// The output bundles' `history` flags (io.md §3.1 metadata) are `want`, frame by frame.
+fn assert_history(meta: &[serde_json::Value], want: &[bool]) {
+    let got: Vec<bool> = meta
+        .iter()
+        .map(|m| {
+            let v: serde_json::Value = serde_json::from_str(m["ssr_gpu"].as_str().unwrap()).unwrap();
+            v["history"].as_bool().unwrap()
+        })
+        .collect();
+    assert_eq!(got, want, "history per frame: {meta:?}");
 }
 
 /// Without SHADER_F16 an f16 engine is refused with a typed error that says what to do.
@@ -440,50 +491,14 @@ fn cli_infer_rejects_bad_bundle() {
     assert!(left.is_empty(), "files left in --out: {left:?}");
 }
 
-/// `ssr-gpu infer --weights W --tensors f1 f2 --out DIR` as a subprocess; the bundles must match
-/// the goldens. Two full frames.
+/// `ssr-gpu infer --weights W --tensors f1 f2 --out DIR --future-bev --dump ...` as a subprocess
+/// (shared run `seed7-f32`, which the Python module's tests compare with bit for bit): every
+/// tensor of the bundles that the golden has must match it. Two full frames.
 #[test]
 fn cli_infer_two_frames() {
-    let case = case();
-    let g = Goldens::load();
-    let dir = tempfile::tempdir().unwrap();
-    let mut inputs = Vec::new();
-    for name in ["frame1", "frame2"] {
-        let f = generate_frame(case.recipe.frame(name).unwrap(), case.recipe.seed).unwrap();
-        let p = dir.path().join(format!("{name}.safetensors"));
-        write_frame_safetensors(&f, &p).unwrap();
-        inputs.push(p);
-    }
-    let out_dir = dir.path().join("out");
-    let st = cli()
-        .args(["infer", "--weights"])
-        .arg(case.weights_path())
-        .arg("--tensors")
-        .args(&inputs)
-        .arg("--out")
-        .arg(&out_dir)
-        .args(["--future-bev", "--dump", "bev_layer0,scene_tokens_decoded"])
-        .status()
-        .unwrap();
-    assert!(st.success());
-    for name in ["frame1", "frame2"] {
-        let w = Weights::open_unchecked(&out_dir.join(format!("{name}.out.safetensors"))).unwrap();
-        for t in [
-            "trajectory",
-            "trajectories",
-            "bev",
-            "scene_tokens",
-            "token_attention",
-            "future_bev",
-            "bev_layer0",
-            "scene_tokens_decoded",
-        ] {
-            let full = w.get_f32(t).unwrap_or_else(|e| panic!("cli {name}: {t} not in the bundle: {e}")).into_owned();
-            if let Err(why) = compare(&g, name, t, &full, FP32_BOUNDS) {
-                panic!("cli {why}");
-            }
-        }
-    }
+    let (failures, meta) = shared_cli_run_failures("seed7-f32", FP32_BOUNDS, false);
+    assert!(failures.is_empty(), "{failures:#?}");
+    assert_history(&meta, &[false, true]);
 }
 
 /// The discrete-GPU configuration run through the whole model (issue 19): the GPU class forced on

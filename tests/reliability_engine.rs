@@ -5,15 +5,16 @@
 //!   reset on the second engine, with its bit-identity checks and memory report. It runs while the
 //!   shared state is built, before any other test of this binary can start, so that its memory
 //!   samples see no other test's allocations; its first frame is the reference of the others;
-//! * concurrency: two sessions of one shared engine on two threads give bit-identical results to
-//!   the single-threaded run;
-//! * determinism: the same frame in new sessions of the same engine is bit-identical (the threads);
+//! * concurrency and determinism (two sessions of one engine on two threads, bit-identical to the
+//!   single-threaded run) are tested once, through the C ABI (tests/capi.rs) and the Python module
+//!   (python/tests/test_engine.py), which both run `Session::run` from two threads: the same claim
+//!   here cost 2 more full frames (issue 27);
 //! * output check: a NaN weight (loaded through the unchecked path, since the strict loader names
 //!   it) makes the frame `Error::NonFiniteOutput`, never `Outputs`;
 //! * limits too small for the engine: a typed error at engine build.
 //!
-//! Cost: 7 full frames (about 30 s each on lavapipe: 4 in the soak, the two threaded ones side by
-//! side, the NaN one) and 3 engine builds with their pipeline compiles (two of them run frames).
+//! Cost: 5 full frames (4 in the soak, the NaN one) and 3 engine builds with their pipeline
+//! compiles (two of them run frames).
 
 mod common;
 
@@ -98,16 +99,6 @@ fn shared() -> &'static Shared {
     })
 }
 
-/// Every returned tensor, bit for bit (all outputs are finite, so `==` on f32 is bit equality).
-#[track_caller]
-fn assert_bit_identical(what: &str, got: &Outputs, want: &Outputs) {
-    assert_eq!(got.trajectories, want.trajectories, "{what}: trajectories differ");
-    assert_eq!(got.ego_fut_preds, want.ego_fut_preds, "{what}: ego_fut_preds differ");
-    assert_eq!(got.scene_tokens, want.scene_tokens, "{what}: scene_tokens differ");
-    assert_eq!(got.token_attention, want.token_attention, "{what}: token_attention differ");
-    assert!(got.bev == want.bev, "{what}: bev differs");
-}
-
 #[test]
 fn engine_rebuilds_after_device_loss() {
     let s = shared();
@@ -149,27 +140,6 @@ fn soak_three_frames_over_two_scenes() {
     assert_eq!(r.gpu_growth_bytes.is_some(), vulkan, "{r:?}");
     assert!(r.gpu_growth_bytes.unwrap_or(0) <= SOAK.gpu_tolerance as i64, "{r:?}");
     assert!(r.median_frame_ms > 0.0 && r.wall_s > 0.0, "{r:?}");
-}
-
-#[test]
-fn two_sessions_on_two_threads_match_single_threaded_bit_for_bit() {
-    let s = shared();
-    let frame1 = s.frame("frame1");
-    let t = Instant::now();
-    let outs: Vec<Outputs> = std::thread::scope(|scope| {
-        let handles: Vec<_> = (0..2)
-            .map(|_| {
-                let engine = s.engine.clone();
-                let frame = &frame1;
-                scope.spawn(move || engine.session().unwrap().run(frame).unwrap())
-            })
-            .collect();
-        handles.into_iter().map(|h| h.join().unwrap()).collect()
-    });
-    eprintln!("two threaded frames in {:.1} s", t.elapsed().as_secs_f64());
-    for (i, o) in outs.iter().enumerate() {
-        assert_bit_identical(&format!("thread {i}"), o, s.reference());
-    }
 }
 
 /// The last encoder LayerNorm's bias: a NaN there reaches one channel of every BEV cell directly

@@ -188,18 +188,42 @@ fn parse_opt<T>(
 }
 
 #[allow(clippy::too_many_arguments)]
-fn engine_options(
-    py: Python<'_>,
-    precision: &str,
-    adapter: Option<String>,
-    backend: Option<&str>,
-    adapter_class: Option<&str>,
-    conv_algo: Option<&str>,
-    autotune: Option<&str>,
-    cache: Option<&Bound<'_, PyAny>>,
-    future_bev: bool,
-    dumps: Vec<String>,
-) -> PyResult<EngineOptions> {
+/// The keyword options of `Engine(...)` and `Engine.synthetic(...)`, as the CLI's flags.
+const ENGINE_OPTIONS: [&str; 9] =
+    ["precision", "adapter", "backend", "adapter_class", "conv_algo", "autotune", "cache", "future_bev", "dumps"];
+
+/// [`EngineOptions`] from the constructors' keyword options ([`ENGINE_OPTIONS`]; a name not among
+/// them is an InputError, a value of the wrong type a TypeError).
+fn engine_options(py: Python<'_>, kw: Option<&Bound<'_, PyDict>>) -> PyResult<EngineOptions> {
+    let mut precision = "f32".to_string();
+    let (mut adapter, mut backend, mut adapter_class) = (None::<String>, None::<String>, None::<String>);
+    let (mut conv_algo, mut autotune) = (None::<String>, None::<String>);
+    let mut cache: Option<Bound<'_, PyAny>> = None;
+    let (mut future_bev, mut dumps) = (false, Vec::<String>::new());
+    for (k, v) in kw.into_iter().flat_map(|d| d.iter()) {
+        let k: String = k.extract()?;
+        let opt = |v: &Bound<'_, PyAny>| -> PyResult<Option<String>> { v.extract() };
+        match k.as_str() {
+            "precision" => precision = v.extract()?,
+            "adapter" => adapter = opt(&v)?,
+            "backend" => backend = opt(&v)?,
+            "adapter_class" => adapter_class = opt(&v)?,
+            "conv_algo" => conv_algo = opt(&v)?,
+            "autotune" => autotune = opt(&v)?,
+            "cache" => cache = Some(v),
+            "future_bev" => future_bev = v.extract()?,
+            "dumps" => dumps = v.extract()?,
+            _ => {
+                return Err(input_err(
+                    py,
+                    format!("unknown engine option '{k}'; the options are {}", ENGINE_OPTIONS.join(", ")),
+                ))
+            }
+        }
+    }
+    let (backend, adapter_class) = (backend.as_deref(), adapter_class.as_deref());
+    let (conv_algo, autotune, cache) = (conv_algo.as_deref(), autotune.as_deref(), cache.as_ref());
+    let precision = precision.as_str();
     let r = |e: ssr_gpu::Error| to_py(py, e);
     let device = DeviceOptions {
         adapter,
@@ -268,34 +292,9 @@ impl PyEngine {
 #[pymethods]
 impl PyEngine {
     #[new]
-    #[pyo3(signature = (weights, *, precision="f32", adapter=None, backend=None, adapter_class=None, conv_algo=None, autotune=None, cache=None, future_bev=false, dumps=Vec::new()))]
-    #[allow(clippy::too_many_arguments)]
-    fn new(
-        py: Python<'_>,
-        weights: PathBuf,
-        precision: &str,
-        adapter: Option<String>,
-        backend: Option<&str>,
-        adapter_class: Option<&str>,
-        conv_algo: Option<&str>,
-        autotune: Option<&str>,
-        cache: Option<&Bound<'_, PyAny>>,
-        future_bev: bool,
-        dumps: Vec<String>,
-    ) -> PyResult<Self> {
-        let opts = engine_options(
-            py,
-            precision,
-            adapter,
-            backend,
-            adapter_class,
-            conv_algo,
-            autotune,
-            cache,
-            future_bev,
-            dumps,
-        )?;
-        Self::build(py, weights, opts)
+    #[pyo3(signature = (weights, **options))]
+    fn new(py: Python<'_>, weights: PathBuf, options: Option<&Bound<'_, PyDict>>) -> PyResult<Self> {
+        Self::build(py, weights, engine_options(py, options)?)
     }
 
     /// Engine.synthetic(seed=7, **options) -> Engine
@@ -304,33 +303,9 @@ impl PyEngine {
     /// tests/golden/seed7/recipe.json with this seed; seed 7 gives the demo's and the goldens'
     /// weights). The plans are meaningless; the pipeline is the real one. Options as Engine().
     #[staticmethod]
-    #[pyo3(signature = (seed=7, *, precision="f32", adapter=None, backend=None, adapter_class=None, conv_algo=None, autotune=None, cache=None, future_bev=false, dumps=Vec::new()))]
-    #[allow(clippy::too_many_arguments)]
-    fn synthetic(
-        py: Python<'_>,
-        seed: u64,
-        precision: &str,
-        adapter: Option<String>,
-        backend: Option<&str>,
-        adapter_class: Option<&str>,
-        conv_algo: Option<&str>,
-        autotune: Option<&str>,
-        cache: Option<&Bound<'_, PyAny>>,
-        future_bev: bool,
-        dumps: Vec<String>,
-    ) -> PyResult<Self> {
-        let opts = engine_options(
-            py,
-            precision,
-            adapter,
-            backend,
-            adapter_class,
-            conv_algo,
-            autotune,
-            cache,
-            future_bev,
-            dumps,
-        )?;
+    #[pyo3(signature = (seed=7, **options))]
+    fn synthetic(py: Python<'_>, seed: u64, options: Option<&Bound<'_, PyDict>>) -> PyResult<Self> {
+        let opts = engine_options(py, options)?;
         let dir =
             tempfile::tempdir().map_err(|e| to_py(py, ssr_gpu::Error::io("creating a temporary directory", e)))?;
         let path = dir.path().join("weights.safetensors");
@@ -346,32 +321,17 @@ impl PyEngine {
     /// "cpu"), class_forced, features (shader_f16, subgroups, timestamps, ...), limits, and
     /// precision, conv_algo, future_bev, dumps.
     fn info<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
-        let ctx = self.engine.context();
-        let c = &ctx.caps;
-        let adapter = ssr_gpu::device::AdapterSummary::from(&ctx.adapter_info);
-        let v = serde_json::json!({
-            "adapter": adapter,
-            "backend": adapter.backend,
-            "class": ctx.class.name(),
-            "class_forced": ctx.class_forced(),
-            "description": ctx.describe(),
-            "features": {
-                "shader_f16": c.shader_f16, "subgroups": c.subgroups, "timestamps": c.timestamps,
-                "timestamps_inside_passes": c.timestamps_inside_passes, "pipeline_cache": c.pipeline_cache,
-            },
-            "limits": {
-                "max_storage_buffer_binding_size": c.max_storage_buffer_binding_size,
-                "max_buffer_size": c.max_buffer_size,
-                "max_storage_buffers_per_shader_stage": c.max_storage_buffers_per_shader_stage,
-                "max_compute_workgroup_storage_size": c.max_compute_workgroup_storage_size,
-                "max_compute_invocations_per_workgroup": c.max_compute_invocations_per_workgroup,
-                "max_compute_workgroups_per_dimension": c.max_compute_workgroups_per_dimension,
-            },
-            "precision": self.engine.precision().to_string(),
-            "conv_algo": self.engine.conv_algo().to_string(),
-            "future_bev": self.engine.future_bev(),
-            "dumps": self.dumps,
-        });
+        let mut v = self.engine.context().summary_json();
+        // "adapter" is the name this module has documented for the chosen adapter.
+        if let Some(o) = v.as_object_mut() {
+            if let Some(chosen) = o.remove("chosen") {
+                o.insert("adapter".into(), chosen);
+            }
+        }
+        v["precision"] = self.engine.precision().to_string().into();
+        v["conv_algo"] = self.engine.conv_algo().to_string().into();
+        v["future_bev"] = self.engine.future_bev().into();
+        v["dumps"] = serde_json::json!(self.dumps);
         json_to_py(py, &v)
     }
 
@@ -460,6 +420,16 @@ fn write_synthetic(py: Python<'_>, path: &Path, seed: u64) -> PyResult<()> {
 fn synthetic_recipe(py: Python<'_>) -> PyResult<ssr_gpu::synthetic::Recipe> {
     ssr_gpu::synthetic::Recipe::from_json_str(include_str!("../../tests/golden/seed7/recipe.json"))
         .map_err(|e| exc(py, "Error", e))
+}
+
+/// Frame `name` of the synthetic recipe, or an InputError naming the frames there are.
+fn synthetic_recipe_frame(py: Python<'_>, name: &str) -> PyResult<ssr_gpu::synthetic::FrameRecipe> {
+    let recipe = synthetic_recipe(py)?;
+    let fr = recipe.frame(name).ok_or_else(|| {
+        let names: Vec<&str> = recipe.frames.iter().map(|f| f.name.as_str()).collect();
+        input_err(py, format!("no synthetic frame '{name}'; available: {}", names.join(", ")))
+    })?;
+    Ok(fr.clone())
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -787,17 +757,26 @@ fn read_frame_bundle<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py,
 #[pyfunction]
 #[pyo3(signature = (name="frame1", seed=7))]
 fn synthetic_frame<'py>(py: Python<'py>, name: &str, seed: u64) -> PyResult<Bound<'py, PyDict>> {
-    let recipe = synthetic_recipe(py)?;
-    let fr = recipe.frame(name).ok_or_else(|| {
-        let names: Vec<&str> = recipe.frames.iter().map(|f| f.name.as_str()).collect();
-        input_err(py, format!("no synthetic frame '{name}'; available: {}", names.join(", ")))
-    })?;
-    let fr = fr.clone();
+    let fr = synthetic_recipe_frame(py, name)?;
     let d = detach_catch(py, "synthetic_frame", move || {
         ssr_gpu::synthetic::generate_frame(&fr, seed).map_err(ssr_gpu::Error::InvalidArgument)
     })?;
     let token = d.token.clone();
     frame_dict(py, Frame::from(d), Some(&token))
+}
+
+/// write_synthetic_frame(path, name="frame1", seed=7) -> None
+///
+/// Write synthetic frame `name` as a frame bundle (io.md §2) to `path`, byte for byte as the Rust
+/// tests and tools/make_case.py write it; `ssr-gpu infer --tensors` reads it.
+#[pyfunction]
+#[pyo3(signature = (path, name="frame1", seed=7))]
+fn write_synthetic_frame(py: Python<'_>, path: PathBuf, name: &str, seed: u64) -> PyResult<()> {
+    let fr = synthetic_recipe_frame(py, name)?;
+    detach_catch(py, "write_synthetic_frame", move || {
+        let f = ssr_gpu::synthetic::generate_frame(&fr, seed).map_err(ssr_gpu::Error::InvalidArgument)?;
+        ssr_gpu::synthetic::write_frame_safetensors(&f, &path).map_err(ssr_gpu::Error::InvalidArgument)
+    })
 }
 
 /// write_synthetic_weights(path, seed=7) -> None
@@ -929,6 +908,7 @@ fn native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(read_frame_bundle, m)?)?;
     m.add_function(wrap_pyfunction!(synthetic_frame, m)?)?;
     m.add_function(wrap_pyfunction!(write_synthetic_weights, m)?)?;
+    m.add_function(wrap_pyfunction!(write_synthetic_frame, m)?)?;
     m.add_function(wrap_pyfunction!(evaluate, m)?)?;
     m.add_function(wrap_pyfunction!(command_from_route, m)?)?;
     m.add_function(wrap_pyfunction!(route_lookahead, m)?)?;

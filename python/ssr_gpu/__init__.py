@@ -14,11 +14,12 @@ from ._errors import (DeviceError, Error, FileError, InputError, NonFiniteOutput
                       SessionBusyError, WeightsError)
 from ._native import (DUMP_NAMES, IMG_SHAPE, OUTPUT_NAMES, Engine, Outputs, SceneReader,  # noqa: F401
                       Session, __version__, command_from_route, evaluate, read_frame_bundle, read_route,
-                      read_scene, route_lookahead, synthetic_frame, write_synthetic_weights)
+                      read_scene, route_lookahead, synthetic_frame, write_synthetic_frame,
+                      write_synthetic_weights)
 
 __all__ = [
     "Engine", "Session", "Outputs", "SceneReader", "read_scene", "read_frame_bundle", "synthetic_frame",
-    "write_synthetic_weights", "evaluate", "command_from_route", "route_lookahead", "read_route",
+    "write_synthetic_weights", "write_synthetic_frame", "evaluate", "command_from_route", "route_lookahead", "read_route",
     "IMG_SHAPE", "DUMP_NAMES", "OUTPUT_NAMES", "Error", "InputError", "WeightsError", "DeviceError",
     "NonFiniteOutputError", "FileError", "SessionBusyError", "__version__",
 ]

@@ -4,6 +4,7 @@ from typing import Any, Dict, Iterator, List, Literal, Mapping, Optional, Sequen
 
 import numpy as np
 import numpy.typing as npt
+from typing_extensions import Unpack
 
 __version__: str
 IMG_SHAPE: List[int]
@@ -29,36 +30,23 @@ class FrameDict(TypedDict, total=False):
     scene_token: Optional[str]
     token: str
 
+class EngineOptions(TypedDict, total=False):
+    """The keyword options of Engine() and Engine.synthetic(), as the CLI's flags."""
+    precision: Literal["f32", "f16"]
+    adapter: Optional[str]
+    backend: Optional[str]
+    adapter_class: Optional[Literal["gpu", "cpu"]]
+    conv_algo: Optional[str]
+    autotune: Optional[Literal["off", "cached", "force"]]
+    cache: Union[None, bool, StrPath]
+    future_bev: bool
+    dumps: Sequence[str]
+
 class Engine:
     """The model on one GPU adapter (device, kernels, weights); shareable between threads."""
-    def __init__(
-        self,
-        weights: StrPath,
-        *,
-        precision: Literal["f32", "f16"] = "f32",
-        adapter: Optional[str] = None,
-        backend: Optional[str] = None,
-        adapter_class: Optional[Literal["gpu", "cpu"]] = None,
-        conv_algo: Optional[str] = None,
-        autotune: Optional[Literal["off", "cached", "force"]] = None,
-        cache: Union[None, bool, StrPath] = None,
-        future_bev: bool = False,
-        dumps: Sequence[str] = (),
-    ) -> None: ...
+    def __init__(self, weights: StrPath, **options: Unpack[EngineOptions]) -> None: ...
     @staticmethod
-    def synthetic(
-        seed: int = 7,
-        *,
-        precision: Literal["f32", "f16"] = "f32",
-        adapter: Optional[str] = None,
-        backend: Optional[str] = None,
-        adapter_class: Optional[Literal["gpu", "cpu"]] = None,
-        conv_algo: Optional[str] = None,
-        autotune: Optional[Literal["off", "cached", "force"]] = None,
-        cache: Union[None, bool, StrPath] = None,
-        future_bev: bool = False,
-        dumps: Sequence[str] = (),
-    ) -> "Engine": ...
+    def synthetic(seed: int = 7, **options: Unpack[EngineOptions]) -> "Engine": ...
     def info(self) -> Dict[str, Any]: ...
     def memory(self) -> Dict[str, Optional[int]]: ...
     def session(self, outputs: Sequence[str] = (), profile: bool = True) -> "Session": ...
@@ -119,6 +107,7 @@ def read_scene(scene_dir: StrPath) -> SceneReader: ...
 def read_frame_bundle(path: StrPath) -> FrameDict: ...
 def synthetic_frame(name: str = "frame1", seed: int = 7) -> FrameDict: ...
 def write_synthetic_weights(path: StrPath, seed: int = 7) -> None: ...
+def write_synthetic_frame(path: StrPath, name: str = "frame1", seed: int = 7) -> None: ...
 def evaluate(
     predictions: Mapping[str, Union[npt.ArrayLike, Outputs]],
     scene_dirs: Union[StrPath, Sequence[StrPath]],

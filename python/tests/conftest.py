@@ -1,8 +1,12 @@
 """Shared helpers of the ssr_gpu module's tests: the repository, the release CLI they compare
 against (target/release/ssr-gpu, built by scripts/test.sh before it runs them), bundles."""
 import hashlib
+import json
 import os
+import shutil
 import subprocess
+import tempfile
+import zlib
 
 import numpy as np
 import pytest
@@ -25,6 +29,52 @@ def cli(*args, timeout=900):
     if r.returncode != 0:
         pytest.fail(f"ssr-gpu {' '.join(map(str, args))} failed ({r.returncode}):\n{r.stderr}")
     return r
+
+
+def _file_id(path, with_name=True):
+    data = open(path, "rb").read()
+    d = {"bytes": len(data), "crc32": f"{zlib.crc32(data):08x}"}
+    if with_name:
+        d["name"] = os.path.basename(path)
+    return d
+
+
+_OWN_SUITE_DIR = []
+
+
+def shared_infer(name, weights, frames_dir):
+    """The output directory of shared run `name` of tests/shared_runs.json: `ssr-gpu infer
+    --weights W --tensors frames_dir/<frame>.safetensors... --out DIR <args>`, the protocol of
+    tests/common/shared_run.rs. The Rust tests of this suite run (end_to_end.rs) made it already
+    when $SSR_GPU_SUITE_DIR holds it with the same manifest (arguments, input sizes and CRC-32);
+    then it is reused, else run now with the release CLI. A manifest made from other inputs fails
+    the test: the two sides disagree on what the run is."""
+    spec = json.load(open(os.path.join(REPO, "tests", "shared_runs.json")))[name]
+    frames = [os.path.join(str(frames_dir), f"{f}.safetensors") for f in spec["frames"]]
+    manifest = {"command": "infer", "weights": _file_id(weights, with_name=False),
+                "tensors": [_file_id(f) for f in frames], "args": spec["args"]}
+    suite = os.environ.get("SSR_GPU_SUITE_DIR")
+    if not suite:
+        if not _OWN_SUITE_DIR:
+            _OWN_SUITE_DIR.append(tempfile.mkdtemp(prefix="ssr-gpu-suite-"))
+        suite = _OWN_SUITE_DIR[0]
+    d = os.path.join(suite, name)
+    done = os.path.join(d, "manifest.json")
+    if not os.path.exists(done):
+        tmp = os.path.join(suite, f"{name}.tmp-{os.getpid()}")
+        shutil.rmtree(tmp, ignore_errors=True)
+        os.makedirs(tmp)
+        cli("infer", "--weights", weights, "--tensors", *frames, "--out", os.path.join(tmp, "out"), *spec["args"])
+        with open(os.path.join(tmp, "manifest.json"), "w") as f:
+            json.dump({"run": manifest, "made_by": f"{cli_path()} (python tests, pid {os.getpid()})"}, f)
+        try:
+            os.rename(tmp, d)
+        except OSError:
+            shutil.rmtree(tmp, ignore_errors=True)
+    have = json.load(open(done))
+    assert have["run"] == manifest, f"shared run {name!r} in {d} was made from other inputs: {have['run']} vs {manifest}"
+    print(f"shared run {name!r}: {d} (made by {have['made_by']})")
+    return os.path.join(d, "out")
 
 
 def write_bundle(path, frame):
@@ -63,6 +113,3 @@ def bundle_digests(path, dumps=()):
     d.update({f"dump:{k}": digest(b[k]) for k in dumps})
     return d
 
-
-def pytest_configure(config):
-    config.addinivalue_line("markers", "full: many full model frames; run by `scripts/test.sh --full`")

@@ -15,11 +15,7 @@ import numpy as np
 import pytest
 
 import ssr_gpu
-from conftest import bundle_digests, cli, digest, output_digests, write_bundle
-
-# 7 full frames: in `bash scripts/test.sh --full`, out of the default run until the suite is trimmed
-# under CI's limit (issue 27).
-pytestmark = pytest.mark.full
+from conftest import bundle_digests, output_digests, shared_infer, write_bundle
 
 DUMPS = ["q0", "can_bus_mlp"]
 OUTPUTS = ["bev", "scene_tokens", "token_attention", "ego_fut_preds", *DUMPS]
@@ -30,8 +26,8 @@ def case(tmp_path_factory):
     d = tmp_path_factory.mktemp("case")
     ssr_gpu.write_synthetic_weights(d / "weights.safetensors", seed=7)
     frames = {n: ssr_gpu.synthetic_frame(n, seed=7) for n in ("frame1", "frame2")}
-    for n, f in frames.items():
-        write_bundle(d / f"{n}.safetensors", f)
+    for n in frames:
+        ssr_gpu.write_synthetic_frame(d / f"{n}.safetensors", n, seed=7)   # as the Rust tests write it
     return d, frames
 
 
@@ -42,14 +38,14 @@ def engine():
 
 @pytest.fixture(scope="module")
 def cli_f32(case):
-    """`ssr-gpu infer --tensors frame1 frame2 --dump ...` on the same weights: one session."""
+    """`ssr-gpu infer --tensors frame1 frame2 --dump ...` on the same weights, one session: shared
+    run `seed7-f32` (tests/shared_runs.json), which tests/end_to_end.rs compares with the goldens
+    in the same suite run."""
     d, _ = case
-    out = d / "cli_out"
-    cli("infer", "--weights", d / "weights.safetensors", "--tensors", d / "frame1.safetensors",
-        d / "frame2.safetensors", "--out", out, "--dump", ",".join(DUMPS + ["ego_fut_preds"]))
+    out = shared_infer("seed7-f32", d / "weights.safetensors", d)
     got = {}
     for n in ("frame1", "frame2"):
-        b = bundle_digests(out / f"{n}.out.safetensors", dumps=DUMPS + ["ego_fut_preds"])
+        b = bundle_digests(os.path.join(out, f"{n}.out.safetensors"), dumps=DUMPS + ["ego_fut_preds"])
         b["ego_fut_preds"] = b.pop("dump:ego_fut_preds")
         got[n] = b
     return got
@@ -109,7 +105,9 @@ def test_timing_per_stage(runs, engine):
     if not engine.info()["features"]["timestamps"]:
         assert t == {}
         return
-    assert {"backbone", "bev_encoder"} <= set(t), t
+    # the stage names of `ssr-gpu bench`'s table: "backbone.stem", …, "fpn", "encoder.layer0.tsa", …
+    tops = {k.split(".")[0] for k in t}
+    assert {"backbone", "fpn", "encoder", "head"} <= tops, t
     assert all(v >= 0 for v in t.values())
     assert sum(t.values()) <= runs[0]["wall_ms"] * 1.05
 
@@ -265,6 +263,10 @@ def test_bad_options_and_outputs(engine):
         ssr_gpu.Engine.synthetic(precision="f8")
     with pytest.raises(ssr_gpu.InputError, match="unknown dump 'bogus'"):
         ssr_gpu.Engine.synthetic(dumps=["bogus"])
+    with pytest.raises(ssr_gpu.InputError, match="unknown engine option 'precison'; the options are precision, "):
+        ssr_gpu.Engine.synthetic(precison="f16")
+    with pytest.raises(ssr_gpu.InputError, match="unknown engine option 'seed'"):
+        ssr_gpu.Engine("weights.safetensors", seed=7)
 
 
 def test_info(engine):

@@ -1,11 +1,11 @@
-"""The f16 engine against `ssr-gpu infer --precision f16 --tensors`, bit for bit (one frame)."""
+"""The f16 engine against `ssr-gpu infer --precision f16 --tensors`, bit for bit (frame 1 of shared
+run `seed7-f16`, tests/shared_runs.json, which tests/end_to_end.rs checks against the goldens)."""
+import os
+
 import pytest
 
 import ssr_gpu
-from conftest import bundle_digests, cli, output_digests, write_bundle
-
-# 2 full f16 frames and two f16 engine builds: in `bash scripts/test.sh --full` (issue 27).
-pytestmark = pytest.mark.full
+from conftest import bundle_digests, output_digests, shared_infer
 
 
 @pytest.fixture(scope="module")
@@ -17,12 +17,12 @@ def engine():
 
 
 def test_f16_bit_identical_to_infer_tensors(engine, tmp_path):
-    frame = ssr_gpu.synthetic_frame("frame1")
-    ssr_gpu.write_synthetic_weights(tmp_path / "w.safetensors")
-    write_bundle(tmp_path / "frame1.safetensors", frame)
-    cli("infer", "--precision", "f16", "--weights", tmp_path / "w.safetensors", "--tensors",
-        tmp_path / "frame1.safetensors", "--out", tmp_path / "out")
-    want = bundle_digests(tmp_path / "out" / "frame1.out.safetensors")
-    out = engine.session(outputs=["bev", "scene_tokens", "token_attention"]).run(**frame)
+    frames = {n: ssr_gpu.synthetic_frame(n, seed=7) for n in ("frame1", "frame2")}
+    for n in frames:
+        ssr_gpu.write_synthetic_frame(tmp_path / f"{n}.safetensors", n, seed=7)
+    ssr_gpu.write_synthetic_weights(tmp_path / "w.safetensors", seed=7)
+    out_dir = shared_infer("seed7-f16", tmp_path / "w.safetensors", tmp_path)
+    want = bundle_digests(os.path.join(out_dir, "frame1.out.safetensors"))
+    out = engine.session(outputs=["bev", "scene_tokens", "token_attention"]).run(**frames["frame1"])
     assert engine.info()["precision"] == "f16"
     assert output_digests(out) == want

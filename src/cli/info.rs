@@ -32,28 +32,12 @@ pub fn run(dev: &DeviceArgs, a: InfoArgs) -> anyhow::Result<()> {
         None => None,
     };
     if a.json {
-        let v = serde_json::json!({
-            "adapters": adapters,
-            "chosen": device::AdapterSummary::from(&ctx.adapter_info),
-            "class": ctx.class.name(),
-            "class_forced": ctx.class_forced(),
-            "features": {
-                "shader_f16": c.shader_f16, "subgroups": c.subgroups, "timestamps": c.timestamps,
-                "timestamps_inside_passes": c.timestamps_inside_passes, "pipeline_cache": c.pipeline_cache,
-            },
-            "limits": {
-                "max_storage_buffer_binding_size": c.max_storage_buffer_binding_size,
-                "max_buffer_size": c.max_buffer_size,
-                "max_storage_buffers_per_shader_stage": c.max_storage_buffers_per_shader_stage,
-                "max_compute_workgroup_storage_size": c.max_compute_workgroup_storage_size,
-                "max_compute_invocations_per_workgroup": c.max_compute_invocations_per_workgroup,
-                "max_compute_workgroups_per_dimension": c.max_compute_workgroups_per_dimension,
-            },
-            "weights": summary.as_ref().map(|s| serde_json::json!({
-                "path": s.path, "tensors": s.tensors, "data_bytes": s.data_bytes,
-                "per_dtype": s.per_dtype, "future_predictor": s.future_predictor,
-            })),
-        });
+        let mut v = ctx.summary_json();
+        v["adapters"] = serde_json::json!(adapters);
+        v["weights"] = serde_json::json!(summary.as_ref().map(|s| serde_json::json!({
+            "path": s.path, "tensors": s.tensors, "data_bytes": s.data_bytes,
+            "per_dtype": s.per_dtype, "future_predictor": s.future_predictor,
+        })));
         println!("{}", serde_json::to_string_pretty(&v)?);
         return Ok(());
     }

@@ -2,6 +2,8 @@
 //! and the error measures every comparison uses (NaN never passes).
 #![allow(dead_code)]
 
+pub mod shared_run;
+
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
