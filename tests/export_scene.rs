@@ -1,8 +1,10 @@
 //! The main job's outputs, checked (not just its exit code), and `ssr-gpu export`:
 //!
-//! * `ssr-gpu demo` (= `infer --scene assets/demo_scene --png`, 3 frames): the JSON lines parse and
-//!   hold the plan, `results.jsonl` and `predictions.json` agree with them and with the output
-//!   bundles, every PNG decodes with its expected size;
+//! * `ssr-gpu demo` (= `infer --scene assets/demo_scene --png --gif`, 3 frames): the JSON lines
+//!   parse and hold the plan, `results.jsonl` and `predictions.json` agree with them and with the
+//!   output bundles, every PNG (frame figure included) decodes with its expected size, `scene.gif`
+//!   has one frame per scene frame; `ssr-gpu eval` on the demo's predictions against the demo
+//!   scene's synthetic `gt` (no model run) prints the table and writes its charts;
 //! * `ssr-gpu export` of the same scene writes exactly what the model is fed (bit for bit what the
 //!   library's `load_frame` builds), and the bundles read back as `infer --tensors` reads them are
 //!   the frames `infer --scene` runs, bit for bit (so `infer --tensors` reproduces the demo);
@@ -124,8 +126,32 @@ fn demo_outputs_are_checked_and_exported_bundles_are_the_frames_infer_scene_runs
         assert_eq!(dims("bev"), (viz::PLOT_W, viz::PLOT_H));
         let (w, h) = decode_image(&scene.image_path(&scene.frames[i].cameras[0])).unwrap().dimensions();
         assert_eq!(dims("front"), (w, h), "front overlay at the camera's own size");
+        assert_eq!(dims("frame"), (viz::FRAME_W, viz::FRAME_H));
     }
-    eprintln!("demo: 3 JSON lines, predictions.json, 3 bundles and 9 PNGs checked");
+    {
+        use image::AnimationDecoder;
+        let f = std::fs::File::open(demo.join("scene.gif")).expect("the demo writes scene.gif");
+        let dec = image::codecs::gif::GifDecoder::new(std::io::BufReader::new(f)).unwrap();
+        assert_eq!(dec.into_frames().collect_frames().unwrap().len(), 3, "one GIF frame per scene frame");
+    }
+    eprintln!("demo: 3 JSON lines, predictions.json, 3 bundles, 12 PNGs and the GIF checked");
+
+    // 1b. eval on the demo's plans against the demo scene's gt (README's command), with charts
+    let charts = tmp.path().join("charts");
+    let (stdout, _) = run_ok(
+        bin()
+            .arg("eval")
+            .arg("--predictions")
+            .arg(demo.join("predictions.json"))
+            .arg("--scene")
+            .arg(&scene_dir)
+            .arg("--charts")
+            .arg(&charts),
+    );
+    assert!(stdout.contains("L2"), "the metrics table:\n{stdout}");
+    assert_eq!(names(&charts), ["l2_per_frame_1_demo_scene.png", "metrics.png"]);
+    let dims = |p: &Path| image::open(p).unwrap().to_rgb8().dimensions();
+    assert_eq!(dims(&charts.join("metrics.png")), (viz::charts::METRICS_W, viz::charts::METRICS_H));
 
     // 2. export: exactly what the model is fed
     let exported = tmp.path().join("bundles");

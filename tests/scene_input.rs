@@ -451,74 +451,7 @@ fn metadata_only_scene_for_eval() {
 }
 
 // ---------------------------------------------------------------------------------------------
-// pictures
-
-#[test]
-fn pngs_are_written_with_the_expected_sizes() {
-    let tmp = tempfile::tempdir().unwrap();
-    // attention: one gaussian blob per token, rows summing to 1
-    let mut att = vec![0f32; 16 * 10000];
-    for s in 0..16 {
-        let (ci, cj) = (10.0 + 5.0 * s as f32, 20.0 + 4.0 * s as f32);
-        let row = &mut att[s * 10000..(s + 1) * 10000];
-        for i in 0..100 {
-            for j in 0..100 {
-                let d2 = (i as f32 - ci).powi(2) + (j as f32 - cj).powi(2);
-                row[i * 100 + j] = (-d2 / 50.0).exp();
-            }
-        }
-        let sum: f32 = row.iter().sum();
-        row.iter_mut().for_each(|v| *v /= sum);
-    }
-    let mut traj = vec![0f32; 36];
-    for m in 0..3 {
-        for t in 0..6 {
-            let y = 1.5 * (t + 1) as f32;
-            let x = match m {
-                0 => 0.08 * y * y,
-                1 => -0.08 * y * y,
-                _ => 0.0,
-            };
-            traj[m * 12 + t * 2] = x;
-            traj[m * 12 + t * 2 + 1] = y;
-        }
-    }
-    let front =
-        RgbImage::from_fn(
-            800,
-            450,
-            |x, y| if y < 225 { Rgb([120, 160, 220]) } else { Rgb([90, 90, 90 + (x % 7) as u8]) },
-        );
-    let cam = hand_camera();
-    let l2i = cam.lidar2img_scaled(0.5, 0.5).unwrap();
-    let out = viz::write_frame_pngs(tmp.path(), "tok-0", &att, &traj, 2, Some((&front, &l2i))).unwrap();
-    if let Ok(d) = std::env::var("SSR_GPU_TEST_PNG_DIR") {
-        // keep copies to look at
-        for p in [&out.attention, &out.bev, out.front.as_ref().unwrap()] {
-            std::fs::copy(p, Path::new(&d).join(p.file_name().unwrap())).unwrap();
-        }
-    }
-    let dims = |p: &Path| image::open(p).unwrap().to_rgb8().dimensions();
-    assert_eq!(dims(&out.attention), (viz::ATT_W, viz::ATT_H));
-    assert_eq!(dims(&out.bev), (viz::PLOT_W, viz::PLOT_H));
-    let fp = out.front.unwrap();
-    assert_eq!(dims(&fp), (800, 450));
-    // the projected straight trajectory runs up the image centre column: pixels there changed
-    let drawn = image::open(&fp).unwrap().to_rgb8();
-    let (u, v, _) = scene::project(&l2i, [0.0, 6.0, viz::GROUND_Z]).unwrap();
-    let changed = (-3..=3)
-        .any(|d| drawn.get_pixel((u as i64 + d) as u32, v as u32) != front.get_pixel((u as i64 + d) as u32, v as u32));
-    assert!(changed, "trajectory not drawn near ({u}, {v})");
-    // forward is up in the attention tile of token 0: its blob (row 10 = rear) is in the lower part
-    let a = viz::attention_grid(&att).unwrap();
-    let bright =
-        |y: u32| (0..viz::ATT_TILE_W).map(|x| a.get_pixel(viz::ATT_GAP + x, viz::ATT_GAP + y)[1] as u32).sum::<u32>();
-    assert!(bright(viz::ATT_TILE_H * 9 / 10) > bright(viz::ATT_TILE_H / 10));
-    // bad lengths are errors, not panics
-    assert!(viz::attention_grid(&att[..100]).is_err());
-    assert!(viz::bev_plot(&traj[..12], 0).is_err());
-    assert!(viz::bev_plot(&traj, 3).is_err());
-}
+// pictures: tests/viz.rs (synthetic inputs, no engine)
 
 // ---------------------------------------------------------------------------------------------
 // end to end (needs the whole model: ~1 min per frame on lavapipe, so ignored by default):
@@ -568,4 +501,5 @@ fn cli_infer_scene_writes_json_lines_bundles_and_pngs() {
     assert_eq!(dims("demo-sample-0001.attention.png"), (viz::ATT_W, viz::ATT_H));
     assert_eq!(dims("demo-sample-0001.bev.png"), (viz::PLOT_W, viz::PLOT_H));
     assert_eq!(dims("demo-sample-0001.front.png"), (800, 450));
+    assert_eq!(dims("demo-sample-0001.frame.png"), (viz::FRAME_W, viz::FRAME_H));
 }

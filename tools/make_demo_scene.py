@@ -9,6 +9,12 @@ recipe) with the intrinsics halved for 800×450, so that the model's lidar2img
 tests/scene_input.rs). The ego drives 2.6 m per frame (0.5 s) along the road; can_bus is the
 absolute vector of bev-encoder.md §1.2 (built with export_nuscenes.assemble_can_bus).
 
+Ground truth (`gt`, io.md §4.4), synthetic and consistent with the ego motion: the ego future
+follows one path along the road (EGO_PATH_Y, 0.5 s apart) whose first steps are the displacements
+between the keyframes (2.6 m each), after which the ego brakes to a stop behind the car ahead;
+each frame's `ego_fut_trajs` are that path's next six steps as per-step offsets in its LiDAR frame
+(x right, y forward). The agents are the cars of the world, parked (zero future offsets).
+
     python tools/make_demo_scene.py [--out assets/demo_scene] [--quality 72]
 
 Deterministic: the same numpy/Pillow give the same bytes.
@@ -42,6 +48,13 @@ CARS = [((-1.0, 14.0, 0.0), (1.0, 18.5, 1.6), (180, 30, 30)),      # ahead in ou
         ((2.6, 6.0, 0.0), (4.5, 10.6, 1.5), (30, 60, 170)),        # right lane
         ((-4.6, -12.0, 0.0), (-2.7, -7.4, 1.7), (220, 220, 225)),  # behind-left
         ((-4.5, 26.0, 0.0), (-2.6, 30.6, 1.5), (40, 140, 60))]
+# The ego's position along the road (m) at 0.5 s steps from frame 1: the keyframes (2.6 m apart),
+# then braking to a stop 1.5 m behind the car ahead (its rear at 14 m, the ego's front 2.04 m
+# ahead of the LiDAR).
+EGO_PATH_Y = [0.0, 2.6, 5.2, 7.2, 8.7, 9.7, 10.2, 10.4, 10.5]
+# 1-based nuScenes category index of vehicle.car (a vehicle category of the metric, 14-23).
+CAR_CATEGORY = 17
+
 BUILDINGS = [((9.0, -40.0, 0.0), (20.0, -5.0, 9.0), (170, 150, 120)),
              ((9.0, 3.0, 0.0), (22.0, 30.0, 14.0), (140, 140, 155)),
              ((-24.0, -20.0, 0.0), (-10.0, 12.0, 11.0), (160, 120, 100)),
@@ -103,6 +116,24 @@ def render(K, R, t, ego_y):
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
+def ground_truth(k):
+    """The `gt` object of frame k (io.md §4.4), in frame k's LiDAR frame."""
+    ego_y = STEP_M * k
+    assert abs(EGO_PATH_Y[k] - ego_y) < 1e-9, "the path starts with the keyframes"
+    offsets = [[0.0, round(EGO_PATH_Y[k + t + 1] - EGO_PATH_Y[k + t], 6)] for t in range(6)]
+    boxes, attrs = [], []
+    for lo, hi, _ in CARS:
+        cx, cy = (lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2 - ego_y
+        w, length, h = hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]
+        # parked along the road: LiDAR yaw pi/2, box convention yaw = -yaw_lidar - pi/2
+        boxes.append([round(cx, 6), round(cy, 6), GROUND_Z, round(w, 6), round(length, 6), round(h, 6), -math.pi, 0.0, 0.0])
+        a = [0.0] * 12 + [1.0] * 6 + [0.0] * 16
+        a[27] = float(CAR_CATEGORY)
+        attrs.append(a)
+    return {"ego_fut_trajs": offsets, "ego_fut_masks": [1] * 6, "fut_valid_flag": True,
+            "gt_bboxes_3d": boxes, "gt_attr_labels": attrs}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description="generate assets/demo_scene")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(TOOLS), "assets", "demo_scene"))
@@ -131,7 +162,8 @@ def main(argv=None):
         frames.append({"token": token, "scene_token": SCENE_TOKEN, "timestamp_us": BASE_TS + 500000 * k,
                        "command": "straight",
                        "can_bus": assemble_can_bus(pkl_cb, pos.tolist(), q),
-                       "cameras": cam_entries})
+                       "cameras": cam_entries,
+                       "gt": ground_truth(k)})
     with open(os.path.join(a.out, "scene.json"), "w") as fh:
         json.dump({"version": 1, "frames": frames}, fh, indent=1, allow_nan=False)
     total = sum(os.path.getsize(os.path.join(dp, f)) for dp, _, fs in os.walk(a.out) for f in fs)

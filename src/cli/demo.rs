@@ -8,7 +8,7 @@ use ssr_gpu::io::scene_run::{stop_on_sigint, RunOptions};
 
 use super::{infer, DeviceArgs, ModelOptions, PrecisionArg};
 
-/// The main job on the bundled default input: `infer --scene assets/demo_scene --png`.
+/// The main job on the bundled default input: `infer --scene assets/demo_scene --png --gif`.
 #[derive(Args)]
 pub struct DemoArgs {
     /// Weights; default: $SSR_GPU_WEIGHTS, else the synthetic seed-7 weights generated from
@@ -28,7 +28,7 @@ pub struct DemoArgs {
 }
 
 /// The bundled scene (found next to the sources or the working directory) through
-/// `infer --scene … --png`, with synthetic weights when none are given.
+/// `infer --scene … --png --gif`, with synthetic weights when none are given.
 pub fn run(dev: &DeviceArgs, a: DemoArgs) -> anyhow::Result<()> {
     let scene = match a.scene {
         Some(s) => s,
@@ -38,6 +38,6 @@ pub fn run(dev: &DeviceArgs, a: DemoArgs) -> anyhow::Result<()> {
     let weights = super::weights_or_synthetic(a.weights, a.quiet)?;
     let model = ModelOptions { precision: a.precision.precision, ..Default::default() };
     let run = RunOptions { png: true, stop: Some(stop_on_sigint()?), ..Default::default() };
-    let scene_opts = infer::SceneOptions { run, quiet: a.quiet };
+    let scene_opts = infer::SceneOptions { run, quiet: a.quiet, gif: true };
     infer::run_scene_dir(dev, &weights.path, &scene, &a.out, model, &scene_opts)
 }

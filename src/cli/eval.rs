@@ -29,6 +29,11 @@ pub struct EvalArgs {
     /// Write an L2-vs-horizon plot.
     #[arg(long)]
     png: Option<PathBuf>,
+    /// Write labelled charts into this directory (created if missing): metrics.png (L2 at 1/2/3 s
+    /// and the collision rate, both protocols, as bar charts) and per scene
+    /// l2_per_frame_<k>_<scene>.png (the L2 of every frame).
+    #[arg(long)]
+    charts: Option<PathBuf>,
     /// With --weights: numeric precision of the model run.
     #[command(flatten)]
     precision: PrecisionArg,
@@ -59,8 +64,12 @@ pub fn run(dev: &DeviceArgs, a: EvalArgs) -> anyhow::Result<()> {
         ),
     };
     eval::write_outputs(&report, a.out.as_deref(), a.png.as_deref())?;
+    let charts = match &a.charts {
+        Some(dir) => ssr_gpu::viz::write_eval_charts(&report, dir)?,
+        None => Vec::new(),
+    };
     print!("{}", eval::render_table(&report));
-    for p in a.out.iter().chain(a.png.iter()) {
+    for p in a.out.iter().chain(a.png.iter()).chain(charts.iter()) {
         println!("wrote {}", p.display());
     }
     Ok(())

@@ -33,9 +33,14 @@ pub struct InferArgs {
     /// img_feats,bev_layer0,bev_layer1,scene_tokens_decoded).
     #[arg(long, value_delimiter = ',')]
     dump: Vec<String>,
-    /// With --scene: also write per frame the attention grid, BEV plot and front-camera PNGs.
+    /// With --scene: also write per frame the attention grid, BEV plot, front-camera and frame
+    /// figure PNGs (<token>.{attention,bev,front,frame}.png).
     #[arg(long)]
     png: bool,
+    /// With --scene: also write the scene's frame figures as one animated GIF, OUT/scene.gif
+    /// (implies --png).
+    #[arg(long)]
+    gif: bool,
     /// With --scene: no progress bar or progress lines (the JSON lines are still printed).
     #[arg(long)]
     quiet: bool,
@@ -56,13 +61,15 @@ pub fn run(dev: &DeviceArgs, a: InferArgs) -> anyhow::Result<()> {
     let model =
         ModelOptions { precision: a.precision.precision, future_bev: a.future_bev, dumps: super::clean_dumps(a.dump) };
     let route = a.route.as_deref().map(read_route).transpose()?;
-    let run = RunOptions { png: a.png, resume: a.resume, stop: Some(stop_on_sigint()?), route };
+    let run = RunOptions { png: a.png || a.gif, resume: a.resume, stop: Some(stop_on_sigint()?), route };
     match &a.scene {
         Some(dir) => {
-            let opts = SceneOptions { run, quiet: a.quiet };
+            let opts = SceneOptions { run, quiet: a.quiet, gif: a.gif };
             run_scene_dir(dev, &a.weights, dir, &a.out, model, &opts)
         }
-        None if a.png => anyhow::bail!("--png draws the frames of a scene: it needs --scene DIR, not --tensors"),
+        None if a.png || a.gif => {
+            anyhow::bail!("--png and --gif draw the frames of a scene: they need --scene DIR, not --tensors")
+        }
         None if a.tensors.is_empty() => {
             anyhow::bail!("`infer` needs --tensors F1.safetensors [F2 …] or --scene DIR")
         }
@@ -103,12 +110,17 @@ fn infer_bundles(
     Ok(())
 }
 
+/// The animated GIF of a scene run with `--gif`, in its output directory.
+pub const GIF_NAME: &str = "scene.gif";
+
 /// How a scene run reports and what it writes beside the bundles.
 pub struct SceneOptions {
     /// PNGs, resume, stop request, route.
     pub run: RunOptions,
     /// No progress bar or progress lines (the JSON lines are still printed).
     pub quiet: bool,
+    /// Also write OUT/scene.gif from the frame figures (needs `run.png`).
+    pub gif: bool,
 }
 
 /// `infer --scene DIR --out OUT [--png] [--quiet]`: scene directory (io.md §4) → one session
@@ -165,12 +177,17 @@ pub fn run_scene_dir(
     if let Some(b) = bar {
         b.finish_and_clear();
     }
+    if opts.gif {
+        let figures: Vec<PathBuf> = reports.iter().filter_map(|r| r.pngs.as_ref().map(|p| p.frame.clone())).collect();
+        ssr_gpu::viz::write_gif(&figures, &out.join(GIF_NAME))?;
+    }
     if !quiet {
         eprintln!(
-            "{} frames -> {} (results.jsonl, predictions.json{})",
+            "{} frames -> {} (results.jsonl, predictions.json{}{})",
             reports.len(),
             out.display(),
-            if opts.run.png { ", PNGs" } else { "" }
+            if opts.run.png { ", PNGs" } else { "" },
+            if opts.gif { ", scene.gif" } else { "" }
         );
     }
     Ok(())

@@ -6,7 +6,8 @@
 //! * `OUT/results.jsonl` — one JSON line per frame ([`FrameReport::to_json`]);
 //! * `OUT/predictions.json` — `{ "predictions": { token: [[x, y] × 6] } }`, the format
 //!   `eval --predictions` reads (io.md §5);
-//! * with `png`: `OUT/<token>.attention.png`, `.bev.png`, `.front.png` ([`crate::viz`]).
+//! * with `png`: `OUT/<token>.attention.png`, `.bev.png`, `.front.png`, `.frame.png`
+//!   ([`crate::viz::write_frame_pngs`]).
 //!
 //! Every file is written atomically, so a run that is killed leaves complete files only, and
 //! results.jsonl / predictions.json only once every frame is done. With
@@ -324,16 +325,8 @@ pub fn run_scene_with(
     let outputs: Vec<PathBuf> = stems.iter().map(|s| out.join(format!("{s}.out.safetensors"))).collect();
     let what = |i: usize| format!("frame {i} (token '{}')", scene.frames[i].token);
     let mut kept: Vec<Option<(SavedOutputs, f64)>> = if opts.resume {
-        let pngs: Vec<Vec<PathBuf>> = stems
-            .iter()
-            .map(|s| {
-                if png {
-                    ["attention", "bev", "front"].iter().map(|k| out.join(format!("{s}.{k}.png"))).collect()
-                } else {
-                    Vec::new()
-                }
-            })
-            .collect();
+        let pngs: Vec<Vec<PathBuf>> =
+            stems.iter().map(|s| if png { viz::FramePngs::in_dir(out, s).all() } else { Vec::new() }).collect();
         let names: Vec<String> = (0..n).map(what).collect();
         let mut targets: Vec<String> = vec!["results.jsonl".into(), "predictions.json".into()];
         targets.extend(
@@ -355,7 +348,7 @@ pub fn run_scene_with(
     let load = |i: usize| {
         crate::error::fault::hit(crate::error::fault::Worker::FrameLoader);
         let t0 = Instant::now();
-        let lf = load_frame(scene, i, png);
+        let lf = load_frame(scene, i, false);
         (lf, t0.elapsed().as_secs_f64() * 1e3)
     };
     std::thread::scope(|s| -> Result<()> {
@@ -381,11 +374,7 @@ pub fn run_scene_with(
                         run_ms: 0.0,
                         write_ms: 0.0,
                         output: outputs[i].clone(),
-                        pngs: png.then(|| viz::FramePngs {
-                            attention: out.join(format!("{}.attention.png", stems[i])),
-                            bev: out.join(format!("{}.bev.png", stems[i])),
-                            front: Some(out.join(format!("{}.front.png", stems[i]))),
-                        }),
+                        pngs: png.then(|| viz::FramePngs::in_dir(out, &stems[i])),
                         warning: can_bus_rotation_warning(&what(i), &sf.can_bus),
                         resumed: true,
                     }
@@ -407,21 +396,21 @@ pub fn run_scene_with(
                     let t2 = Instant::now();
                     let output = outputs[i].clone();
                     write_output_bundle(&output, &o)?;
+                    let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
                     let pngs = if png {
-                        let front = lf.front_image.as_ref().map(|img| (img, &lf.front_lidar2img_original));
-                        Some(viz::write_frame_pngs(
-                            out,
-                            &stems[i],
-                            &o.token_attention,
-                            &o.trajectories,
-                            o.k_cmd,
-                            front,
-                        )?)
+                        let fo = viz::FrameOutputs {
+                            token_attention: &o.token_attention,
+                            trajectories: &o.trajectories,
+                            selected: o.k_cmd,
+                            stage_ns: &o.stage_ns,
+                            load_ms,
+                            run_ms: ms(t1, t2),
+                        };
+                        Some(viz::write_frame_pngs(out, &stems[i], scene, i, &fo)?)
                     } else {
                         None
                     };
                     let t3 = Instant::now();
-                    let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
                     FrameReport {
                         index: i,
                         token: sf.token.clone(),
