@@ -253,8 +253,10 @@ fn infer_scene_with_a_broken_frame_2_keeps_only_frame_1() {
     }
     assert!(!err.contains("panicked"), "{err}");
     let stem = "demo-sample-0001";
-    let want: Vec<String> =
-        ["attention.png", "bev.png", "front.png", "out.safetensors"].iter().map(|s| format!("{stem}.{s}")).collect();
+    let want: Vec<String> = ["attention.png", "bev.png", "frame.png", "front.png", "out.safetensors"]
+        .iter()
+        .map(|s| format!("{stem}.{s}"))
+        .collect();
     assert_eq!(listing(&out), want, "{err}");
     // Whole files: the bundle parses with finite outputs, the pictures decode at their sizes.
     let w = ssr_gpu::weights::Weights::open_unchecked(&out.join(format!("{stem}.out.safetensors"))).unwrap();
@@ -266,4 +268,5 @@ fn infer_scene_with_a_broken_frame_2_keeps_only_frame_1() {
     assert_eq!(dims("attention.png"), (ssr_gpu::viz::ATT_W, ssr_gpu::viz::ATT_H));
     assert_eq!(dims("bev.png"), (ssr_gpu::viz::PLOT_W, ssr_gpu::viz::PLOT_H));
     assert_eq!(dims("front.png"), (800, 450));
+    assert_eq!(dims("frame.png"), (ssr_gpu::viz::FRAME_W, ssr_gpu::viz::FRAME_H));
 }
