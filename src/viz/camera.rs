@@ -46,10 +46,8 @@ pub fn clip_segment(
 /// `lidar2img` for the same camera with the image scaled by (sx, sy): rows 0 and 1 scaled.
 pub fn scale_lidar2img(l2i: &Mat4, sx: f64, sy: f64) -> Mat4 {
     let mut m = *l2i;
-    for k in 0..4 {
-        m[0][k] *= sx;
-        m[1][k] *= sy;
-    }
+    m[0].iter_mut().for_each(|v| *v *= sx);
+    m[1].iter_mut().for_each(|v| *v *= sy);
     m
 }
 
@@ -57,13 +55,13 @@ fn row(l2i: &Mat4, r: usize, p: &[f64; 3]) -> f64 {
     l2i[r][0] * p[0] + l2i[r][1] * p[1] + l2i[r][2] * p[2] + l2i[r][3]
 }
 
+/// An image point (pixels) and a segment between two.
+pub type Px = (f64, f64);
+pub type Segment = (Px, Px);
+
 /// The image-pixel segments and waypoints of a trajectory (cumulative positions [6][2], LiDAR
 /// frame, from the origin) at height `ground_z`: what [`camera_overlay`] draws.
-pub fn projected_plan(
-    l2i: &Mat4,
-    trajectory: &[f32],
-    ground_z: f64,
-) -> (Vec<((f64, f64), (f64, f64))>, Vec<(f64, f64)>) {
+pub fn projected_plan(l2i: &Mat4, trajectory: &[f32], ground_z: f64) -> (Vec<Segment>, Vec<Px>) {
     let pts: Vec<[f64; 3]> = std::iter::once([0.0, 0.0, ground_z])
         .chain(trajectory.chunks_exact(2).map(|c| [c[0] as f64, c[1] as f64, ground_z]))
         .collect();
