@@ -125,7 +125,7 @@ pub fn scene_l2_chart(report: &EvalReport, scene: &Path) -> Result<RgbImage> {
     let mut img = RgbImage::from_pixel(SCENE_W, SCENE_H, image::Rgb([255, 255, 255]));
     {
         let root = BitMapBackend::with_buffer(img.as_mut(), (SCENE_W, SCENE_H)).into_drawing_area();
-        let name = scene.file_name().map_or_else(|| scene.display().to_string(), |n| n.to_string_lossy().into_owned());
+        let name = scene_name(scene);
         let mut title = format!("L2 per frame: {name} ({} frames", samples.len());
         if n_invalid > 0 {
             title += &format!(", {n_invalid} without valid ground truth left out");
@@ -170,6 +170,12 @@ pub fn scene_l2_chart(report: &EvalReport, scene: &Path) -> Result<RgbImage> {
     Ok(img)
 }
 
+/// A scene's name: its directory's (also when given as its scene.json).
+fn scene_name(scene: &Path) -> String {
+    let dir = if scene.file_name().is_some_and(|n| n == "scene.json") { scene.parent() } else { Some(scene) };
+    dir.and_then(|d| d.file_name()).map_or_else(|| "scene".into(), |n| n.to_string_lossy().into_owned())
+}
+
 /// Write `DIR/metrics.png` and `DIR/l2_per_frame_<k>_<scene directory name>.png` per scene (k
 /// its position in the report, from 1); returns the paths.
 pub fn write_eval_charts(report: &EvalReport, dir: &Path) -> Result<Vec<PathBuf>> {
@@ -177,11 +183,8 @@ pub fn write_eval_charts(report: &EvalReport, dir: &Path) -> Result<Vec<PathBuf>
     let mut out = vec![dir.join("metrics.png")];
     save(&metrics_chart(report)?, &out[0])?;
     for (k, scene) in report.scenes.iter().enumerate() {
-        let dir_name =
-            if scene.file_name().is_some_and(|n| n == "scene.json") { scene.parent() } else { Some(scene.as_path()) };
-        let name =
-            dir_name.and_then(|d| d.file_name()).map_or_else(|| "scene".into(), |n| n.to_string_lossy().into_owned());
-        let p = dir.join(format!("l2_per_frame_{}_{}.png", k + 1, crate::io::scene_run::file_stem_for(&name)));
+        let p =
+            dir.join(format!("l2_per_frame_{}_{}.png", k + 1, crate::io::scene_run::file_stem_for(&scene_name(scene))));
         save(&scene_l2_chart(report, scene)?, &p)?;
         out.push(p);
     }
