@@ -17,7 +17,7 @@ use ssr_gpu::kernels::conv2d::{conv2d, Conv2dOptions, FeatureMap, Layout};
 use ssr_gpu::kernels::matmul::Activation;
 use ssr_gpu::kernels::pool::max_pool2d;
 use ssr_gpu::kernels::registry::KernelRegistry;
-use ssr_gpu::model::backbone::{build_backbone, BackboneWeights};
+use ssr_gpu::model::backbone::BackboneWeights;
 use ssr_gpu::model::keys::{model_keys, KeyGroup};
 use ssr_gpu::tensor::DType;
 use ssr_gpu::weights::{encode_f32, write_safetensors, Dtype, Weights};
@@ -138,11 +138,11 @@ fn bench_full(ctx: &GpuContext, registry: &KernelRegistry) {
     }
     let dir = tempfile::tempdir().unwrap();
     let weights = Weights::open_unchecked(&backbone_weights_file(dir.path())).unwrap();
-    let bw = BackboneWeights::load(ctx, &weights).unwrap();
+    let bw = BackboneWeights::load(ctx, &weights, &ssr_gpu::model::StageOptions::default()).unwrap();
     let mut g = Graph::new(ctx);
     let shape = [6, 3, 384, 640];
     let x = g.input("img", &shape, DType::F32);
-    build_backbone(&mut g, &bw, x).unwrap();
+    bw.build(&mut g, x).unwrap();
     let mut per_stage: BTreeMap<String, (usize, u64)> = BTreeMap::new();
     let mut order: Vec<String> = Vec::new();
     for op in g.ops() {

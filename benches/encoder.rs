@@ -12,7 +12,7 @@
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use ssr_gpu::graph::Graph;
 use ssr_gpu::kernels::registry::KernelRegistry;
-use ssr_gpu::model::bev_encoder::{build_bev_encoder, encoder_flops, EncoderFrameInputs, EncoderWeights};
+use ssr_gpu::model::bev_encoder::{encoder_flops, EncoderFrameInputs, EncoderWeights};
 use ssr_gpu::model::keys::model_keys;
 use ssr_gpu::tensor::DType;
 use ssr_gpu::weights::{LoadOptions, Weights};
@@ -28,7 +28,7 @@ fn bench(c: &mut Criterion) {
     let path = dir.path().join("weights.safetensors");
     synthetic::write_weights_safetensors(&recipe, &path).expect("weights");
     let weights = Weights::open(&path, &model_keys(), &LoadOptions::default()).expect("load");
-    let ew = EncoderWeights::load(&ctx, &weights).expect("encoder weights");
+    let ew = EncoderWeights::load(&ctx, &weights, &ssr_gpu::model::StageOptions::default()).expect("encoder weights");
     let frame = synthetic::generate_frame(&recipe.frames[1], recipe.seed).expect("frame");
     let mut cb = frame.can_bus;
     cb[0] = 1.5;
@@ -43,7 +43,7 @@ fn bench(c: &mut Criterion) {
         let mut g = Graph::new(&ctx);
         let f = g.input("img_feats", &[6, 256, 12, 20], DType::F32);
         let p = g.input("prev_bev", &[10000, 256], DType::F32);
-        let o = build_bev_encoder(&mut g, &ew, f, p, true).unwrap();
+        let o = ew.build(&mut g, f, p, true).unwrap();
         g.mark_output(o.bev).unwrap();
         g.stage_per_op();
         let mut plan = g.compile(&ctx, &registry).unwrap();
@@ -80,7 +80,7 @@ fn bench(c: &mut Criterion) {
         let mut g = Graph::new(&ctx);
         let f = g.input("img_feats", &[6, 256, 12, 20], DType::F32);
         let p = g.input("prev_bev", &[10000, 256], DType::F32);
-        let o = build_bev_encoder(&mut g, &ew, f, p, history).unwrap();
+        let o = ew.build(&mut g, f, p, history).unwrap();
         g.mark_output(o.bev).unwrap();
         let bytes: u64 = g
             .ops()

@@ -22,10 +22,11 @@ use std::ffi::{c_char, c_int, CStr, CString};
 use std::panic::{catch_unwind, resume_unwind, AssertUnwindSafe};
 use std::path::Path;
 
-use crate::engine::{Autotune, Engine, EngineOptions, Frame, Precision, Session, AUTOTUNE_ENV, IMG_SHAPE};
+use crate::engine::{
+    Autotune, Engine, EngineOptions, Frame, Precision, Session, AUTOTUNE_ENV, IMG_SHAPE, TRAJECTORIES, TRAJECTORY,
+};
 use crate::error::Error;
 use crate::model::future_predictor::command_onehot;
-use crate::model::planning_head::FUT_TS;
 
 /// Success.
 pub const SSR_OK: c_int = 0;
@@ -51,9 +52,9 @@ pub const LIDAR2IMG_LEN: usize = 6 * 16;
 /// Values of `can_bus` (absolute).
 pub const CAN_BUS_LEN: usize = 18;
 /// Values written to `trajectory`: 6 steps × (x, y).
-pub const TRAJECTORY_LEN: usize = FUT_TS * 2;
+pub const TRAJECTORY_LEN: usize = TRAJECTORY.len();
 /// Values written to `trajectories`: 3 modes × 6 steps × (x, y).
-pub const TRAJECTORIES_LEN: usize = 3 * TRAJECTORY_LEN;
+pub const TRAJECTORIES_LEN: usize = TRAJECTORIES.len();
 
 /// The opaque engine of the header.
 pub struct SsrEngine {

@@ -27,15 +27,15 @@ use crate::kernels::registry::{default_cache_dir, KernelKey, KernelRegistry};
 use crate::kernels::tuning::{candidate_variants, load_or_tune, TileTable, TuneOptions, TuneReport};
 pub use crate::kernels::tuning::{Autotune, TileSource, AUTOTUNE_ENV};
 pub use crate::kernels::winograd::{ConvAlgo, WinogradTile};
-use crate::model::backbone::{build_backbone, BackboneWeights};
-use crate::model::bev_encoder::{build_bev_encoder, EncoderFrameInputs, EncoderWeights};
-use crate::model::future_predictor::{build_future_predictor, command_onehot, FfpWeights, COMMAND_ONEHOT_INPUT};
+use crate::model::backbone::{BackboneOutputs, BackboneWeights};
+use crate::model::bev_encoder::{EncoderFrameInputs, EncoderOutputs, EncoderWeights};
+use crate::model::future_predictor::{command_onehot, FfpOutputs, FfpWeights, COMMAND_ONEHOT_INPUT};
 use crate::model::keys::model_keys;
 use crate::model::planning_head::{
-    self as head, build_planning_head, command_index, cumulative_trajectories, HeadWeights, NAVI_GATE_INPUT,
+    self as head, command_index, cumulative_trajectories, HeadOutputs, HeadWeights, NAVI_GATE_INPUT,
 };
 use crate::model::scene_state::SceneState;
-pub use crate::model::Precision;
+pub use crate::model::{Precision, StageOptions};
 use crate::tensor::{DType, GpuTensor};
 use crate::weights::{LoadOptions, Weights};
 
@@ -44,19 +44,161 @@ pub const IMG_SHAPE: [usize; 4] = [6, 3, 384, 640];
 /// Name of the image graph input.
 pub const IMG_INPUT: &str = "img";
 
-/// Intermediate tensors that `EngineOptions::dumps` may name (io.md §3 `--dump`), with shapes.
-pub const DUMP_NAMES: [&str; 10] = [
-    "img_feats",
-    "bev_layer0",
-    "bev_layer1",
-    "scene_tokens_decoded",
-    "ego_fut_preds",
-    "scene_pos",
-    "can_bus_mlp",
-    "q0",
-    "layer0_tsa_out",
-    "layer0_sca_out",
+/// Every stage's outputs in one frame graph (what [`OutputSpec::tensor`] picks from).
+#[derive(Clone, Debug)]
+pub struct StageOutputs {
+    pub backbone: BackboneOutputs,
+    pub encoder: EncoderOutputs,
+    pub head: HeadOutputs,
+    /// None when the engine was built without `future_bev`.
+    pub ffp: Option<FfpOutputs>,
+}
+
+/// One named output of a frame: what [`Outputs`] returns, what an output bundle holds (io.md
+/// §3.1) and what `--dump` may add (io.md §3.2). [`OUTPUTS`] is the one list of them.
+#[derive(Clone, Copy, Debug)]
+pub struct OutputSpec {
+    /// The name in bundles, `--dump`, [`Outputs::dumps`] and the Python module.
+    pub name: &'static str,
+    /// Shape in bundles and dumps (row-major f32).
+    pub shape: &'static [usize],
+    /// The frame graph's tensor (None: computed on the host, or its stage is not built).
+    pub tensor: fn(&StageOutputs) -> Option<TensorId>,
+    /// The [`Outputs`] field that returns it every frame (None: only as a dump), read and
+    /// written by these two.
+    pub field: Option<(fn(&Outputs) -> Option<&[f32]>, fn(&mut Outputs, Vec<f32>))>,
+    /// Written in every output bundle whose engine has it (io.md §3.1).
+    pub bundle: bool,
+    /// Only an engine built with `future_bev` has it.
+    pub needs_future_bev: bool,
+    /// A `--dump` name ([`DUMP_NAMES`], io.md §3.2).
+    pub dump: bool,
+}
+
+impl OutputSpec {
+    /// Number of values.
+    pub const fn len(&self) -> usize {
+        let mut n = 1;
+        let mut i = 0;
+        while i < self.shape.len() {
+            n *= self.shape[i];
+            i += 1;
+        }
+        n
+    }
+
+    /// Whether the spec has no values (never, for an entry of [`OUTPUTS`]).
+    pub const fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// `--dump`-only intermediate `name` of `shape`, taken from the stage outputs by `tensor`.
+const fn dump(
+    name: &'static str,
+    shape: &'static [usize],
+    tensor: fn(&StageOutputs) -> Option<TensorId>,
+) -> OutputSpec {
+    OutputSpec { name, shape, tensor, field: None, bundle: false, needs_future_bev: false, dump: true }
+}
+
+/// `trajectory`: the selected plan, cumulative positions of `trajectories[k_cmd]` (host).
+pub const TRAJECTORY: OutputSpec = OutputSpec {
+    name: "trajectory",
+    shape: &[head::FUT_TS, 2],
+    tensor: |_| None,
+    field: Some((|o| Some(&o.trajectory), |o, v| o.trajectory = v)),
+    bundle: true,
+    needs_future_bev: false,
+    dump: false,
+};
+
+/// `trajectories`: cumulative positions of all modes (host).
+pub const TRAJECTORIES: OutputSpec = OutputSpec {
+    name: "trajectories",
+    shape: &[head::MODES, head::FUT_TS, 2],
+    tensor: |_| None,
+    field: Some((|o| Some(&o.trajectories), |o, v| o.trajectories = v)),
+    bundle: true,
+    needs_future_bev: false,
+    dump: false,
+};
+
+/// `bev`: the encoder's B_t, also the next frame's previous BEV.
+pub const BEV: OutputSpec = OutputSpec {
+    name: "bev",
+    shape: &[head::N_BEV, head::C],
+    tensor: |t| Some(t.encoder.bev),
+    field: Some((|o| Some(&o.bev), |o, v| o.bev = v)),
+    bundle: true,
+    needs_future_bev: false,
+    dump: false,
+};
+
+/// Every named output of a frame, in bundle order: the io.md §3.1 tensors, then the `--dump`
+/// intermediates of io.md §3.2. The engine, the output bundle writer and reader, `--dump`, the C
+/// ABI and the Python module all take names and shapes from here.
+pub const OUTPUTS: &[OutputSpec] = &[
+    TRAJECTORY,
+    TRAJECTORIES,
+    BEV,
+    OutputSpec {
+        name: "scene_tokens",
+        shape: &[head::N_TOKENS, head::C],
+        tensor: |t| Some(t.head.scene_tokens),
+        field: Some((|o| Some(&o.scene_tokens), |o, v| o.scene_tokens = v)),
+        bundle: true,
+        needs_future_bev: false,
+        dump: false,
+    },
+    OutputSpec {
+        name: "token_attention",
+        shape: &[head::N_TOKENS, head::N_BEV],
+        tensor: |t| Some(t.head.token_attention),
+        field: Some((|o| Some(&o.token_attention), |o, v| o.token_attention = v)),
+        bundle: true,
+        needs_future_bev: false,
+        dump: false,
+    },
+    // The Future Feature Predictor's B̂: in the bundle with `future_bev`, and a dump name of its own.
+    OutputSpec {
+        name: "future_bev",
+        shape: &[head::N_BEV, head::C],
+        tensor: |t| t.ffp.map(|f| f.future_bev),
+        field: Some((|o| o.future_bev.as_deref(), |o, v| o.future_bev = Some(v))),
+        bundle: true,
+        needs_future_bev: true,
+        dump: true,
+    },
+    // Returned every frame (trajectories come from it) but in a bundle only on --dump.
+    OutputSpec {
+        name: "ego_fut_preds",
+        shape: &[head::MODES, head::FUT_TS, 2],
+        tensor: |t| Some(t.head.ego_fut_preds),
+        field: Some((|o| Some(&o.ego_fut_preds), |o, v| o.ego_fut_preds = v)),
+        bundle: false,
+        needs_future_bev: false,
+        dump: true,
+    },
+    dump("img_feats", &[6, 256, 12, 20], |t| Some(t.backbone.img_feats)),
+    dump("bev_layer0", &[head::N_BEV, head::C], |t| Some(t.encoder.bev_layer0)),
+    dump("bev_layer1", &[head::N_BEV, head::C], |t| Some(t.encoder.bev_layer1)),
+    dump("scene_tokens_decoded", &[head::N_TOKENS, head::C], |t| Some(t.head.scene_tokens_decoded)),
+    dump("scene_pos", &[head::N_TOKENS, head::C], |t| Some(t.head.scene_pos)),
+    dump("can_bus_mlp", &[1, head::C], |t| Some(t.encoder.can_bus_mlp)),
+    dump("q0", &[head::N_BEV, head::C], |t| Some(t.encoder.q0)),
+    dump("layer0_tsa_out", &[head::N_BEV, head::C], |t| Some(t.encoder.layer0_tsa_out)),
+    dump("layer0_sca_out", &[head::N_BEV, head::C], |t| Some(t.encoder.layer0_sca_out)),
 ];
+
+/// The entry of [`OUTPUTS`] named `name`.
+pub fn output_spec(name: &str) -> Option<&'static OutputSpec> {
+    OUTPUTS.iter().find(|s| s.name == name)
+}
+
+/// The tensors `EngineOptions::dumps` may name (io.md §3.2 `--dump`), in [`OUTPUTS`] order.
+pub static DUMP_NAMES: std::sync::LazyLock<Vec<&'static str>> =
+    std::sync::LazyLock::new(|| OUTPUTS.iter().filter(|s| s.dump).map(|s| s.name).collect());
 
 /// How to build an [`Engine`].
 #[derive(Clone, Debug, Default)]
@@ -189,6 +331,11 @@ impl Engine {
                     DUMP_NAMES.join(", ")
                 )));
             }
+            if output_spec(d).is_some_and(|s| s.needs_future_bev) && !opts.future_bev {
+                return Err(Error::InvalidArgument(format!(
+                    "dump '{d}' is the Future Feature Predictor's output: it needs future_bev (--future-bev)"
+                )));
+            }
         }
         let ctx = GpuContext::new(&opts.device)?;
         opts.precision.check_supported(&ctx.caps, &ctx.adapter_info.name)?;
@@ -199,10 +346,11 @@ impl Engine {
         };
         let (tiles, tile_source, tune_report) =
             load_or_tune(&ctx, &registry, opts.autotune, cache_dir.as_deref(), &TuneOptions::for_class(ctx.class))?;
-        let backbone = BackboneWeights::load_with(&ctx, w, opts.precision, opts.conv_algo)?;
-        let encoder = EncoderWeights::load_as(&ctx, w, opts.precision)?;
-        let head = HeadWeights::load(&ctx, w)?;
-        let ffp = if opts.future_bev { Some(FfpWeights::load(&ctx, w)?) } else { None };
+        let so = StageOptions { precision: opts.precision, conv_algo: opts.conv_algo };
+        let backbone = BackboneWeights::load(&ctx, w, &so)?;
+        let encoder = EncoderWeights::load(&ctx, w, &so)?;
+        let head = HeadWeights::load(&ctx, w, &so)?;
+        let ffp = if opts.future_bev { Some(FfpWeights::load(&ctx, w, &so)?) } else { None };
         ctx.check_errors()?;
         let mut dumps = opts.dumps.clone();
         dumps.dedup();
@@ -341,24 +489,21 @@ impl Engine {
 /// A frame graph before compiling, and where its outputs are.
 struct FrameGraph {
     graph: Graph,
-    dumps: Vec<(String, String, Vec<usize>)>,
     names: OutputNames,
 }
 
 /// A compiled frame graph (one per history mode) and where its outputs are.
 struct FramePlan {
     plan: Plan,
-    /// Output name in the plan → dump name.
-    dumps: Vec<(String, String, Vec<usize>)>,
     names: OutputNames,
 }
 
+/// Where a frame graph's outputs are: (entry of [`OUTPUTS`], graph output name).
 struct OutputNames {
-    bev: String,
-    ego: String,
-    scene_tokens: String,
-    token_attention: String,
-    future_bev: Option<String>,
+    /// The entries with an [`Outputs`] field that this engine computes on the GPU.
+    returned: Vec<(&'static OutputSpec, String)>,
+    /// The requested dumps.
+    dumps: Vec<(&'static OutputSpec, String)>,
     /// U32 [checked.len()]: NaN/±Inf count of each returned output (kernels::non_finite).
     non_finite: String,
     /// (name, element count) of the tensors the non-finite check covers, in its order.
@@ -460,7 +605,7 @@ impl Session {
 
     fn build(&self, history: bool) -> Result<FramePlan> {
         let e = &*self.engine;
-        let FrameGraph { mut graph, dumps, names } = self.frame_graph(history, e.tiles.clone())?;
+        let FrameGraph { mut graph, names } = self.frame_graph(history, e.tiles.clone())?;
         if self.per_dispatch {
             graph.stage_per_op();
         }
@@ -473,71 +618,71 @@ impl Session {
         if self.profiling {
             plan.enable_profiling(&e.ctx);
         }
-        Ok(FramePlan { plan, dumps, names })
+        Ok(FramePlan { plan, names })
     }
 
     /// The whole frame graph of one history mode, with `tiles` for its matmuls and convs.
     fn frame_graph(&self, history: bool, tiles: Arc<TileTable>) -> Result<FrameGraph> {
         let e = &*self.engine;
         let mut g = Graph::new(&e.ctx);
-        g.set_tile_table(tiles);
+        g.target_mut().tiles = tiles;
         g.set_stage("backbone");
         let img = g.input(IMG_INPUT, &IMG_SHAPE, DType::F32);
-        let feats = build_backbone(&mut g, &e.backbone, img)?;
+        let backbone = e.backbone.build(&mut g, img)?;
         let prev = g.external("session prev_bev", &self.prev_bev);
-        let enc = build_bev_encoder(&mut g, &e.encoder, feats, prev, history)?;
-        let h = build_planning_head(&mut g, &e.head, enc.bev)?;
-        let fb = match &e.ffp {
-            Some(fw) => Some(build_future_predictor(&mut g, fw, enc.bev, h.scene_tokens_decoded, h.ego_fut_preds)?),
+        let encoder = e.encoder.build(&mut g, backbone.img_feats, prev, history)?;
+        let head = e.head.build(&mut g, encoder.bev)?;
+        let ffp = match &e.ffp {
+            Some(fw) => Some(fw.build(&mut g, encoder.bev, head.scene_tokens_decoded, head.ego_fut_preds)?),
             None => None,
         };
         g.set_stage("state");
-        g.copy("state.prev_bev <- bev", enc.bev, prev)?;
-        let mut marked: Vec<TensorId> = Vec::new();
-        let mut mark = |g: &mut Graph, t: TensorId| -> Result<String> {
-            if !marked.contains(&t) {
-                g.mark_output(t)?;
-                marked.push(t);
+        g.copy("state.prev_bev <- bev", encoder.bev, prev)?;
+        let st = StageOutputs { backbone, encoder, head, ffp };
+        let tensor = |g: &Graph, spec: &OutputSpec| -> Result<Option<TensorId>> {
+            let Some(t) = (spec.tensor)(&st) else { return Ok(None) };
+            let n: usize = g.shape(t).iter().product();
+            if n != spec.len() {
+                return Err(Error::Graph(format!(
+                    "output '{}' is {:?} in the graph, {:?} in OUTPUTS",
+                    spec.name,
+                    g.shape(t),
+                    spec.shape
+                )));
             }
-            Ok(g.name(t).to_string())
+            Ok(Some(t))
         };
+        let mut returned = Vec::new();
+        for spec in OUTPUTS.iter().filter(|s| s.field.is_some()) {
+            if let Some(t) = tensor(&g, spec)? {
+                returned.push((spec, t));
+            }
+        }
+        let mut dumps = Vec::new();
+        for d in &e.dumps {
+            let unknown = || Error::InvalidArgument(format!("unknown dump '{d}'"));
+            let spec = output_spec(d).filter(|s| s.dump).ok_or_else(unknown)?;
+            dumps.push((spec, tensor(&g, spec)?.ok_or_else(unknown)?));
+        }
+        let mut marked: Vec<TensorId> = Vec::new();
+        let mut mark =
+            |g: &mut Graph, (spec, t): (&'static OutputSpec, TensorId)| -> Result<(&'static OutputSpec, String)> {
+                if !marked.contains(&t) {
+                    g.mark_output(t)?;
+                    marked.push(t);
+                }
+                Ok((spec, g.name(t).to_string()))
+            };
         // Every returned output is checked on the GPU; the host reads a few counts, not the tensors.
-        let mut checked_ids = vec![h.ego_fut_preds, enc.bev, h.scene_tokens, h.token_attention];
-        checked_ids.extend(fb);
+        let checked_ids: Vec<TensorId> = returned.iter().map(|&(_, t)| t).collect();
         g.set_stage("output_check");
         let non_finite = count_non_finite(&mut g, "output_check.non_finite", &checked_ids)?;
         let checked = checked_ids.iter().map(|&t| (g.name(t).to_string(), g.shape(t).iter().product())).collect();
-        let names = OutputNames {
-            bev: mark(&mut g, enc.bev)?,
-            ego: mark(&mut g, h.ego_fut_preds)?,
-            scene_tokens: mark(&mut g, h.scene_tokens)?,
-            token_attention: mark(&mut g, h.token_attention)?,
-            future_bev: match fb {
-                Some(t) => Some(mark(&mut g, t)?),
-                None => None,
-            },
-            non_finite: mark(&mut g, non_finite)?,
-            checked,
-        };
-        let mut dumps = Vec::new();
-        for d in &e.dumps {
-            let t = match d.as_str() {
-                "img_feats" => feats,
-                "bev_layer0" => enc.bev_layer0,
-                "bev_layer1" => enc.bev_layer1,
-                "scene_tokens_decoded" => h.scene_tokens_decoded,
-                "ego_fut_preds" => h.ego_fut_preds,
-                "scene_pos" => h.scene_pos,
-                "can_bus_mlp" => enc.can_bus_mlp,
-                "q0" => enc.q0,
-                "layer0_tsa_out" => enc.layer0_tsa_out,
-                "layer0_sca_out" => enc.layer0_sca_out,
-                other => return Err(Error::InvalidArgument(format!("unknown dump '{other}'"))),
-            };
-            let shape = if d == "ego_fut_preds" { vec![3, 6, 2] } else { g.shape(t).to_vec() };
-            dumps.push((mark(&mut g, t)?, d.clone(), shape));
-        }
-        Ok(FrameGraph { graph: g, dumps, names })
+        let returned = returned.into_iter().map(|r| mark(&mut g, r)).collect::<Result<Vec<_>>>()?;
+        g.mark_output(non_finite)?;
+        let non_finite = g.name(non_finite).to_string();
+        let dumps = dumps.into_iter().map(|d| mark(&mut g, d)).collect::<Result<Vec<_>>>()?;
+        Ok(FrameGraph { graph: g, names: OutputNames { returned, dumps, non_finite, checked } })
     }
 
     /// Run one frame: validate, update the temporal state, run the whole model in one submit.
@@ -584,9 +729,9 @@ impl Session {
         let mut run = fp.plan.run(&e.ctx, &inputs)?;
         let n = &fp.names;
         let mut dumps = HashMap::new();
-        for (out_name, dump, shape) in &fp.dumps {
+        for (spec, out_name) in &n.dumps {
             let v = run.tensors.get(out_name).cloned().unwrap_or_default();
-            dumps.insert(dump.clone(), (shape.clone(), v));
+            dumps.insert(spec.name.to_string(), (spec.shape.to_vec(), v));
         }
         let t = &mut run.tensors;
         let counts = take(t, &n.non_finite)?;
@@ -600,25 +745,15 @@ impl Session {
         if !bad.is_empty() {
             return Err(Error::NonFiniteOutput(bad.join("; ")));
         }
-        let ego = take(t, &n.ego)?;
-        let trajectories = cumulative_trajectories(&ego);
-        let trajectory = trajectories[k_cmd * head::FUT_TS * 2..(k_cmd + 1) * head::FUT_TS * 2].to_vec();
-        Ok(Outputs {
-            trajectory,
-            trajectories,
-            bev: take(t, &n.bev)?,
-            scene_tokens: take(t, &n.scene_tokens)?,
-            token_attention: take(t, &n.token_attention)?,
-            future_bev: match &n.future_bev {
-                Some(f) => Some(take(t, f)?),
-                None => None,
-            },
-            ego_fut_preds: ego,
-            dumps,
-            k_cmd,
-            history,
-            stage_ns: std::mem::take(&mut run.stage_ns),
-        })
+        let mut out =
+            Outputs { dumps, k_cmd, history, stage_ns: std::mem::take(&mut run.stage_ns), ..Default::default() };
+        for (spec, out_name) in &n.returned {
+            let (_, set) = spec.field.expect("returned outputs have a field");
+            set(&mut out, take(t, out_name)?);
+        }
+        out.trajectories = cumulative_trajectories(&out.ego_fut_preds);
+        out.trajectory = out.trajectories[k_cmd * head::FUT_TS * 2..(k_cmd + 1) * head::FUT_TS * 2].to_vec();
+        Ok(out)
     }
 }
 

@@ -17,8 +17,9 @@ use std::path::Path;
 
 use ssr_gpu::engine::{ConvAlgo, Precision, WinogradTile};
 use ssr_gpu::graph::Graph;
-use ssr_gpu::model::backbone::{backbone_reference, build_backbone, build_resnet, resnet_reference, BackboneWeights};
+use ssr_gpu::model::backbone::{backbone_reference, build_resnet, resnet_reference, BackboneWeights};
 use ssr_gpu::model::keys::{model_keys, KeyGroup};
+use ssr_gpu::model::StageOptions;
 use ssr_gpu::tensor::DType;
 use ssr_gpu::weights::{encode_f32, encode_i64, write_safetensors, Dtype, LoadOptions, Weights};
 
@@ -82,11 +83,11 @@ fn run_backbone(
     algo: ConvAlgo,
 ) -> (Vec<f32>, Vec<usize>, Vec<(String, u64)>) {
     let gpu = gpu();
-    let bw =
-        BackboneWeights::load_with(&gpu.ctx, weights, Precision::F32, algo).expect("fold + upload backbone weights");
+    let bw = BackboneWeights::load(&gpu.ctx, weights, &StageOptions { precision: Precision::F32, conv_algo: algo })
+        .expect("fold + upload backbone weights");
     let mut g = Graph::new(&gpu.ctx);
     let x = g.input("img", &shape, DType::F32);
-    let feats = build_backbone(&mut g, &bw, x).expect("build backbone");
+    let feats = bw.build(&mut g, x).expect("build backbone").img_feats;
     let out_shape = g.shape(feats).to_vec();
     g.mark_output(feats).unwrap();
     let mut plan = g.compile(&gpu.ctx, &gpu.registry).expect("compile");
@@ -143,7 +144,9 @@ fn every_resnet_stage_matches_cpu_reference() {
     let (n, h, w) = (1, 45, 51);
     let img = Rng::new(7).vec(n * 3 * h * w, -2.0, 2.0);
     for algo in ALGOS {
-        let bw = BackboneWeights::load_with(&gpu.ctx, &weights, Precision::F32, algo).unwrap();
+        let bw =
+            BackboneWeights::load(&gpu.ctx, &weights, &StageOptions { precision: Precision::F32, conv_algo: algo })
+                .unwrap();
         for stages in 0..=4 {
             let mut g = Graph::new(&gpu.ctx);
             let x = g.input("img", &[n, 3, h, w], DType::F32);
@@ -186,14 +189,14 @@ fn missing_key_is_a_clear_error() {
     let b = encode_f32(&w);
     write_safetensors(&path, &[("img_backbone.conv1.weight", &[64, 3, 7, 7], Dtype::F32, &b)], None).unwrap();
     let weights = Weights::open_unchecked(&path).unwrap();
-    let e = BackboneWeights::load(&gpu().ctx, &weights).unwrap_err().to_string();
+    let e = BackboneWeights::load(&gpu().ctx, &weights, &StageOptions::default()).unwrap_err().to_string();
     assert!(e.contains("img_backbone.bn1.weight"), "{e}");
 
     let path = dir.path().join("bad_shape.safetensors");
     let b = encode_f32(&w[..64 * 3 * 7 * 6]);
     write_safetensors(&path, &[("img_backbone.conv1.weight", &[64, 3, 7, 6], Dtype::F32, &b)], None).unwrap();
     let weights = Weights::open_unchecked(&path).unwrap();
-    let e = BackboneWeights::load(&gpu().ctx, &weights).unwrap_err().to_string();
+    let e = BackboneWeights::load(&gpu().ctx, &weights, &StageOptions::default()).unwrap_err().to_string();
     assert!(e.contains("img_backbone.conv1.weight") && e.contains("[64, 3, 7, 7]"), "{e}");
 }
 

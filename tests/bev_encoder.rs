@@ -19,10 +19,11 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use ssr_gpu::graph::Graph;
-use ssr_gpu::model::bev_encoder::{build_bev_encoder, EncoderFrameInputs, EncoderOutputs, EncoderWeights};
+use ssr_gpu::model::bev_encoder::{EncoderFrameInputs, EncoderOutputs, EncoderWeights};
 use ssr_gpu::model::geometry::{self, NUM_QUERIES};
 use ssr_gpu::model::keys::model_keys;
 use ssr_gpu::model::scene_state::SceneState;
+use ssr_gpu::model::StageOptions;
 use ssr_gpu::synthetic::{self, FrameData, Recipe};
 use ssr_gpu::tensor::DType;
 use ssr_gpu::weights::{LoadOptions, Weights};
@@ -58,7 +59,9 @@ fn case() -> &'static Case {
 
 fn enc_weights() -> &'static EncoderWeights {
     static W: OnceLock<EncoderWeights> = OnceLock::new();
-    W.get_or_init(|| EncoderWeights::load(&gpu().ctx, &case().weights).expect("encoder weights"))
+    W.get_or_init(|| {
+        EncoderWeights::load(&gpu().ctx, &case().weights, &StageOptions::default()).expect("encoder weights")
+    })
 }
 
 fn golden_f32(name: &str) -> Vec<f32> {
@@ -190,7 +193,7 @@ fn run_encoder(img_feats: &[f32], prev_bev: Option<&[f32]>, fi: &EncoderFrameInp
     let mut g = Graph::new(&gpu.ctx);
     let feats = g.input("img_feats", &[6, 256, 12, 20], DType::F32);
     let prev = g.input("prev_bev", &[NUM_QUERIES, 256], DType::F32);
-    let o = build_bev_encoder(&mut g, enc_weights(), feats, prev, prev_bev.is_some()).expect("build encoder");
+    let o = enc_weights().build(&mut g, feats, prev, prev_bev.is_some()).expect("build encoder");
     let names = mark_all(&mut g, &o);
     let names: Vec<(String, String)> = names.iter().map(|(n, id)| (n.clone(), g.name(*id).to_string())).collect();
     let mut plan = g.compile(&gpu.ctx, &gpu.registry).expect("compile");
@@ -239,18 +242,18 @@ fn frame1_no_history_matches_golden() {
 #[test]
 #[ignore = "heavy (backbone + 3 encoder frames, ~400 GFLOP): cargo test --release --test bev_encoder -- --ignored --nocapture"]
 fn frames_1_2_3_with_backbone() {
-    use ssr_gpu::model::backbone::{build_backbone, BackboneWeights};
+    use ssr_gpu::model::backbone::BackboneWeights;
     let c = case();
     let gpu = gpu();
-    let bw = BackboneWeights::load(&gpu.ctx, &c.weights).expect("backbone weights");
+    let bw = BackboneWeights::load(&gpu.ctx, &c.weights, &StageOptions::default()).expect("backbone weights");
     // Two graphs (one per history mode), each backbone + encoder; prev_bev is a graph input here
     // (the engine keeps it in an External state tensor instead).
     let build = |history: bool| {
         let mut g = Graph::new(&gpu.ctx);
         let img = g.input("img", &[6, 3, 384, 640], DType::F32);
         let prev = g.input("prev_bev", &[NUM_QUERIES, 256], DType::F32);
-        let feats = build_backbone(&mut g, &bw, img).expect("backbone");
-        let o = build_bev_encoder(&mut g, enc_weights(), feats, prev, history).expect("encoder");
+        let feats = bw.build(&mut g, img).expect("backbone").img_feats;
+        let o = enc_weights().build(&mut g, feats, prev, history).expect("encoder");
         let names = mark_all(&mut g, &o);
         g.mark_output(feats).unwrap();
         let feats_name = g.name(feats).to_string();

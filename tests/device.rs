@@ -48,9 +48,9 @@ fn adapter_class_can_be_forced() {
     assert!(ctx.class_forced());
     assert_eq!(ctx.is_software(), common::gpu().ctx.is_software(), "the device type is unchanged");
     let g = Graph::new(&ctx);
-    assert_eq!(*g.tiles, TileTable::defaults(other));
+    assert_eq!(*g.target().tiles, TileTable::defaults(other));
     if other == AdapterClass::Gpu {
-        assert_eq!(g.cpu_subgroup_size, None, "no CPU-only subgroup broadcast on the GPU class");
+        assert_eq!(g.target().cpu_subgroup_size, None, "no CPU-only subgroup broadcast on the GPU class");
     }
     let same = GpuContext::new(&DeviceOptions { class: Some(natural), ..Default::default() }).unwrap();
     assert!(!same.class_forced());

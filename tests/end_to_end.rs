@@ -272,7 +272,7 @@ fn check_frame_within(
 #[test]
 fn seed7_img_feats_every_conv_algo() {
     use ssr_gpu::graph::Graph;
-    use ssr_gpu::model::backbone::{build_backbone, BackboneWeights};
+    use ssr_gpu::model::backbone::BackboneWeights;
     let case = case();
     let g = Goldens::load();
     let gpu = common::gpu();
@@ -281,10 +281,15 @@ fn seed7_img_feats_every_conv_algo() {
     let algos = [ConvAlgo::ImplicitGemm, ConvAlgo::Winograd(WinogradTile::F2), ConvAlgo::Winograd(WinogradTile::F4)];
     let mut failures = Vec::new();
     for algo in algos {
-        let bw = BackboneWeights::load_with(&gpu.ctx, &w, Precision::F32, algo).unwrap();
+        let bw = BackboneWeights::load(
+            &gpu.ctx,
+            &w,
+            &ssr_gpu::model::StageOptions { precision: Precision::F32, conv_algo: algo },
+        )
+        .unwrap();
         let mut graph = Graph::new(&gpu.ctx);
         let x = graph.input("img", &ssr_gpu::engine::IMG_SHAPE, ssr_gpu::tensor::DType::F32);
-        let feats = build_backbone(&mut graph, &bw, x).unwrap();
+        let feats = bw.build(&mut graph, x).unwrap().img_feats;
         graph.mark_output(feats).unwrap();
         let (_, out) = common::run(graph, &[("img", &img)]);
         let (got, want) = g.pair("frame1", "img_feats", &out.tensors["img_feats"]).unwrap();

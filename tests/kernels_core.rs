@@ -24,7 +24,8 @@ thread_local! {
 fn new_graph(ctx: &ssr_gpu::GpuContext) -> Graph {
     let mut g = Graph::new(ctx);
     if OTHER_CLASS.with(|f| f.get()) {
-        g.class = match g.class {
+        let t = g.target_mut();
+        t.class = match t.class {
             AdapterClass::Cpu => AdapterClass::Gpu,
             AdapterClass::Gpu => AdapterClass::Cpu,
         };

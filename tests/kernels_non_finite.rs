@@ -32,7 +32,8 @@ fn check(sizes: &[usize], bad: &[usize], dtype: DType, other_class: bool, seed: 
     let mut rng = Rng::new(seed);
     let mut g = Graph::new(&gpu.ctx);
     if other_class {
-        g.class = match g.class {
+        let t = g.target_mut();
+        t.class = match t.class {
             AdapterClass::Cpu => AdapterClass::Gpu,
             AdapterClass::Gpu => AdapterClass::Cpu,
         };

@@ -52,12 +52,12 @@ fn run_head(hw: &HeadWeights, fw: Option<&FfpWeights>, bev: &[f32], k_cmd: usize
     let gpu = gpu();
     let mut g = Graph::new(&gpu.ctx);
     let b = g.input("bev", &[head::N_BEV, head::C], DType::F32);
-    let o = head::build_planning_head(&mut g, hw, b).unwrap();
+    let o = hw.build(&mut g, b).unwrap();
     for t in [o.ego_fut_preds, o.scene_tokens, o.scene_tokens_decoded, o.token_attention, o.scene_pos] {
         g.mark_output(t).unwrap();
     }
     if let Some(fw) = fw {
-        let f = ffp::build_future_predictor(&mut g, fw, b, o.scene_tokens_decoded, o.ego_fut_preds).unwrap();
+        let f = fw.build(&mut g, b, o.scene_tokens_decoded, o.ego_fut_preds).unwrap().future_bev;
         g.mark_output(f).unwrap();
     }
     let mut stages: Vec<String> = g.ops().iter().map(|op| op.stage.clone()).collect();
@@ -130,7 +130,7 @@ fn ffp_off_adds_nothing() {
     let (_dir, w) = head_weights();
     let hh = HeadHost::load(&w).unwrap();
     let hw = HeadWeights::from_host(&gpu.ctx, &hh).unwrap();
-    let fw = FfpWeights::load(&gpu.ctx, &w).unwrap();
+    let fw = FfpWeights::load(&gpu.ctx, &w, &ssr_gpu::model::StageOptions::default()).unwrap();
     let mut rng = Rng::new(12);
     let bev = rng.vec(head::N_BEV * head::C, -1.75, 1.75);
     let off = run_head(&hw, None, &bev, 0);

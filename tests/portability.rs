@@ -70,7 +70,7 @@ fn engine(
     let opts = EngineOptions {
         device: DeviceOptions { simulate: Some(sim.clone()), class, ..Default::default() },
         future_bev: true,
-        dumps: DUMP_NAMES.map(String::from).to_vec(),
+        dumps: DUMP_NAMES.iter().map(|d| d.to_string()).collect(),
         precision,
         conv_algo,
         cache: CacheDir::Off,
@@ -627,8 +627,8 @@ fn a_simulated_adapter_compiles_but_runs_nothing() {
     sg.subgroup_sizes = (8, 8);
     let forced_sg = GpuContext::new(&sim(sg, Some(AdapterClass::Cpu))).unwrap();
     assert_eq!(forced_sg.caps.fixed_subgroup_size, Some(8));
-    assert_eq!(Graph::new(&forced_sg).cpu_subgroup_size, None);
-    assert_eq!(Graph::new(&cpu).cpu_subgroup_size, Some(8));
+    assert_eq!(Graph::new(&forced_sg).target().cpu_subgroup_size, None);
+    assert_eq!(Graph::new(&cpu).target().cpu_subgroup_size, Some(8));
 
     let mut g = Graph::new(&cpu);
     let a = g.input("a", &[64], ssr_gpu::tensor::DType::F32);

@@ -108,7 +108,7 @@ fn graph_with_non_default_table_matches_reference() {
     for (m, n, k) in [(77, 45, 130), (33, 200, 100), (19, 129, 300), (70, 300, 37)] {
         let (a, b, bias) = (rng.vec(m * k, -1.0, 1.0), rng.vec(n * k, -1.0, 1.0), rng.vec(n, -1.0, 1.0));
         let mut g = Graph::new(&gpu.ctx);
-        g.set_tile_table(table.clone());
+        g.target_mut().tiles = table.clone();
         let ai = g.input("a", &[m, k], DType::F32);
         let bi = g.input("b", &[n, k], DType::F32);
         let bb = g.input("bias", &[n], DType::F32);
@@ -135,7 +135,7 @@ fn graph_with_non_default_table_matches_reference() {
             rng.vec(h * w * cout, -1.0, 1.0),
         );
         let mut g = Graph::new(&gpu.ctx);
-        g.set_tile_table(table.clone());
+        g.target_mut().tiles = table.clone();
         let xi = g.input("x", &[h * w, cin], DType::F32);
         let wi = g.input("w", &[cout, kdim], DType::F32);
         let bi = g.input("bias", &[cout], DType::F32);

@@ -11,9 +11,10 @@ pub mod planner;
 
 pub use executor::{Plan, PlanStats, RunOutputs, StageWork};
 
-use crate::device::{AdapterClass, GpuContext};
+use crate::device::GpuContext;
 use crate::error::{Error, Result};
 use crate::kernels::registry::KernelKey;
+use crate::kernels::tiles::Target;
 use crate::tensor::{numel, DType, GpuTensor};
 
 /// Handle of a tensor in a [`Graph`].
@@ -113,41 +114,25 @@ pub struct Graph {
     pub(crate) tensors: Vec<TensorInfo>,
     pub(crate) ops: Vec<Op>,
     stage: String,
-    /// Adapter class, so that kernels pick the tile shapes of the hardware they will run on.
-    pub class: AdapterClass,
-    /// Tiles per shape class of the matmul and conv kernels (the class defaults unless the engine
-    /// sets a tuned table with [`Graph::set_tile_table`]).
-    pub tiles: std::sync::Arc<crate::kernels::tiles::TileTable>,
-    /// Whether f16 kernels may be used.
-    pub shader_f16: bool,
-    pub max_workgroups_per_dim: u32,
-    /// [`crate::device::Capabilities::fixed_subgroup_size`], on CPU adapters only (see
-    /// [`crate::kernels::tiles::uniform_rows`]).
-    pub cpu_subgroup_size: Option<u32>,
+    /// What the kernels build for (device class, tiles, limits): carried for them; the graph
+    /// itself reads only the dispatch limit.
+    target: Target,
 }
 
 impl Graph {
     pub fn new(ctx: &GpuContext) -> Self {
-        Self {
-            tensors: Vec::new(),
-            ops: Vec::new(),
-            stage: "main".into(),
-            class: ctx.class,
-            tiles: std::sync::Arc::new(crate::kernels::tiles::TileTable::defaults(ctx.class)),
-            shader_f16: ctx.caps.shader_f16,
-            max_workgroups_per_dim: ctx.caps.max_compute_workgroups_per_dimension,
-            // The CPU class on a CPU device only: forcing the class on a GPU does not make its
-            // subgroups SIMD vectors of consecutive invocations.
-            cpu_subgroup_size: ctx
-                .caps
-                .fixed_subgroup_size
-                .filter(|_| ctx.class == AdapterClass::Cpu && ctx.is_software()),
-        }
+        Self { tensors: Vec::new(), ops: Vec::new(), stage: "main".into(), target: Target::for_device(ctx) }
     }
 
-    /// Use `table` for every later matmul / conv without explicit tiles.
-    pub fn set_tile_table(&mut self, table: std::sync::Arc<crate::kernels::tiles::TileTable>) {
-        self.tiles = table;
+    /// What the kernels build this graph for.
+    pub fn target(&self) -> &Target {
+        &self.target
+    }
+
+    /// Change what the kernels build for (a tuned tile table, another adapter class) for every
+    /// later op.
+    pub fn target_mut(&mut self) -> &mut Target {
+        &mut self.target
     }
 
     fn add(&mut self, name: &str, shape: &[usize], dtype: DType, storage: Storage) -> TensorId {
@@ -253,10 +238,10 @@ impl Graph {
         if d.params.is_empty() || d.params.len() % 4 != 0 {
             return Err(Error::Graph(format!("{label}: params must be a non-empty multiple of 4 bytes")));
         }
-        if d.workgroups.iter().any(|&w| w > self.max_workgroups_per_dim) {
+        if d.workgroups.iter().any(|&w| w > self.target.max_workgroups_per_dim) {
             return Err(Error::Graph(format!(
                 "{label}: dispatch {:?} exceeds max_compute_workgroups_per_dimension {}",
-                d.workgroups, self.max_workgroups_per_dim
+                d.workgroups, self.target.max_workgroups_per_dim
             )));
         }
         self.ops.push(Op { label: label.to_string(), stage: self.stage.clone(), kind: OpKind::Dispatch(d) });
@@ -276,7 +261,7 @@ impl Graph {
     /// Spread `n` workgroups over x and y so that neither exceeds the per-dimension limit.
     /// Shaders recover the linear index as `wg.y * num_workgroups.x + wg.x`.
     pub fn grid_1d(&self, n: u32) -> [u32; 3] {
-        let max = self.max_workgroups_per_dim.max(1);
+        let max = self.target.max_workgroups_per_dim.max(1);
         if n <= max {
             [n.max(1), 1, 1]
         } else {

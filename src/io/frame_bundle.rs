@@ -11,7 +11,7 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use crate::engine::{Frame, Outputs, IMG_SHAPE};
+use crate::engine::{Frame, OutputSpec, Outputs, BEV, IMG_SHAPE, OUTPUTS, TRAJECTORIES, TRAJECTORY};
 use crate::error::{Error, Result};
 use crate::weights::{encode_f32, write_safetensors, Dtype, WeightView, Weights};
 
@@ -174,7 +174,8 @@ pub fn read_output_bundle(path: &Path) -> Result<SavedOutputs> {
     if have != crc {
         return Err(bad(format!("checksum mismatch (CRC-32 {have}, written {crc}): the file is damaged")));
     }
-    let get = |name: &str, shape: &[usize]| -> Result<Vec<f32>> {
+    let get = |spec: OutputSpec| -> Result<Vec<f32>> {
+        let (name, shape) = (spec.name, spec.shape);
         let v = views.iter().find(|v| v.name == name).ok_or_else(|| bad(format!("tensor '{name}' is missing")))?;
         if v.shape != shape || v.dtype != Dtype::F32 {
             return Err(bad(format!("tensor '{name}' is {} {:?}, expected F32 {shape:?}", v.dtype, v.shape)));
@@ -182,9 +183,9 @@ pub fn read_output_bundle(path: &Path) -> Result<SavedOutputs> {
         Ok(v.to_f32().into_owned())
     };
     Ok(SavedOutputs {
-        trajectory: get("trajectory", &[6, 2])?,
-        trajectories: get("trajectories", &[3, 6, 2])?,
-        bev: get("bev", &[10_000, 256])?,
+        trajectory: get(TRAJECTORY)?,
+        trajectories: get(TRAJECTORIES)?,
+        bev: get(BEV)?,
         history,
         k_cmd: k_cmd as usize,
         tensors,
@@ -194,11 +195,11 @@ pub fn read_output_bundle(path: &Path) -> Result<SavedOutputs> {
 /// The tensor names [`write_output_bundle`] writes for an engine with `future_bev` and `dumps`,
 /// sorted (what a resumed run expects of a bundle it keeps).
 pub fn output_tensor_names(future_bev: bool, dumps: &[String]) -> Vec<String> {
-    let mut n: Vec<String> =
-        ["trajectory", "trajectories", "bev", "scene_tokens", "token_attention"].map(String::from).to_vec();
-    if future_bev {
-        n.push("future_bev".into());
-    }
+    let mut n: Vec<String> = OUTPUTS
+        .iter()
+        .filter(|s| s.bundle && (future_bev || !s.needs_future_bev))
+        .map(|s| s.name.to_string())
+        .collect();
     n.extend(dumps.iter().cloned());
     n.sort();
     n.dedup();
@@ -207,15 +208,11 @@ pub fn output_tensor_names(future_bev: bool, dumps: &[String]) -> Vec<String> {
 
 /// Write the output bundle of io.md §3 (plus requested dumps under their names).
 pub fn write_output_bundle(path: &Path, out: &Outputs) -> Result<()> {
-    let mut owned: Vec<(String, Vec<usize>, Vec<u8>)> = vec![
-        ("trajectory".into(), vec![6, 2], encode_f32(&out.trajectory)),
-        ("trajectories".into(), vec![3, 6, 2], encode_f32(&out.trajectories)),
-        ("bev".into(), vec![10_000, 256], encode_f32(&out.bev)),
-        ("scene_tokens".into(), vec![16, 256], encode_f32(&out.scene_tokens)),
-        ("token_attention".into(), vec![16, 10_000], encode_f32(&out.token_attention)),
-    ];
-    if let Some(f) = &out.future_bev {
-        owned.push(("future_bev".into(), vec![10_000, 256], encode_f32(f)));
+    let mut owned: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
+    for spec in OUTPUTS.iter().filter(|s| s.bundle) {
+        if let Some(v) = spec.field.and_then(|(get, _)| get(out)) {
+            owned.push((spec.name.to_string(), spec.shape.to_vec(), encode_f32(v)));
+        }
     }
     let mut names: Vec<&String> = out.dumps.keys().collect();
     names.sort();

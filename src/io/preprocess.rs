@@ -175,9 +175,9 @@ pub struct LoadedFrame {
 /// Decode and pre-process the 6 images of `scene.frames[index]`, build lidar2img for each image's
 /// own size, and return the model [`Frame`]. Errors name the frame, the camera and the file.
 ///
-/// The cameras are decoded and pre-processed on up to 6 threads (`available_parallelism`): a
-/// 1600×900 JPEG takes libjpeg-turbo ~4.5 ms and its pre-processing more, which next to a GPU
-/// frame of ~10 ms would dominate if done one camera after another. The result does not depend on
+/// The cameras are decoded and pre-processed on up to 6 threads (`available_parallelism`): six
+/// decodes and pre-processings one after another would dominate a GPU frame (the times are in
+/// docs/perf.md, "JPEG decoding"). The result does not depend on
 /// the thread count (each camera writes its own slice; the same arithmetic), and an error is the
 /// one of the first failing camera in camera order, as in a sequential loop.
 pub fn load_frame(scene: &Scene, index: usize, keep_front: bool) -> Result<LoadedFrame> {

@@ -114,7 +114,7 @@ pub fn attention(
         Binding { slot: 3, tensor: v.tensor, access: Access::Read },
         Binding { slot: 4, tensor: o, access: Access::Write },
     ];
-    if lq as u32 > g.max_workgroups_per_dim || heads as u32 > g.max_workgroups_per_dim {
+    if lq as u32 > g.target().max_workgroups_per_dim || heads as u32 > g.target().max_workgroups_per_dim {
         return Err(Error::Graph(format!("{label}: {lq} queries x {heads} heads exceed the dispatch limit")));
     }
     let workgroups = [lq as u32, heads as u32, 1];

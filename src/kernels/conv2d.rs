@@ -15,7 +15,7 @@ use crate::graph::{params, Access, Binding, Dispatch, Graph, TensorId};
 use crate::kernels::matmul::{conv1x1_into, quad_loads_fit, register_tile_code, tile_load_calls, Activation, Tiles};
 use crate::kernels::registry::{Define, KernelKey};
 use crate::kernels::tiles::uniform_rows;
-use crate::kernels::winograd::{self, WinogradTile};
+use crate::kernels::winograd;
 use crate::tensor::DType;
 
 /// `struct Params` of shaders/conv2d.wgsl.
@@ -35,141 +35,7 @@ struct Conv2dParams {
     _pad: [u32; 2],
 }
 
-/// Memory layout of a feature map.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Layout {
-    /// `[N, H, W, C]`, held in the graph as a 2-D tensor `[N·H·W, C]`.
-    Nhwc,
-    /// `[N, C, H, W]`, held in the graph with that 4-D shape.
-    Nchw,
-}
-
-/// A feature map in the graph: tensor plus its logical dimensions.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct FeatureMap {
-    pub id: TensorId,
-    pub n: usize,
-    pub h: usize,
-    pub w: usize,
-    pub c: usize,
-    pub layout: Layout,
-}
-
-impl FeatureMap {
-    /// The graph shape of a map of these dimensions and layout.
-    pub fn graph_shape(layout: Layout, n: usize, h: usize, w: usize, c: usize) -> Vec<usize> {
-        match layout {
-            Layout::Nhwc => vec![n * h * w, c],
-            Layout::Nchw => vec![n, c, h, w],
-        }
-    }
-
-    /// Wrap an existing tensor, checking that its shape matches.
-    pub fn wrap(g: &Graph, id: TensorId, layout: Layout, n: usize, h: usize, w: usize, c: usize) -> Result<Self> {
-        let want = Self::graph_shape(layout, n, h, w, c);
-        if g.shape(id) != want.as_slice() {
-            return Err(Error::Graph(format!(
-                "feature map '{}': shape {:?}, expected {want:?} for {layout:?} n={n} h={h} w={w} c={c}",
-                g.name(id),
-                g.shape(id)
-            )));
-        }
-        Ok(Self { id, n, h, w, c, layout })
-    }
-
-    /// A NCHW tensor `[N, C, H, W]` of the graph as a feature map.
-    pub fn from_nchw(g: &Graph, id: TensorId) -> Result<Self> {
-        let s = g.shape(id).to_vec();
-        if s.len() != 4 {
-            return Err(Error::Graph(format!("'{}': expected an NCHW tensor [N, C, H, W], got {s:?}", g.name(id))));
-        }
-        Self::wrap(g, id, Layout::Nchw, s[0], s[2], s[3], s[1])
-    }
-
-    pub fn numel(&self) -> usize {
-        self.n * self.h * self.w * self.c
-    }
-}
-
-/// Output size of a convolution / pooling window: ⌊(in + 2p − k)/s⌋ + 1 (bev-encoder.md §2).
-pub fn out_size(input: usize, k: usize, stride: usize, pad: usize) -> Result<usize> {
-    if stride == 0 || input + 2 * pad < k {
-        return Err(Error::Graph(format!("window {k} stride {stride} pad {pad} does not fit input size {input}")));
-    }
-    Ok((input + 2 * pad - k) / stride + 1)
-}
-
-/// Geometry and epilogue of one convolution.
-#[derive(Clone, Copy, Debug)]
-pub struct Conv2dOptions {
-    pub kh: usize,
-    pub kw: usize,
-    pub stride: usize,
-    pub pad: usize,
-    pub act: Activation,
-    /// Layout of the output (and of the residual).
-    pub output: Layout,
-    /// Override the graph's tile table (defaults: [`crate::kernels::tiles::TileTable::defaults`]).
-    pub tiles: Option<Tiles>,
-    /// Most K summed by one dispatch (default [`MAX_K_PER_DISPATCH`]); a longer K is split.
-    pub max_k_per_dispatch: usize,
-    /// Element type of the output (input, weight and residual types come from their tensors).
-    pub out_dtype: DType,
-    /// Run this 3×3 stride-1 conv by Winograd with this tile ([`crate::kernels::winograd`]); the
-    /// weight is then the transformed `[α², C_out, C_in]`. None: implicit GEMM.
-    pub winograd: Option<WinogradTile>,
-}
-
-impl Conv2dOptions {
-    /// A k×k convolution, NHWC output, no activation.
-    pub fn square(k: usize, stride: usize, pad: usize) -> Self {
-        Self {
-            kh: k,
-            kw: k,
-            stride,
-            pad,
-            act: Activation::None,
-            output: Layout::Nhwc,
-            tiles: None,
-            max_k_per_dispatch: MAX_K_PER_DISPATCH,
-            out_dtype: DType::F32,
-            winograd: None,
-        }
-    }
-
-    pub fn out_dtype(mut self, dtype: DType) -> Self {
-        self.out_dtype = dtype;
-        self
-    }
-
-    pub fn act(mut self, act: Activation) -> Self {
-        self.act = act;
-        self
-    }
-
-    pub fn output(mut self, layout: Layout) -> Self {
-        self.output = layout;
-        self
-    }
-
-    pub fn tiles(mut self, tiles: Tiles) -> Self {
-        self.tiles = Some(tiles);
-        self
-    }
-
-    pub fn winograd(mut self, tile: Option<WinogradTile>) -> Self {
-        self.winograd = tile;
-        self
-    }
-}
-
-/// Longest K one dispatch sums. On lavapipe (Mesa 22.3, LLVM 15) the 16x16-per-invocation
-/// kernel stops storing after the first output row of each invocation once a dispatch runs more
-/// than ~450 K steps (K ≳ 3600: seen at K = 4032..4608, fine at K ≤ 3456; the 4x4 tiles are not
-/// affected); ResNet's layer4 3×3 conv has K = 4608. Longer K is therefore split into chunks of at
-/// most this length that chain through the residual input: chunk i adds chunk i−1's partial sum,
-/// only the last adds the bias and applies the activation. Costs one extra M×N write + read.
-pub const MAX_K_PER_DISPATCH: usize = 2304;
+pub use crate::kernels::conv::{out_size, Conv2dOptions, FeatureMap, Layout, MAX_K_PER_DISPATCH};
 
 fn validate_tiles(t: &Tiles) -> Result<()> {
     let threads = (t.bm / t.tm.max(1)) * (t.bn / t.tn.max(1));
@@ -244,7 +110,7 @@ pub fn conv2d(
             return Err(Error::Graph(format!("{label}: {what} = {v} exceeds the u32 indexing of the kernel")));
         }
     }
-    let tiles = opts.tiles.unwrap_or_else(|| g.tiles.conv(cout, opts.kh, opts.kw));
+    let tiles = opts.tiles.unwrap_or_else(|| g.target().tiles.conv(cout, opts.kh, opts.kw));
     validate_tiles(&tiles).map_err(|e| Error::Graph(format!("{label}: {e}")))?;
 
     // A 1×1 stride-1 conv from and to NHWC is a plain GEMM of the map [M, C_in] with the weight
@@ -275,7 +141,8 @@ pub fn conv2d(
         let out = if last { y } else { g.tensor(&format!("{label} (K {kb}..{ke})"), &out_shape, DType::F32) };
         let res_dtype = prev.map_or(DType::F32, |r| g.dtype(r));
         let (row_decl, a_load) = im2col_code(&tiles, vec4_a);
-        let (acc_decl, acc_step, acc_store) = register_tile_code(&tiles, uniform_rows(g.cpu_subgroup_size, &tiles), "");
+        let (acc_decl, acc_step, acc_store) =
+            register_tile_code(&tiles, uniform_rows(g.target().cpu_subgroup_size, &tiles), "");
         let mut defines = tiles.defines();
         defines.extend([
             Define::U32("KH", opts.kh as u32),

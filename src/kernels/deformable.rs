@@ -123,7 +123,7 @@ fn dispatch(
         return Err(Error::Graph(format!("{label}: sizes exceed u32 indexing")));
     }
     let out = g.tensor(label, &[s.n, c], DType::F32);
-    let wg = wg_size(g.class);
+    let wg = wg_size(g.target().class);
     let key = KernelKey::new(
         "deformable_sampling",
         "main",

@@ -243,7 +243,7 @@ fn ew_dispatch(
 ) -> Result<()> {
     let n = numel(dims);
     let n32 = u32::try_from(n).map_err(|_| Error::Graph(format!("{label}: {n} elements exceed u32")))?;
-    let (wg, per) = launch_shape(g.class);
+    let (wg, per) = launch_shape(g.target().class);
     let shape = pad4(dims, 1, label)?;
     let sa4 = pad4(sa, 0, label)?;
     let sb4 = pad4(sb, 0, label)?;

@@ -292,8 +292,10 @@ fn matmul_into(
             return Err(Error::Graph(format!("{label}: bias shape {shape:?} ({dtype:?}), expected [{n}] f32")));
         }
     }
-    let tiles =
-        opts.tiles.or_else(|| crate::kernels::tiles::small_m_tiles(g.class, m)).unwrap_or_else(|| g.tiles.matmul(n, k));
+    let tiles = opts
+        .tiles
+        .or_else(|| crate::kernels::tiles::small_m_tiles(g.target().class, m))
+        .unwrap_or_else(|| g.target().tiles.matmul(n, k));
     tiles.validate()?;
     let mut defines = tiles.defines();
     // vec4 tile loads along k: K % 4 == 0 keeps every quad (and every batch base) 4-aligned, and
@@ -315,7 +317,8 @@ fn matmul_into(
         Define::Type("C_T", g.dtype(c)),
     ]);
     let key = KernelKey::new("matmul", "main", defines);
-    let (decl, step, store) = register_tile_code(&tiles, uniform_rows(g.cpu_subgroup_size, &tiles), "c_base, ");
+    let (decl, step, store) =
+        register_tile_code(&tiles, uniform_rows(g.target().cpu_subgroup_size, &tiles), "c_base, ");
     let loads = tile_load_calls(&tiles, tiles.bm, vec4_a, "load_a_elem", "row0, k0, a_base")
         + &tile_load_calls(&tiles, tiles.bn, vec4_b, "load_b_elem", "col0, k0, b_base");
     let key = key

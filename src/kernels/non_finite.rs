@@ -28,7 +28,7 @@ pub fn count_non_finite(g: &mut Graph, label: &str, tensors: &[TensorId]) -> Res
         return Err(Error::Graph(format!("{label}: no tensors to check")));
     }
     let counts = g.tensor(label, &[tensors.len()], DType::U32);
-    let wg = reduce_wg(g.class);
+    let wg = reduce_wg(g.target().class);
     for (slot, &x) in tensors.iter().enumerate() {
         let name = g.name(x).to_string();
         let f16 = match g.dtype(x) {

@@ -83,7 +83,7 @@ pub fn layer_norm(
     let y = g.tensor(label, &g.shape(x).to_vec(), DType::F32);
     check_vec(g, label, "gamma", gamma, c)?;
     check_vec(g, label, "beta", beta, c)?;
-    let wg = if g.class == AdapterClass::Cpu { 8 } else { reduce_wg(g.class) };
+    let wg = if g.target().class == AdapterClass::Cpu { 8 } else { reduce_wg(g.target().class) };
     let key = KernelKey::new(
         "layer_norm",
         "main",
@@ -193,7 +193,7 @@ fn group_norm_dispatches(
     eps: f32,
     y: TensorId,
 ) -> Result<()> {
-    let (wg, per) = launch_shape(g.class);
+    let (wg, per) = launch_shape(g.target().class);
     let n = rows * c;
     let n_a = rows * ca;
     let chunk = (wg * per) as usize;

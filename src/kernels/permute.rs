@@ -133,13 +133,13 @@ pub fn permute_into(
             true
         }
     };
-    let (wg, per) = launch_shape(g.class);
+    let (wg, per) = launch_shape(g.target().class);
     let shape4 = pad4(&dims, 1, label)?;
     let st4 = pad4(st, 0, label)?;
     let (entry, workgroups, rows, cols) = match (tiled, transpose) {
         (true, Some((b, r, c))) => {
             let wgs = [(r as u32).div_ceil(TILE), (c as u32).div_ceil(TILE), b as u32];
-            if wgs.iter().any(|&w| w > g.max_workgroups_per_dim) {
+            if wgs.iter().any(|&w| w > g.target().max_workgroups_per_dim) {
                 return Err(Error::Graph(format!("{label}: transpose grid {wgs:?} too large")));
             }
             ("tile", wgs, r, c)

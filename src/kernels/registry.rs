@@ -327,8 +327,8 @@ impl KernelRegistry {
 
     /// Compile every pipeline of `keys` that is not compiled yet, on
     /// [`compile_threads`](Self::compile_threads) threads. Pipeline creation is CPU work in the
-    /// driver (lavapipe JIT-compiles each one with LLVM, 0.1–1.4 s), so a plan's first compile
-    /// scales with the cores. An error is the one [`get`](Self::get) gives for the first failing
+    /// driver (lavapipe JIT-compiles each one with LLVM; times in docs/perf.md, session 7), so a
+    /// plan's first compile scales with the cores. An error is the one [`get`](Self::get) gives for the first failing
     /// key in `keys`' order, so a failure reads the same as when the keys are compiled one by one;
     /// a worker that panics (a driver bug) is an [`Error::WorkerPanic`].
     pub fn precompile<'k>(&self, ctx: &GpuContext, keys: impl IntoIterator<Item = &'k KernelKey>) -> Result<()> {

@@ -78,7 +78,7 @@ pub fn softmax_into(
         SoftmaxVariant::WorkgroupPerRow => false,
         SoftmaxVariant::ThreadPerRow => true,
     };
-    let wg = if per_thread { 64 } else { reduce_wg(g.class) };
+    let wg = if per_thread { 64 } else { reduce_wg(g.target().class) };
     let (entry, groups) = if per_thread { ("row_thread", (rows as u32).div_ceil(wg)) } else { ("row_wg", rows as u32) };
     let key = KernelKey::new("softmax", entry, vec![Define::U32("WG", wg)]);
     let params = params(&SoftmaxParams { rows: rows as u32, len: len as u32, scale, _pad0: 0 });

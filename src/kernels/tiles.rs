@@ -1,11 +1,15 @@
 //! Tile shapes of the register-tiled kernels (matmul, conv2d, the Winograd GEMM), their shape
 //! classes, and every default tile in one table ([`TileTable::defaults`]). A leaf module: it
-//! imports nothing of the crate but the adapter class (tests/kernel_modules.rs checks that), so
-//! the graph, the kernels and the tuner can all depend on it without a circle.
+//! imports nothing of the crate but the device (`kernels::import_tests` checks that), so the
+//! graph, the kernels and the tuner can all depend on it without a circle. [`Target`] bundles
+//! what the kernels need to know of the device they build for; a graph carries one without
+//! looking inside.
 
 use serde::{Deserialize, Serialize};
 
-use crate::device::AdapterClass;
+use std::sync::Arc;
+
+use crate::device::{AdapterClass, GpuContext};
 
 /// Tile configuration: workgroup tile BM x BN, K step BK, per-invocation block TM x TN.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -241,5 +245,41 @@ impl TileTable {
         let m = MatmulClass::ALL.iter().map(|c| (c.name().to_string(), self.matmul[c.index()].to_string()));
         let c = ConvClass::ALL.iter().map(|c| (c.name().to_string(), self.conv[c.index()].to_string()));
         m.chain(c).collect()
+    }
+}
+
+/// What the kernels build for: the adapter class (workgroup shapes), the tiles per shape class,
+/// f16 support, the dispatch limit and the CPU subgroup size. Every [`crate::graph::Graph`] carries
+/// one; only the kernels read it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Target {
+    /// Adapter class, so that kernels pick the tile shapes of the hardware they will run on.
+    pub class: AdapterClass,
+    /// Tiles per shape class of the matmul and conv kernels (the class defaults unless the engine
+    /// sets a tuned table).
+    pub tiles: Arc<TileTable>,
+    /// Whether f16 kernels may be used.
+    pub shader_f16: bool,
+    pub max_workgroups_per_dim: u32,
+    /// [`crate::device::Capabilities::fixed_subgroup_size`], on CPU adapters only (see
+    /// [`uniform_rows`]).
+    pub cpu_subgroup_size: Option<u32>,
+}
+
+impl Target {
+    /// The device's target with the class's default tiles.
+    pub fn for_device(ctx: &GpuContext) -> Self {
+        Self {
+            class: ctx.class,
+            tiles: Arc::new(TileTable::defaults(ctx.class)),
+            shader_f16: ctx.caps.shader_f16,
+            max_workgroups_per_dim: ctx.caps.max_compute_workgroups_per_dimension,
+            // The CPU class on a CPU device only: forcing the class on a GPU does not make its
+            // subgroups SIMD vectors of consecutive invocations.
+            cpu_subgroup_size: ctx
+                .caps
+                .fixed_subgroup_size
+                .filter(|_| ctx.class == AdapterClass::Cpu && ctx.is_software()),
+        }
     }
 }

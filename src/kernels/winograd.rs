@@ -24,7 +24,8 @@ use std::fmt::Write as _;
 use crate::device::AdapterClass;
 use crate::error::{Error, Result};
 use crate::graph::{self, params, Access, Binding, Dispatch, Graph, TensorId};
-use crate::kernels::conv2d::{out_size, Conv2dOptions, FeatureMap, Layout};
+use crate::kernels::conv::{out_size, Conv2dOptions, FeatureMap, Layout};
+pub use crate::kernels::conv::{ConvAlgo, WinogradTile};
 use crate::kernels::matmul::{matmul, Activation, BLayout, MatmulOptions};
 use crate::kernels::registry::{Define, KernelKey};
 use crate::tensor::DType;
@@ -54,15 +55,6 @@ struct WinogradOutputParams {
     tiles_w: u32,
     tiles: u32,
     _pad0: u32,
-}
-
-/// Output tile size of a Winograd F(m×m, 3×3) convolution.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum WinogradTile {
-    /// F(2×2, 3×3): 4×4 input tiles, 16 GEMMs, 2.25× fewer multiplications.
-    F2,
-    /// F(4×4, 3×3): 6×6 input tiles, 36 GEMMs, 4× fewer multiplications.
-    F4,
 }
 
 /// A small dense matrix of transform coefficients, row-major.
@@ -127,31 +119,6 @@ const AT4: [f64; 24] = [
 ];
 
 impl WinogradTile {
-    /// Output tile side m.
-    pub fn m(self) -> usize {
-        match self {
-            WinogradTile::F2 => 2,
-            WinogradTile::F4 => 4,
-        }
-    }
-
-    /// Input tile side α = m + 2.
-    pub fn alpha(self) -> usize {
-        self.m() + 2
-    }
-
-    /// Transformed positions per tile (α²): the GEMM batch.
-    pub fn positions(self) -> usize {
-        self.alpha() * self.alpha()
-    }
-
-    pub fn name(self) -> &'static str {
-        match self {
-            WinogradTile::F2 => "F(2x2,3x3)",
-            WinogradTile::F4 => "F(4x4,3x3)",
-        }
-    }
-
     /// Bᵀ (α × α).
     fn bt(self) -> Mat {
         match self {
@@ -173,66 +140,6 @@ impl WinogradTile {
         match self {
             WinogradTile::F2 => Mat { rows: 2, cols: 4, v: &AT2 },
             WinogradTile::F4 => Mat { rows: 4, cols: 6, v: &AT4 },
-        }
-    }
-}
-
-/// How the engine runs its 3×3 stride-1 convolutions (`--conv-algo`, `EngineOptions::conv_algo`).
-/// Every other conv (stride 2, 1×1, the stem's 7×7) is an implicit GEMM whatever the choice.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash)]
-pub enum ConvAlgo {
-    /// The measured default per layer ([`ConvAlgo::winograd_tile`]).
-    #[default]
-    Auto,
-    /// Implicit GEMM everywhere (the pre-Winograd engine).
-    ImplicitGemm,
-    /// Winograd with this tile wherever it applies.
-    Winograd(WinogradTile),
-}
-
-impl ConvAlgo {
-    /// The Winograd tile a conv runs with under this choice, None for the implicit GEMM. Winograd
-    /// applies to 3×3 stride-1 convs whose C_in and C_out are multiples of 4 (vec4 transforms).
-    /// `Auto` is what measured fastest on lavapipe at the model's shapes (docs/perf.md): F(4×4)
-    /// for every such conv. GPUs get the same choice (not measured on one).
-    pub fn winograd_tile(self, k: usize, stride: usize, cin: usize, cout: usize) -> Option<WinogradTile> {
-        if k != 3 || stride != 1 || cin % 4 != 0 || cout % 4 != 0 {
-            return None;
-        }
-        match self {
-            ConvAlgo::Auto => Some(WinogradTile::F4),
-            ConvAlgo::ImplicitGemm => None,
-            ConvAlgo::Winograd(t) => Some(t),
-        }
-    }
-
-    pub fn name(self) -> &'static str {
-        match self {
-            ConvAlgo::Auto => "auto",
-            ConvAlgo::ImplicitGemm => "implicit-gemm",
-            ConvAlgo::Winograd(WinogradTile::F2) => "winograd-f2",
-            ConvAlgo::Winograd(WinogradTile::F4) => "winograd-f4",
-        }
-    }
-}
-
-impl std::fmt::Display for ConvAlgo {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
-    }
-}
-
-impl std::str::FromStr for ConvAlgo {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        match s.trim().to_ascii_lowercase().as_str() {
-            "auto" => Ok(ConvAlgo::Auto),
-            "implicit-gemm" | "gemm" => Ok(ConvAlgo::ImplicitGemm),
-            "winograd" | "winograd-f4" => Ok(ConvAlgo::Winograd(WinogradTile::F4)),
-            "winograd-f2" => Ok(ConvAlgo::Winograd(WinogradTile::F2)),
-            _ => Err(format!(
-                "unknown conv algorithm '{s}' (auto, implicit-gemm, winograd-f2, winograd-f4; winograd = winograd-f4)"
-            )),
         }
     }
 }
@@ -434,7 +341,7 @@ pub fn conv3x3(
         WinogradTile::F4 => DType::F32,
     };
     let (flops_in, _, flops_out) = winograd_flops(tile, tiles, x.c, cout);
-    let wg = transform_wg(g.class);
+    let wg = transform_wg(g.target().class);
     let size = |g: &Graph, t: TensorId| g.dtype(t).size();
 
     // 1. V = Bᵀ·d·B
@@ -469,7 +376,7 @@ pub fn conv3x3(
     )?;
 
     // 2. M[ξ] = V[ξ]·U[ξ]ᵀ, batched over ξ; the conv k×k class's tiles.
-    let gemm_tiles = opts.tiles.unwrap_or_else(|| g.tiles.conv(cout, 3, 3));
+    let gemm_tiles = opts.tiles.unwrap_or_else(|| g.target().tiles.conv(cout, 3, 3));
     let mm_opts =
         MatmulOptions { b_layout: BLayout::NK, act: Activation::None, tiles: Some(gemm_tiles), out_dtype: inter };
     let mm = matmul(g, &format!("{label} (winograd gemm)"), v, u, None, None, mm_opts)?;

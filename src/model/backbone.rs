@@ -20,8 +20,6 @@
 //! [`backbone_reference`] is an independent CPU reference (NCHW, original weight layout, BN
 //! applied unfolded in f64) for small inputs.
 
-use std::borrow::Cow;
-
 use crate::device::GpuContext;
 use crate::error::{Error, Result};
 use crate::graph::{Graph, TensorId};
@@ -29,7 +27,8 @@ use crate::kernels::conv2d::{conv2d, relayout_oihw_to_ohwi, Conv2dOptions, Featu
 use crate::kernels::matmul::Activation;
 use crate::kernels::pool::max_pool2d;
 use crate::kernels::winograd::{transform_weights, ConvAlgo, WinogradTile};
-use crate::model::Precision;
+use crate::model::vars::Vars;
+use crate::model::{Precision, StageOptions};
 use crate::tensor::{DType, GpuTensor};
 use crate::weights::Weights;
 
@@ -78,48 +77,25 @@ pub struct BackboneWeights {
     pub precision: Precision,
 }
 
-fn tensor<'a>(w: &'a Weights, name: &str, shape: &[usize]) -> Result<Cow<'a, [f32]>> {
-    let v = w.get(name).map_err(|e| {
-        Error::InvalidArgument(format!("backbone weights: {e} (the image backbone/neck needs key '{name}')"))
-    })?;
-    if v.shape != shape {
-        return Err(Error::InvalidArgument(format!(
-            "backbone weights: '{name}' has shape {:?}, expected {shape:?}",
-            v.shape
-        )));
-    }
-    let data = v.to_f32();
-    if data.len() != shape.iter().product::<usize>() {
-        return Err(Error::InvalidArgument(format!(
-            "backbone weights: '{name}' has dtype {:?}, expected a float type",
-            v.dtype
-        )));
-    }
-    Ok(data)
-}
+/// Who needs the keys, for the errors of [`Vars`].
+const STAGE: &str = "the image backbone/neck";
 
-/// Read conv `conv_key` ([C_out, C_in, k, k]) and BatchNorm `bn_prefix` and fold them (f64):
+/// Read conv `conv` (`conv.weight` [C_out, C_in, k, k]) and BatchNorm `bn` and fold them (f64):
 /// returns the weight re-laid out as `[C_out, k, k, C_in]` and the bias `[C_out]`.
-pub fn fold_conv_bn(
-    w: &Weights,
-    conv_key: &str,
-    bn_prefix: &str,
-    cout: usize,
-    cin: usize,
-    k: usize,
-) -> Result<(Vec<f32>, Vec<f32>)> {
-    let wt = tensor(w, conv_key, &[cout, cin, k, k])?;
-    let gamma = tensor(w, &format!("{bn_prefix}.weight"), &[cout])?;
-    let beta = tensor(w, &format!("{bn_prefix}.bias"), &[cout])?;
-    let mean = tensor(w, &format!("{bn_prefix}.running_mean"), &[cout])?;
-    let var = tensor(w, &format!("{bn_prefix}.running_var"), &[cout])?;
+pub fn fold_conv_bn(conv: &Vars, bn: &Vars, cout: usize, cin: usize, k: usize) -> Result<(Vec<f32>, Vec<f32>)> {
+    let wt = conv.get(&[cout, cin, k, k], "weight")?;
+    let gamma = bn.get(&[cout], "weight")?;
+    let beta = bn.get(&[cout], "bias")?;
+    let mean = bn.get(&[cout], "running_mean")?;
+    let var = bn.get(&[cout], "running_var")?;
     let per = cin * k * k;
     let mut scaled = vec![0f32; wt.len()];
     let mut bias = vec![0f32; cout];
     for o in 0..cout {
         if !(var[o] as f64 + BN_EPS > 0.0) {
             return Err(Error::InvalidArgument(format!(
-                "backbone weights: '{bn_prefix}.running_var'[{o}] = {} makes σ² + eps non-positive",
+                "backbone weights: '{}'[{o}] = {} makes σ² + eps non-positive",
+                bn.key("running_var"),
                 var[o]
             )));
         }
@@ -166,51 +142,34 @@ fn upload(
 #[allow(clippy::too_many_arguments)]
 fn conv_bn(
     dest: Dest,
-    w: &Weights,
-    conv_key: &str,
-    bn_prefix: &str,
+    conv: &Vars,
+    bn: &Vars,
     cout: usize,
     cin: usize,
     k: usize,
     stride: usize,
     pad: usize,
 ) -> Result<ConvWeights> {
-    let (wt, b) = fold_conv_bn(w, conv_key, bn_prefix, cout, cin, k)?;
-    let name = conv_key.trim_end_matches(".weight");
-    upload(dest, name, wt, b, cout, cin, k, stride, pad)
+    let (wt, b) = fold_conv_bn(conv, bn, cout, cin, k)?;
+    upload(dest, conv.prefix(), wt, b, cout, cin, k, stride, pad)
 }
 
-fn conv_bias(
-    dest: Dest,
-    w: &Weights,
-    prefix: &str,
-    cout: usize,
-    cin: usize,
-    k: usize,
-    pad: usize,
-) -> Result<ConvWeights> {
-    let wt = tensor(w, &format!("{prefix}.weight"), &[cout, cin, k, k])?;
-    let b = tensor(w, &format!("{prefix}.bias"), &[cout])?.into_owned();
-    upload(dest, prefix, relayout_oihw_to_ohwi(&wt, cout, cin, k, k), b, cout, cin, k, 1, pad)
+fn conv_bias(dest: Dest, v: &Vars, cout: usize, cin: usize, k: usize, pad: usize) -> Result<ConvWeights> {
+    let wt = v.get(&[cout, cin, k, k], "weight")?;
+    let b = v.get_vec(&[cout], "bias")?;
+    upload(dest, v.prefix(), relayout_oihw_to_ohwi(&wt, cout, cin, k, k), b, cout, cin, k, 1, pad)
 }
 
 impl BackboneWeights {
-    /// Fold and upload `img_backbone.*` and `img_neck.*` (original key names, bev-encoder.md §11.1–2).
-    pub fn load(ctx: &GpuContext, w: &Weights) -> Result<Self> {
-        Self::load_as(ctx, w, Precision::F32)
-    }
-
-    /// [`BackboneWeights::load`] with the folded weights stored in `precision`'s weight type (the
-    /// BN fold itself is f64 either way; biases stay f32).
-    pub fn load_as(ctx: &GpuContext, w: &Weights, precision: Precision) -> Result<Self> {
-        Self::load_with(ctx, w, precision, ConvAlgo::default())
-    }
-
-    /// [`BackboneWeights::load_as`] with the 3×3 stride-1 convs' algorithm: their weights are
-    /// stored Winograd-transformed (after the BN fold, in f64) where `algo` picks Winograd.
-    pub fn load_with(ctx: &GpuContext, w: &Weights, precision: Precision, algo: ConvAlgo) -> Result<Self> {
-        let dest = Dest { ctx, dtype: precision.weight_dtype(), algo };
-        let stem = conv_bn(dest, w, "img_backbone.conv1.weight", "img_backbone.bn1", 64, 3, 7, 2, 3)?;
+    /// Fold and upload `img_backbone.*` and `img_neck.*` (original key names, bev-encoder.md §11.1–2),
+    /// the folded weights stored in `opts.precision`'s weight type (the BN fold itself is f64
+    /// either way; biases stay f32), the 3×3 stride-1 convs' weights Winograd-transformed (after
+    /// the fold, in f64) where `opts.conv_algo` picks Winograd.
+    pub fn load(ctx: &GpuContext, w: &Weights, opts: &StageOptions) -> Result<Self> {
+        let dest = Dest { ctx, dtype: opts.precision.weight_dtype(), algo: opts.conv_algo };
+        let root = Vars::root(w, STAGE);
+        let bb = root.pp("img_backbone");
+        let stem = conv_bn(dest, &bb.pp("conv1"), &bb.pp("bn1"), 64, 3, 7, 2, 3)?;
         let mut layers = Vec::with_capacity(4);
         let mut cin = 64;
         for s in 0..4 {
@@ -218,25 +177,13 @@ impl BackboneWeights {
             let stride = if s == 0 { 1 } else { 2 };
             let mut blocks = Vec::with_capacity(STAGE_BLOCKS[s]);
             for b in 0..STAGE_BLOCKS[s] {
-                let p = format!("img_backbone.layer{}.{b}", s + 1);
+                let p = bb.pp(format!("layer{}.{b}", s + 1));
                 let st = if b == 0 { stride } else { 1 };
-                let conv1 = conv_bn(dest, w, &format!("{p}.conv1.weight"), &format!("{p}.bn1"), planes, cin, 1, 1, 0)?;
-                let conv2 =
-                    conv_bn(dest, w, &format!("{p}.conv2.weight"), &format!("{p}.bn2"), planes, planes, 3, st, 1)?;
-                let conv3 =
-                    conv_bn(dest, w, &format!("{p}.conv3.weight"), &format!("{p}.bn3"), planes * 4, planes, 1, 1, 0)?;
+                let conv1 = conv_bn(dest, &p.pp("conv1"), &p.pp("bn1"), planes, cin, 1, 1, 0)?;
+                let conv2 = conv_bn(dest, &p.pp("conv2"), &p.pp("bn2"), planes, planes, 3, st, 1)?;
+                let conv3 = conv_bn(dest, &p.pp("conv3"), &p.pp("bn3"), planes * 4, planes, 1, 1, 0)?;
                 let downsample = if b == 0 {
-                    Some(conv_bn(
-                        dest,
-                        w,
-                        &format!("{p}.downsample.0.weight"),
-                        &format!("{p}.downsample.1"),
-                        planes * 4,
-                        cin,
-                        1,
-                        st,
-                        0,
-                    )?)
+                    Some(conv_bn(dest, &p.pp("downsample.0"), &p.pp("downsample.1"), planes * 4, cin, 1, st, 0)?)
                 } else {
                     None
                 };
@@ -245,10 +192,31 @@ impl BackboneWeights {
             }
             layers.push(blocks);
         }
-        let lateral = conv_bias(dest, w, "img_neck.lateral_convs.0.conv", FPN_CHANNELS, 2048, 1, 0)?;
-        let fpn = conv_bias(dest, w, "img_neck.fpn_convs.0.conv", FPN_CHANNELS, FPN_CHANNELS, 3, 1)?;
-        Ok(Self { stem, layers, lateral, fpn, precision })
+        let neck = root.pp("img_neck");
+        let lateral = conv_bias(dest, &neck.pp("lateral_convs.0.conv"), FPN_CHANNELS, 2048, 1, 0)?;
+        let fpn = conv_bias(dest, &neck.pp("fpn_convs.0.conv"), FPN_CHANNELS, FPN_CHANNELS, 3, 1)?;
+        Ok(Self { stem, layers, lateral, fpn, precision: opts.precision })
     }
+
+    /// Add the backbone + FPN to `g`. `img_nchw` is `[N, 3, H, W]` f32 (any N, H, W with
+    /// H, W ≥ 1). Returns `img_feats`, NCHW `[N, 256, H5, W5]` f32 (the tensor is named
+    /// "img_feats"). Stages: "backbone.stem", "backbone.layer1".."backbone.layer4", "fpn".
+    pub fn build(&self, g: &mut Graph, img_nchw: TensorId) -> Result<BackboneOutputs> {
+        let c5 = build_resnet(g, self, img_nchw, 4)?;
+        g.set_stage("fpn");
+        let fd = self.precision.feature_dtype();
+        let lat = add_conv(g, "fpn.lateral", c5, &self.lateral, None, Activation::None, Layout::Nhwc, fd)?;
+        // img_feats stays f32: it is small (6×256×12×20) and feeds the f32 encoder (SCA values).
+        let out = add_conv(g, "img_feats", lat, &self.fpn, None, Activation::None, Layout::Nchw, DType::F32)?;
+        Ok(BackboneOutputs { img_feats: out.id })
+    }
+}
+
+/// What [`BackboneWeights::build`] adds to the graph.
+#[derive(Clone, Copy, Debug)]
+pub struct BackboneOutputs {
+    /// The FPN output P, NCHW `[N, 256, H5, W5]` f32.
+    pub img_feats: TensorId,
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -270,19 +238,6 @@ fn add_conv(
     let opts =
         Conv2dOptions::square(c.k, c.stride, c.pad).act(act).output(output).out_dtype(out_dtype).winograd(c.winograd);
     conv2d(g, label, x, w, Some(b), residual, opts)
-}
-
-/// Add the backbone + FPN to `g`. `img_nchw` is `[N, 3, H, W]` f32 (any N, H, W with
-/// H, W ≥ 1). Returns `img_feats`, NCHW `[N, 256, H5, W5]` f32 (the tensor is named "img_feats").
-/// Stages: "backbone.stem", "backbone.layer1".."backbone.layer4", "fpn".
-pub fn build_backbone(g: &mut Graph, w: &BackboneWeights, img_nchw: TensorId) -> Result<TensorId> {
-    let c5 = build_resnet(g, w, img_nchw, 4)?;
-    g.set_stage("fpn");
-    let fd = w.precision.feature_dtype();
-    let lat = add_conv(g, "fpn.lateral", c5, &w.lateral, None, Activation::None, Layout::Nhwc, fd)?;
-    // img_feats stays f32: it is small (6×256×12×20) and feeds the f32 encoder (SCA values).
-    let out = add_conv(g, "img_feats", lat, &w.fpn, None, Activation::None, Layout::Nchw, DType::F32)?;
-    Ok(out.id)
 }
 
 /// The ResNet part only, up to and including stage `stages` (0: stem + max-pool, 4: C5).
@@ -368,7 +323,7 @@ fn ref_conv(x: &RefMap, wt: &[f32], cout: usize, k: usize, stride: usize, pad: u
 fn ref_conv_bn(
     w: &Weights,
     x: &RefMap,
-    conv_key: &str,
+    conv: &str,
     bn: &str,
     cout: usize,
     k: usize,
@@ -377,11 +332,12 @@ fn ref_conv_bn(
     residual: Option<&RefMap>,
     relu: bool,
 ) -> Result<RefMap> {
-    let wt = tensor(w, conv_key, &[cout, x.c, k, k])?;
-    let gamma = tensor(w, &format!("{bn}.weight"), &[cout])?;
-    let beta = tensor(w, &format!("{bn}.bias"), &[cout])?;
-    let mean = tensor(w, &format!("{bn}.running_mean"), &[cout])?;
-    let var = tensor(w, &format!("{bn}.running_var"), &[cout])?;
+    let (conv, bn) = (Vars::root(w, STAGE).pp(conv), Vars::root(w, STAGE).pp(bn));
+    let wt = conv.get(&[cout, x.c, k, k], "weight")?;
+    let gamma = bn.get(&[cout], "weight")?;
+    let beta = bn.get(&[cout], "bias")?;
+    let mean = bn.get(&[cout], "running_mean")?;
+    let var = bn.get(&[cout], "running_var")?;
     let (acc, ho, wo) = ref_conv(x, &wt, cout, k, stride, pad);
     let hw = ho * wo;
     let mut v = vec![0f32; acc.len()];
@@ -400,8 +356,9 @@ fn ref_conv_bn(
 }
 
 fn ref_conv_bias(w: &Weights, x: &RefMap, prefix: &str, cout: usize, k: usize, pad: usize) -> Result<RefMap> {
-    let wt = tensor(w, &format!("{prefix}.weight"), &[cout, x.c, k, k])?;
-    let bias = tensor(w, &format!("{prefix}.bias"), &[cout])?;
+    let v = Vars::root(w, STAGE).pp(prefix);
+    let wt = v.get(&[cout, x.c, k, k], "weight")?;
+    let bias = v.get(&[cout], "bias")?;
     let (acc, ho, wo) = ref_conv(x, &wt, cout, k, 1, pad);
     let hw = ho * wo;
     let v = acc.iter().enumerate().map(|(i, &a)| (a + bias[(i / hw) % cout] as f64) as f32).collect();
@@ -466,7 +423,7 @@ fn resnet_reference_map(w: &Weights, img: &[f32], n: usize, h: usize, wd: usize,
         )));
     }
     let x = RefMap { n, c: 3, h, w: wd, v: img.to_vec() };
-    let x = ref_conv_bn(w, &x, "img_backbone.conv1.weight", "img_backbone.bn1", 64, 7, 2, 3, None, true)?;
+    let x = ref_conv_bn(w, &x, "img_backbone.conv1", "img_backbone.bn1", 64, 7, 2, 3, None, true)?;
     let mut x = ref_max_pool(&x);
     for s in 0..stages.min(4) {
         let planes = STAGE_PLANES[s];
@@ -477,7 +434,7 @@ fn resnet_reference_map(w: &Weights, img: &[f32], n: usize, h: usize, wd: usize,
                 Some(ref_conv_bn(
                     w,
                     &x,
-                    &format!("{p}.downsample.0.weight"),
+                    &format!("{p}.downsample.0"),
                     &format!("{p}.downsample.1"),
                     planes * 4,
                     1,
@@ -489,23 +446,11 @@ fn resnet_reference_map(w: &Weights, img: &[f32], n: usize, h: usize, wd: usize,
             } else {
                 None
             };
-            let y1 =
-                ref_conv_bn(w, &x, &format!("{p}.conv1.weight"), &format!("{p}.bn1"), planes, 1, 1, 0, None, true)?;
-            let y2 =
-                ref_conv_bn(w, &y1, &format!("{p}.conv2.weight"), &format!("{p}.bn2"), planes, 3, st, 1, None, true)?;
+            let y1 = ref_conv_bn(w, &x, &format!("{p}.conv1"), &format!("{p}.bn1"), planes, 1, 1, 0, None, true)?;
+            let y2 = ref_conv_bn(w, &y1, &format!("{p}.conv2"), &format!("{p}.bn2"), planes, 3, st, 1, None, true)?;
             let res = shortcut.as_ref().unwrap_or(&x);
-            let y3 = ref_conv_bn(
-                w,
-                &y2,
-                &format!("{p}.conv3.weight"),
-                &format!("{p}.bn3"),
-                planes * 4,
-                1,
-                1,
-                0,
-                Some(res),
-                true,
-            )?;
+            let y3 =
+                ref_conv_bn(w, &y2, &format!("{p}.conv3"), &format!("{p}.bn3"), planes * 4, 1, 1, 0, Some(res), true)?;
             x = y3;
         }
     }

@@ -22,8 +22,6 @@
 //! lidar2img and the modified can_bus (see [`crate::model::geometry`],
 //! [`crate::model::scene_state`]).
 
-use std::borrow::Cow;
-
 use crate::device::GpuContext;
 use crate::error::{Error, Result};
 use crate::graph::{Graph, TensorId};
@@ -33,7 +31,8 @@ use crate::kernels::matmul::{linear, linear_residual, Activation};
 use crate::kernels::norm::layer_norm;
 use crate::kernels::permute::permute;
 use crate::model::geometry::{self, CameraGeometry, BEV_H, BEV_W, NUM_ANCHORS, NUM_CAMS, NUM_QUERIES};
-use crate::model::Precision;
+use crate::model::vars::Vars;
+use crate::model::StageOptions;
 use crate::tensor::{DType, GpuTensor};
 use crate::weights::Weights;
 
@@ -61,8 +60,6 @@ pub const INPUT_HIT: &str = "encoder.hit";
 pub const INPUT_COUNT: &str = "encoder.count";
 /// All per-frame host inputs of the encoder graph.
 pub const INPUT_NAMES: [&str; 5] = [INPUT_CAN_BUS, INPUT_REF_2D, INPUT_REF_CAM, INPUT_HIT, INPUT_COUNT];
-
-const T: &str = "pts_bbox_head.transformer";
 
 /// One encoder layer's weights (original keys, some stacked/split at load).
 #[derive(Clone, Debug)]
@@ -110,41 +107,11 @@ pub struct EncoderWeights {
     pub layers: Vec<EncoderLayerWeights>,
 }
 
-fn get<'a>(w: &'a Weights, name: &str, shape: &[usize]) -> Result<Cow<'a, [f32]>> {
-    let v = w
-        .get(name)
-        .map_err(|e| Error::InvalidArgument(format!("encoder weights: {e} (the BEV encoder needs key '{name}')")))?;
-    if v.shape != shape {
-        return Err(Error::InvalidArgument(format!(
-            "encoder weights: '{name}' has shape {:?}, expected {shape:?}",
-            v.shape
-        )));
-    }
-    let d = v.to_f32();
-    if d.len() != shape.iter().product::<usize>() {
-        return Err(Error::InvalidArgument(format!(
-            "encoder weights: '{name}' has dtype {:?}, expected a float type",
-            v.dtype
-        )));
-    }
-    Ok(d)
-}
+/// Who needs the keys, for the errors of [`Vars`].
+const STAGE: &str = "the BEV encoder";
 
-fn up(ctx: &GpuContext, name: &str, shape: &[usize], data: &[f32]) -> Result<GpuTensor> {
-    up_as(ctx, name, shape, data, DType::F32)
-}
-
-fn up_as(ctx: &GpuContext, name: &str, shape: &[usize], data: &[f32], dtype: DType) -> Result<GpuTensor> {
-    GpuTensor::from_f32(ctx, name, shape, data, dtype)
-}
-
-fn load_key(ctx: &GpuContext, w: &Weights, name: &str, shape: &[usize]) -> Result<GpuTensor> {
-    load_key_as(ctx, w, name, shape, DType::F32)
-}
-
-fn load_key_as(ctx: &GpuContext, w: &Weights, name: &str, shape: &[usize], dtype: DType) -> Result<GpuTensor> {
-    let d = get(w, name, shape)?;
-    up_as(ctx, name, shape, &d, dtype)
+fn up(ctx: &GpuContext, label: &str, shape: &[usize], data: &[f32], dtype: DType) -> Result<GpuTensor> {
+    GpuTensor::from_f32(ctx, label, shape, data, dtype)
 }
 
 /// The columns [c0, c0 + n) of a row-major [rows, cols] matrix.
@@ -155,82 +122,77 @@ fn columns(m: &[f32], rows: usize, cols: usize, c0: usize, n: usize) -> Vec<f32>
 impl EncoderWeights {
     /// Read and upload `pts_bbox_head.bev_embedding`, `positional_encoding.*`,
     /// `transformer.{level_embeds, cams_embeds, can_bus_mlp.*}` and the 78
-    /// `transformer.encoder.layers.{l}.*` keys (bev-encoder.md §11.3–§11.5).
-    pub fn load(ctx: &GpuContext, w: &Weights) -> Result<Self> {
-        Self::load_as(ctx, w, Precision::F32)
-    }
-
-    /// [`EncoderWeights::load`] with the linear weight matrices stored in `precision`'s weight
-    /// type. Biases, norms, embeddings and positional tables stay f32 (they join the f32
-    /// activations directly).
-    pub fn load_as(ctx: &GpuContext, w: &Weights, precision: Precision) -> Result<Self> {
-        let wd = precision.weight_dtype();
-        let load_matrix = |name: &str, shape: &[usize]| load_key_as(ctx, w, name, shape, wd);
-        let bev_embedding = load_key(ctx, w, "pts_bbox_head.bev_embedding.weight", &[NUM_QUERIES, EMBED])?;
-        let row = get(w, "pts_bbox_head.positional_encoding.row_embed.weight", &[BEV_H, EMBED / 2])?;
-        let col = get(w, "pts_bbox_head.positional_encoding.col_embed.weight", &[BEV_W, EMBED / 2])?;
-        let pos = bev_pos_table(&row, &col);
-        let bev_pos = up(ctx, "bev_pos", &[NUM_QUERIES, EMBED], &pos)?;
-        let level = get(w, &format!("{T}.level_embeds"), &[4, EMBED])?;
-        let cams = get(w, &format!("{T}.cams_embeds"), &[NUM_CAMS, EMBED])?;
+    /// `transformer.encoder.layers.{l}.*` keys (bev-encoder.md §11.3–§11.5). The linear weight
+    /// matrices are stored in `opts.precision`'s weight type; biases, norms, embeddings and
+    /// positional tables stay f32 (they join the f32 activations directly).
+    pub fn load(ctx: &GpuContext, w: &Weights, opts: &StageOptions) -> Result<Self> {
+        let (wd, f32) = (opts.precision.weight_dtype(), DType::F32);
+        let head = Vars::root(w, STAGE).pp("pts_bbox_head");
+        let bev_embedding = head.upload(ctx, &[NUM_QUERIES, EMBED], "bev_embedding.weight", f32)?;
+        let pe = head.pp("positional_encoding");
+        let row = pe.get(&[BEV_H, EMBED / 2], "row_embed.weight")?;
+        let col = pe.get(&[BEV_W, EMBED / 2], "col_embed.weight")?;
+        let bev_pos = up(ctx, "bev_pos", &[NUM_QUERIES, EMBED], &bev_pos_table(&row, &col), f32)?;
+        let t = head.pp("transformer");
+        let level = t.get(&[4, EMBED], "level_embeds")?;
+        let cams = t.get(&[NUM_CAMS, EMBED], "cams_embeds")?;
         let cl: Vec<f32> = (0..NUM_CAMS)
             .flat_map(|c| (0..EMBED).map(move |k| (c, k)))
             .map(|(c, k)| cams[c * EMBED + k] + level[k])
             .collect();
-        let cam_level = up(ctx, "cams_embeds + level_embeds[0]", &[NUM_CAMS, 1, 1, EMBED], &cl)?;
-        let m = format!("{T}.can_bus_mlp");
-        let can_w0 = load_matrix(&format!("{m}.0.weight"), &[128, 18])?;
-        let can_b0 = load_key(ctx, w, &format!("{m}.0.bias"), &[128])?;
-        let can_w2 = load_matrix(&format!("{m}.2.weight"), &[EMBED, 128])?;
-        let can_b2 = load_key(ctx, w, &format!("{m}.2.bias"), &[EMBED])?;
-        let can_ln_g = load_key(ctx, w, &format!("{m}.norm.weight"), &[EMBED])?;
-        let can_ln_b = load_key(ctx, w, &format!("{m}.norm.bias"), &[EMBED])?;
+        let cam_level = up(ctx, "cams_embeds + level_embeds[0]", &[NUM_CAMS, 1, 1, EMBED], &cl, f32)?;
+        let m = t.pp("can_bus_mlp");
+        let can_w0 = m.upload(ctx, &[128, 18], "0.weight", wd)?;
+        let can_b0 = m.upload(ctx, &[128], "0.bias", f32)?;
+        let can_w2 = m.upload(ctx, &[EMBED, 128], "2.weight", wd)?;
+        let can_b2 = m.upload(ctx, &[EMBED], "2.bias", f32)?;
+        let can_ln_g = m.upload(ctx, &[EMBED], "norm.weight", f32)?;
+        let can_ln_b = m.upload(ctx, &[EMBED], "norm.bias", f32)?;
         let mut layers = Vec::with_capacity(NUM_LAYERS);
         for l in 0..NUM_LAYERS {
-            let p = format!("{T}.encoder.layers.{l}");
-            let k = |s: &str| format!("{p}.{s}");
+            let p = t.pp(format!("encoder.layers.{l}"));
+            let label = |s: &str| p.key(s);
             // TSA: stack offsets (128) and logits (64) → [192, 512], split into halves.
-            let so = get(w, &k("attentions.0.sampling_offsets.weight"), &[128, 2 * EMBED])?;
-            let aw = get(w, &k("attentions.0.attention_weights.weight"), &[64, 2 * EMBED])?;
-            let mut stacked = so.to_vec();
-            stacked.extend_from_slice(&aw);
+            let tsa = p.pp("attentions.0");
+            let mut stacked = tsa.get_vec(&[128, 2 * EMBED], "sampling_offsets.weight")?;
+            stacked.extend_from_slice(&tsa.get(&[64, 2 * EMBED], "attention_weights.weight")?);
             let wv = columns(&stacked, OFFLOG, 2 * EMBED, 0, EMBED);
             let wq = columns(&stacked, OFFLOG, 2 * EMBED, EMBED, EMBED);
-            let mut b = get(w, &k("attentions.0.sampling_offsets.bias"), &[128])?.to_vec();
-            b.extend_from_slice(&get(w, &k("attentions.0.attention_weights.bias"), &[64])?);
-            let tsa_offlog_w_value = up_as(ctx, &k("tsa offlog (value half)"), &[OFFLOG, EMBED], &wv, wd)?;
-            let tsa_offlog_w_query = up_as(ctx, &k("tsa offlog (query half)"), &[OFFLOG, EMBED], &wq, wd)?;
-            let tsa_offlog_b = up(ctx, &k("tsa offlog bias"), &[OFFLOG], &b)?;
+            let mut b = tsa.get_vec(&[128], "sampling_offsets.bias")?;
+            b.extend_from_slice(&tsa.get(&[64], "attention_weights.bias")?);
+            let tsa_offlog_w_value = up(ctx, &label("tsa offlog (value half)"), &[OFFLOG, EMBED], &wv, wd)?;
+            let tsa_offlog_w_query = up(ctx, &label("tsa offlog (query half)"), &[OFFLOG, EMBED], &wq, wd)?;
+            let tsa_offlog_b = up(ctx, &label("tsa offlog bias"), &[OFFLOG], &b, f32)?;
             // SCA: stack → [192, 256].
-            let d = "attentions.1.deformable_attention";
-            let mut s = get(w, &k(&format!("{d}.sampling_offsets.weight")), &[128, EMBED])?.to_vec();
-            s.extend_from_slice(&get(w, &k(&format!("{d}.attention_weights.weight")), &[64, EMBED])?);
-            let mut sb = get(w, &k(&format!("{d}.sampling_offsets.bias")), &[128])?.to_vec();
-            sb.extend_from_slice(&get(w, &k(&format!("{d}.attention_weights.bias")), &[64])?);
+            let sca = p.pp("attentions.1");
+            let d = sca.pp("deformable_attention");
+            let mut s = d.get_vec(&[128, EMBED], "sampling_offsets.weight")?;
+            s.extend_from_slice(&d.get(&[64, EMBED], "attention_weights.weight")?);
+            let mut sb = d.get_vec(&[128], "sampling_offsets.bias")?;
+            sb.extend_from_slice(&d.get(&[64], "attention_weights.bias")?);
             let norm = |i: usize| -> Result<(GpuTensor, GpuTensor)> {
-                Ok((
-                    load_key(ctx, w, &k(&format!("norms.{i}.weight")), &[EMBED])?,
-                    load_key(ctx, w, &k(&format!("norms.{i}.bias")), &[EMBED])?,
-                ))
+                let n = p.pp(format!("norms.{i}"));
+                Ok((n.upload(ctx, &[EMBED], "weight", f32)?, n.upload(ctx, &[EMBED], "bias", f32)?))
             };
+            let ffn = p.pp("ffns.0.layers");
             layers.push(EncoderLayerWeights {
                 tsa_offlog_w_value,
                 tsa_offlog_w_query,
                 tsa_offlog_b,
-                tsa_value_w: load_matrix(&k("attentions.0.value_proj.weight"), &[EMBED, EMBED])?,
-                tsa_value_b: load_key(ctx, w, &k("attentions.0.value_proj.bias"), &[EMBED])?,
-                tsa_out_w: load_matrix(&k("attentions.0.output_proj.weight"), &[EMBED, EMBED])?,
-                tsa_out_b: load_key(ctx, w, &k("attentions.0.output_proj.bias"), &[EMBED])?,
-                sca_offlog_w: up_as(ctx, &k("sca offlog"), &[OFFLOG, EMBED], &s, wd)?,
-                sca_offlog_b: up(ctx, &k("sca offlog bias"), &[OFFLOG], &sb)?,
-                sca_value_w: load_matrix(&k(&format!("{d}.value_proj.weight")), &[EMBED, EMBED])?,
-                sca_value_b: load_key(ctx, w, &k(&format!("{d}.value_proj.bias")), &[EMBED])?,
-                sca_out_w: load_matrix(&k("attentions.1.output_proj.weight"), &[EMBED, EMBED])?,
-                sca_out_b: load_key(ctx, w, &k("attentions.1.output_proj.bias"), &[EMBED])?,
-                ffn0_w: load_matrix(&k("ffns.0.layers.0.0.weight"), &[FFN_DIM, EMBED])?,
-                ffn0_b: load_key(ctx, w, &k("ffns.0.layers.0.0.bias"), &[FFN_DIM])?,
-                ffn1_w: load_matrix(&k("ffns.0.layers.1.weight"), &[EMBED, FFN_DIM])?,
-                ffn1_b: load_key(ctx, w, &k("ffns.0.layers.1.bias"), &[EMBED])?,
+                tsa_value_w: tsa.upload(ctx, &[EMBED, EMBED], "value_proj.weight", wd)?,
+                tsa_value_b: tsa.upload(ctx, &[EMBED], "value_proj.bias", f32)?,
+                tsa_out_w: tsa.upload(ctx, &[EMBED, EMBED], "output_proj.weight", wd)?,
+                tsa_out_b: tsa.upload(ctx, &[EMBED], "output_proj.bias", f32)?,
+                sca_offlog_w: up(ctx, &label("sca offlog"), &[OFFLOG, EMBED], &s, wd)?,
+                sca_offlog_b: up(ctx, &label("sca offlog bias"), &[OFFLOG], &sb, f32)?,
+                sca_value_w: d.upload(ctx, &[EMBED, EMBED], "value_proj.weight", wd)?,
+                sca_value_b: d.upload(ctx, &[EMBED], "value_proj.bias", f32)?,
+                sca_out_w: sca.upload(ctx, &[EMBED, EMBED], "output_proj.weight", wd)?,
+                sca_out_b: sca.upload(ctx, &[EMBED], "output_proj.bias", f32)?,
+                ffn0_w: ffn.upload(ctx, &[FFN_DIM, EMBED], "0.0.weight", wd)?,
+                ffn0_b: ffn.upload(ctx, &[FFN_DIM], "0.0.bias", f32)?,
+                ffn1_w: ffn.upload(ctx, &[EMBED, FFN_DIM], "1.weight", wd)?,
+                ffn1_b: ffn.upload(ctx, &[EMBED], "1.bias", f32)?,
                 norms: [norm(0)?, norm(1)?, norm(2)?],
             });
         }
@@ -251,7 +213,7 @@ pub fn bev_pos_table(row_embed: &[f32], col_embed: &[f32]) -> Vec<f32> {
     pos
 }
 
-/// Tensor ids of what [`build_bev_encoder`] produced. All are intermediates: mark the ones to
+/// Tensor ids of what [`EncoderWeights::build`] produced. All are intermediates: mark the ones to
 /// read back with `Graph::mark_output` (their names are `g.name(id)`).
 #[derive(Clone, Debug)]
 pub struct EncoderOutputs {
@@ -278,125 +240,142 @@ pub struct EncoderOutputs {
 /// [10000, 256], read only when `history` is true (TSA value = (prev_bev, Q0)); with
 /// `history = false` it is not bound and may be any tensor. Creates the 5 graph inputs of
 /// [`INPUT_NAMES`] (write them from [`EncoderFrameInputs::as_inputs`]).
-pub fn build_bev_encoder(
-    g: &mut Graph,
-    w: &EncoderWeights,
-    img_feats: TensorId,
-    prev_bev: TensorId,
-    history: bool,
-) -> Result<EncoderOutputs> {
-    if g.shape(img_feats) != [NUM_CAMS, EMBED, FEAT_H, FEAT_W] {
-        return Err(Error::Graph(format!(
-            "encoder: img_feats shape {:?}, expected [6, 256, 12, 20]",
-            g.shape(img_feats)
-        )));
-    }
-    if history && g.shape(prev_bev) != [NUM_QUERIES, EMBED] {
-        return Err(Error::Graph(format!("encoder: prev_bev shape {:?}, expected [10000, 256]", g.shape(prev_bev))));
-    }
-    if w.layers.len() != NUM_LAYERS {
-        return Err(Error::Graph(format!("encoder: {} layers loaded, expected {NUM_LAYERS}", w.layers.len())));
-    }
-    let prev_stage = g.stage().to_string();
-    g.set_stage("encoder.prologue");
-    let can = g.input(INPUT_CAN_BUS, &[1, 18], DType::F32);
-    let ref2d = g.input(INPUT_REF_2D, &[2, NUM_QUERIES, 2], DType::F32);
-    let ref_cam = g.input(INPUT_REF_CAM, &[NUM_CAMS, NUM_QUERIES, NUM_ANCHORS, 2], DType::F32);
-    let hit = g.input(INPUT_HIT, &[NUM_CAMS, NUM_QUERIES], DType::F32);
-    let count = g.input(INPUT_COUNT, &[NUM_QUERIES], DType::F32);
-
-    let ext = |g: &mut Graph, name: &str, t: &GpuTensor| g.external(name, t);
-    // §4 camera tokens.
-    let p_nhwc = permute(g, "encoder.img_feats_nhwc", img_feats, &[0, 2, 3, 1])?;
-    let cl = ext(g, "cams_embeds + level_embeds[0]", &w.cam_level);
-    let feats = add(g, "encoder.camera_tokens", p_nhwc, cl)?;
-    // §5 CAN-bus MLP and Q0.
-    let (w0, b0, w2, b2) = (
-        ext(g, "can_bus_mlp.0.weight", &w.can_w0),
-        ext(g, "can_bus_mlp.0.bias", &w.can_b0),
-        ext(g, "can_bus_mlp.2.weight", &w.can_w2),
-        ext(g, "can_bus_mlp.2.bias", &w.can_b2),
-    );
-    let h1 = linear(g, "encoder.can_bus_mlp.h1", can, w0, Some(b0), Activation::Relu)?;
-    let h2 = linear(g, "encoder.can_bus_mlp.h2", h1, w2, Some(b2), Activation::Relu)?;
-    let (lg, lb) = (ext(g, "can_bus_mlp.norm.weight", &w.can_ln_g), ext(g, "can_bus_mlp.norm.bias", &w.can_ln_b));
-    let m = layer_norm(g, "encoder.can_bus_mlp", h2, Some(lg), Some(lb), LN_EPS)?;
-    let emb = ext(g, "bev_embedding", &w.bev_embedding);
-    let q0 = add(g, "encoder.q0", emb, m)?;
-    let pos = ext(g, "bev_pos", &w.bev_pos);
-
-    let mut x = q0;
-    let mut layer_outs = Vec::with_capacity(NUM_LAYERS);
-    let mut l0 = (q0, q0);
-    for (l, lw) in w.layers.iter().enumerate() {
-        let n = |s: &str| format!("encoder.layer{l}.{s}");
-        let e = |g: &mut Graph, s: &str, t: &GpuTensor| g.external(&format!("encoder.layers.{l}.{s}"), t);
-        // --- TSA (§8.2) ---
-        g.set_stage(&n("tsa"));
-        let (v0, v1) = if history { (prev_bev, q0) } else { (x, x) };
-        let qp = add(g, &n("tsa.query_pos"), x, pos)?;
-        let (wv, wq, bo) = (
-            e(g, "tsa offlog value half", &lw.tsa_offlog_w_value),
-            e(g, "tsa offlog query half", &lw.tsa_offlog_w_query),
-            e(g, "tsa offlog bias", &lw.tsa_offlog_b),
-        );
-        let part = linear(g, &n("tsa.offlog_value"), v0, wv, None, Activation::None)?;
-        let offlog = linear_residual(g, &n("tsa.offlog"), qp, wq, Some(bo), Some(part), Activation::None)?;
-        let (vw, vb) = (
-            e(g, "attentions.0.value_proj.weight", &lw.tsa_value_w),
-            e(g, "attentions.0.value_proj.bias", &lw.tsa_value_b),
-        );
-        let vp0 = linear(g, &n("tsa.value0"), v0, vw, Some(vb), Activation::None)?;
-        let vp1 = if history { linear(g, &n("tsa.value1"), v1, vw, Some(vb), Activation::None)? } else { vp0 };
-        let samp = deformable_tsa(g, &n("tsa.sampling"), offlog, ref2d, vp0, vp1, HEADS, (BEV_H, BEV_W))?;
-        let (ow, ob) = (
-            e(g, "attentions.0.output_proj.weight", &lw.tsa_out_w),
-            e(g, "attentions.0.output_proj.bias", &lw.tsa_out_b),
-        );
-        let a = linear_residual(g, &n("tsa_out"), samp, ow, Some(ob), Some(x), Activation::None)?;
-        let (g0, b0) = (e(g, "norms.0.weight", &lw.norms[0].0), e(g, "norms.0.bias", &lw.norms[0].1));
-        let y = layer_norm(g, &n("norm0"), a, Some(g0), Some(b0), LN_EPS)?;
-        // --- SCA (§8.3) ---
-        g.set_stage(&n("sca"));
-        let (vw, vb) = (e(g, "sca value_proj.weight", &lw.sca_value_w), e(g, "sca value_proj.bias", &lw.sca_value_b));
-        let vc = linear(g, &n("sca.value"), feats, vw, Some(vb), Activation::None)?;
-        let (sw, sb) = (e(g, "sca offlog", &lw.sca_offlog_w), e(g, "sca offlog bias", &lw.sca_offlog_b));
-        let offlog = linear(g, &n("sca.offlog"), y, sw, Some(sb), Activation::None)?;
-        let slots =
-            deformable_sca(g, &n("sca.sampling"), offlog, ref_cam, hit, count, vc, NUM_CAMS, HEADS, (FEAT_H, FEAT_W))?;
-        let (ow, ob) = (
-            e(g, "attentions.1.output_proj.weight", &lw.sca_out_w),
-            e(g, "attentions.1.output_proj.bias", &lw.sca_out_b),
-        );
-        let b = linear_residual(g, &n("sca_out"), slots, ow, Some(ob), Some(y), Activation::None)?;
-        let (g1, b1) = (e(g, "norms.1.weight", &lw.norms[1].0), e(g, "norms.1.bias", &lw.norms[1].1));
-        let z = layer_norm(g, &n("norm1"), b, Some(g1), Some(b1), LN_EPS)?;
-        // --- FFN (§8.4) ---
-        g.set_stage(&n("ffn"));
-        let (f0w, f0b) = (e(g, "ffns.0.layers.0.0.weight", &lw.ffn0_w), e(g, "ffns.0.layers.0.0.bias", &lw.ffn0_b));
-        let hdn = linear(g, &n("ffn.hidden"), z, f0w, Some(f0b), Activation::Relu)?;
-        let (f1w, f1b) = (e(g, "ffns.0.layers.1.weight", &lw.ffn1_w), e(g, "ffns.0.layers.1.bias", &lw.ffn1_b));
-        let c = linear_residual(g, &n("ffn_out"), hdn, f1w, Some(f1b), Some(z), Activation::None)?;
-        let (g2, b2) = (e(g, "norms.2.weight", &lw.norms[2].0), e(g, "norms.2.bias", &lw.norms[2].1));
-        let name = if l + 1 == NUM_LAYERS { "encoder.bev".to_string() } else { format!("encoder.bev_layer{l}") };
-        x = layer_norm(g, &name, c, Some(g2), Some(b2), LN_EPS)?;
-        if l == 0 {
-            l0 = (a, b);
+impl EncoderWeights {
+    pub fn build(
+        &self,
+        g: &mut Graph,
+        img_feats: TensorId,
+        prev_bev: TensorId,
+        history: bool,
+    ) -> Result<EncoderOutputs> {
+        let w = self;
+        if g.shape(img_feats) != [NUM_CAMS, EMBED, FEAT_H, FEAT_W] {
+            return Err(Error::Graph(format!(
+                "encoder: img_feats shape {:?}, expected [6, 256, 12, 20]",
+                g.shape(img_feats)
+            )));
         }
-        layer_outs.push(x);
+        if history && g.shape(prev_bev) != [NUM_QUERIES, EMBED] {
+            return Err(Error::Graph(format!(
+                "encoder: prev_bev shape {:?}, expected [10000, 256]",
+                g.shape(prev_bev)
+            )));
+        }
+        if w.layers.len() != NUM_LAYERS {
+            return Err(Error::Graph(format!("encoder: {} layers loaded, expected {NUM_LAYERS}", w.layers.len())));
+        }
+        let prev_stage = g.stage().to_string();
+        g.set_stage("encoder.prologue");
+        let can = g.input(INPUT_CAN_BUS, &[1, 18], DType::F32);
+        let ref2d = g.input(INPUT_REF_2D, &[2, NUM_QUERIES, 2], DType::F32);
+        let ref_cam = g.input(INPUT_REF_CAM, &[NUM_CAMS, NUM_QUERIES, NUM_ANCHORS, 2], DType::F32);
+        let hit = g.input(INPUT_HIT, &[NUM_CAMS, NUM_QUERIES], DType::F32);
+        let count = g.input(INPUT_COUNT, &[NUM_QUERIES], DType::F32);
+
+        let ext = |g: &mut Graph, name: &str, t: &GpuTensor| g.external(name, t);
+        // §4 camera tokens.
+        let p_nhwc = permute(g, "encoder.img_feats_nhwc", img_feats, &[0, 2, 3, 1])?;
+        let cl = ext(g, "cams_embeds + level_embeds[0]", &w.cam_level);
+        let feats = add(g, "encoder.camera_tokens", p_nhwc, cl)?;
+        // §5 CAN-bus MLP and Q0.
+        let (w0, b0, w2, b2) = (
+            ext(g, "can_bus_mlp.0.weight", &w.can_w0),
+            ext(g, "can_bus_mlp.0.bias", &w.can_b0),
+            ext(g, "can_bus_mlp.2.weight", &w.can_w2),
+            ext(g, "can_bus_mlp.2.bias", &w.can_b2),
+        );
+        let h1 = linear(g, "encoder.can_bus_mlp.h1", can, w0, Some(b0), Activation::Relu)?;
+        let h2 = linear(g, "encoder.can_bus_mlp.h2", h1, w2, Some(b2), Activation::Relu)?;
+        let (lg, lb) = (ext(g, "can_bus_mlp.norm.weight", &w.can_ln_g), ext(g, "can_bus_mlp.norm.bias", &w.can_ln_b));
+        let m = layer_norm(g, "encoder.can_bus_mlp", h2, Some(lg), Some(lb), LN_EPS)?;
+        let emb = ext(g, "bev_embedding", &w.bev_embedding);
+        let q0 = add(g, "encoder.q0", emb, m)?;
+        let pos = ext(g, "bev_pos", &w.bev_pos);
+
+        let mut x = q0;
+        let mut layer_outs = Vec::with_capacity(NUM_LAYERS);
+        let mut l0 = (q0, q0);
+        for (l, lw) in w.layers.iter().enumerate() {
+            let n = |s: &str| format!("encoder.layer{l}.{s}");
+            let e = |g: &mut Graph, s: &str, t: &GpuTensor| g.external(&format!("encoder.layers.{l}.{s}"), t);
+            // --- TSA (§8.2) ---
+            g.set_stage(&n("tsa"));
+            let (v0, v1) = if history { (prev_bev, q0) } else { (x, x) };
+            let qp = add(g, &n("tsa.query_pos"), x, pos)?;
+            let (wv, wq, bo) = (
+                e(g, "tsa offlog value half", &lw.tsa_offlog_w_value),
+                e(g, "tsa offlog query half", &lw.tsa_offlog_w_query),
+                e(g, "tsa offlog bias", &lw.tsa_offlog_b),
+            );
+            let part = linear(g, &n("tsa.offlog_value"), v0, wv, None, Activation::None)?;
+            let offlog = linear_residual(g, &n("tsa.offlog"), qp, wq, Some(bo), Some(part), Activation::None)?;
+            let (vw, vb) = (
+                e(g, "attentions.0.value_proj.weight", &lw.tsa_value_w),
+                e(g, "attentions.0.value_proj.bias", &lw.tsa_value_b),
+            );
+            let vp0 = linear(g, &n("tsa.value0"), v0, vw, Some(vb), Activation::None)?;
+            let vp1 = if history { linear(g, &n("tsa.value1"), v1, vw, Some(vb), Activation::None)? } else { vp0 };
+            let samp = deformable_tsa(g, &n("tsa.sampling"), offlog, ref2d, vp0, vp1, HEADS, (BEV_H, BEV_W))?;
+            let (ow, ob) = (
+                e(g, "attentions.0.output_proj.weight", &lw.tsa_out_w),
+                e(g, "attentions.0.output_proj.bias", &lw.tsa_out_b),
+            );
+            let a = linear_residual(g, &n("tsa_out"), samp, ow, Some(ob), Some(x), Activation::None)?;
+            let (g0, b0) = (e(g, "norms.0.weight", &lw.norms[0].0), e(g, "norms.0.bias", &lw.norms[0].1));
+            let y = layer_norm(g, &n("norm0"), a, Some(g0), Some(b0), LN_EPS)?;
+            // --- SCA (§8.3) ---
+            g.set_stage(&n("sca"));
+            let (vw, vb) =
+                (e(g, "sca value_proj.weight", &lw.sca_value_w), e(g, "sca value_proj.bias", &lw.sca_value_b));
+            let vc = linear(g, &n("sca.value"), feats, vw, Some(vb), Activation::None)?;
+            let (sw, sb) = (e(g, "sca offlog", &lw.sca_offlog_w), e(g, "sca offlog bias", &lw.sca_offlog_b));
+            let offlog = linear(g, &n("sca.offlog"), y, sw, Some(sb), Activation::None)?;
+            let slots = deformable_sca(
+                g,
+                &n("sca.sampling"),
+                offlog,
+                ref_cam,
+                hit,
+                count,
+                vc,
+                NUM_CAMS,
+                HEADS,
+                (FEAT_H, FEAT_W),
+            )?;
+            let (ow, ob) = (
+                e(g, "attentions.1.output_proj.weight", &lw.sca_out_w),
+                e(g, "attentions.1.output_proj.bias", &lw.sca_out_b),
+            );
+            let b = linear_residual(g, &n("sca_out"), slots, ow, Some(ob), Some(y), Activation::None)?;
+            let (g1, b1) = (e(g, "norms.1.weight", &lw.norms[1].0), e(g, "norms.1.bias", &lw.norms[1].1));
+            let z = layer_norm(g, &n("norm1"), b, Some(g1), Some(b1), LN_EPS)?;
+            // --- FFN (§8.4) ---
+            g.set_stage(&n("ffn"));
+            let (f0w, f0b) = (e(g, "ffns.0.layers.0.0.weight", &lw.ffn0_w), e(g, "ffns.0.layers.0.0.bias", &lw.ffn0_b));
+            let hdn = linear(g, &n("ffn.hidden"), z, f0w, Some(f0b), Activation::Relu)?;
+            let (f1w, f1b) = (e(g, "ffns.0.layers.1.weight", &lw.ffn1_w), e(g, "ffns.0.layers.1.bias", &lw.ffn1_b));
+            let c = linear_residual(g, &n("ffn_out"), hdn, f1w, Some(f1b), Some(z), Activation::None)?;
+            let (g2, b2) = (e(g, "norms.2.weight", &lw.norms[2].0), e(g, "norms.2.bias", &lw.norms[2].1));
+            let name = if l + 1 == NUM_LAYERS { "encoder.bev".to_string() } else { format!("encoder.bev_layer{l}") };
+            x = layer_norm(g, &name, c, Some(g2), Some(b2), LN_EPS)?;
+            if l == 0 {
+                l0 = (a, b);
+            }
+            layer_outs.push(x);
+        }
+        g.set_stage(&prev_stage);
+        Ok(EncoderOutputs {
+            bev: x,
+            bev_layer0: layer_outs[0],
+            bev_layer1: layer_outs[1],
+            can_bus_mlp: m,
+            q0,
+            layer0_tsa_out: l0.0,
+            layer0_sca_out: l0.1,
+            camera_tokens: feats,
+            input_names: INPUT_NAMES,
+        })
     }
-    g.set_stage(&prev_stage);
-    Ok(EncoderOutputs {
-        bev: x,
-        bev_layer0: layer_outs[0],
-        bev_layer1: layer_outs[1],
-        can_bus_mlp: m,
-        q0,
-        layer0_tsa_out: l0.0,
-        layer0_sca_out: l0.1,
-        camera_tokens: feats,
-        input_names: INPUT_NAMES,
-    })
 }
 
 /// FLOPs of one encoder frame as counted per op (matmuls 2·M·N·K, sampling 10 per point and

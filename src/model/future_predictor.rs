@@ -16,9 +16,11 @@ use crate::kernels::elementwise::{add, mul};
 use crate::kernels::matmul::{linear, matmul, matmul_reference, Activation, BLayout, MatmulOptions};
 use crate::kernels::norm::{group_norm1, group_norm1_reference, layer_norm, layer_norm_reference};
 use crate::model::planning_head::{
-    lin_ref, transformer_layer, transformer_layer_reference, upload, weight, LayerGpu, LayerHost, C, FUT_TS, MODES,
-    N_BEV, N_TOKENS, N_WAY,
+    lin_ref, transformer_layer, transformer_layer_reference, LayerGpu, LayerHost, C, FUT_TS, MODES, N_BEV, N_TOKENS,
+    N_WAY,
 };
+use crate::model::vars::Vars;
+use crate::model::StageOptions;
 use crate::tensor::{DType, GpuTensor};
 use crate::weights::Weights;
 
@@ -63,18 +65,19 @@ pub struct FfpHost {
 
 impl FfpHost {
     pub fn load(w: &Weights) -> Result<Self> {
-        let g = |s: &str, shape: &[usize]| weight(w, s, shape).map(|c| c.into_owned());
-        let m = "pts_bbox_head.action_mln";
+        let root = Vars::root(w, "the Future Feature Predictor");
+        let g = |s: &str, shape: &[usize]| root.get_vec(shape, s);
+        let m = root.pp("pts_bbox_head.action_mln");
         let wp = 2 * FUT_TS;
         Ok(Self {
-            reduce_w: g(&format!("{m}.reduce.0.weight"), &[C, wp])?,
-            reduce_b: g(&format!("{m}.reduce.0.bias"), &[C])?,
-            gamma_w: g(&format!("{m}.gamma.weight"), &[C, C])?,
-            gamma_b: g(&format!("{m}.gamma.bias"), &[C])?,
-            beta_w: g(&format!("{m}.beta.weight"), &[C, C])?,
-            beta_b: g(&format!("{m}.beta.bias"), &[C])?,
+            reduce_w: m.get_vec(&[C, wp], "reduce.0.weight")?,
+            reduce_b: m.get_vec(&[C], "reduce.0.bias")?,
+            gamma_w: m.get_vec(&[C, C], "gamma.weight")?,
+            gamma_b: m.get_vec(&[C], "gamma.bias")?,
+            beta_w: m.get_vec(&[C, C], "beta.weight")?,
+            beta_b: m.get_vec(&[C], "beta.bias")?,
             world_model: (0..2)
-                .map(|l| LayerHost::load(w, &format!("latent_world_model.layers.{l}")))
+                .map(|l| LayerHost::load(&root.pp(format!("latent_world_model.layers.{l}"))))
                 .collect::<Result<_>>()?,
             norm_w: g("tokenfuser.norm.weight", &[C])?,
             norm_b: g("tokenfuser.norm.bias", &[C])?,
@@ -100,7 +103,8 @@ pub struct FfpWeights {
 }
 
 impl FfpWeights {
-    pub fn load(ctx: &GpuContext, w: &Weights) -> Result<Self> {
+    /// Read and upload the 42 FFP keys (f32 at every precision, so `_opts` changes nothing).
+    pub fn load(ctx: &GpuContext, w: &Weights, _opts: &StageOptions) -> Result<Self> {
         Self::from_host(ctx, &FfpHost::load(w)?)
     }
 
@@ -129,7 +133,7 @@ impl FfpWeights {
         ];
         let t = list
             .into_iter()
-            .map(|(n, s, d)| Ok((n.to_string(), upload(ctx, n, &s, d)?)))
+            .map(|(n, s, d)| Ok((n.to_string(), GpuTensor::from_f32(ctx, n, &s, d, DType::F32)?)))
             .collect::<Result<Vec<_>>>()?;
         let world_model = h
             .world_model
@@ -147,66 +151,70 @@ impl FfpWeights {
     }
 }
 
-/// Add the FFP: `B̂ = TokenFuser(WM(MLN(S, Δ_cmd)), B_t)`. `bev` is B_t [10000, 256], `s` the
-/// latent decoder output [16, 256], `ego_fut_preds` the head's [18, 2]. Adds the per-frame input
-/// [`COMMAND_ONEHOT_INPUT`]. Returns `future_bev` [10000, 256] (an intermediate; mark it).
-pub fn build_future_predictor(
-    g: &mut Graph,
-    w: &FfpWeights,
-    bev: TensorId,
-    s: TensorId,
-    ego_fut_preds: TensorId,
-) -> Result<TensorId> {
-    if g.shape(bev) != [N_BEV, C] || g.shape(s) != [N_TOKENS, C] || g.shape(ego_fut_preds) != [N_WAY, 2] {
-        return Err(Error::Graph(format!(
-            "ffp: shapes B_t {:?}, S {:?}, ego_fut_preds {:?}",
-            g.shape(bev),
-            g.shape(s),
-            g.shape(ego_fut_preds)
-        )));
-    }
-    let kn = MatmulOptions { b_layout: BLayout::KN, ..Default::default() };
-    // §4.1 MLN.
-    g.set_stage("ffp.mln");
-    let onehot = g.input(COMMAND_ONEHOT_INPUT, &[1, MODES], DType::F32);
-    let modes = g.tensor("ffp.deltas_by_mode", &[MODES, 2 * FUT_TS], DType::F32);
-    g.copy("ffp.deltas_view", ego_fut_preds, modes)?;
-    let wp = matmul(g, "ffp.wp", onehot, modes, None, None, kn)?;
-    let xhat = layer_norm(g, "ffp.mln.norm", s, None, None, LN_EPS)?;
-    let (rw, rb) = (w.bind(g, "action_mln.reduce.0.weight")?, w.bind(g, "action_mln.reduce.0.bias")?);
-    let c = linear(g, "ffp.mln.reduce", wp, rw, Some(rb), Activation::Relu)?;
-    let (gw, gb) = (w.bind(g, "action_mln.gamma.weight")?, w.bind(g, "action_mln.gamma.bias")?);
-    let (bw, bb) = (w.bind(g, "action_mln.beta.weight")?, w.bind(g, "action_mln.beta.bias")?);
-    let gamma = linear(g, "ffp.mln.gamma", c, gw, Some(gb), Activation::None)?;
-    let beta = linear(g, "ffp.mln.beta", c, bw, Some(bb), Activation::None)?;
-    let scaled = mul(g, "ffp.mln.scaled", xhat, gamma)?;
-    let act_query = add(g, "act_query", scaled, beta)?;
+/// What [`FfpWeights::build`] adds to the graph.
+#[derive(Clone, Copy, Debug)]
+pub struct FfpOutputs {
+    /// The predicted future BEV B̂ [10000, 256] (named `future_bev`).
+    pub future_bev: TensorId,
+}
 
-    // §4.2 latent world model (no positional encoding).
-    g.set_stage("ffp.world_model");
-    let mut y = act_query;
-    for (l, lw) in w.world_model.iter().enumerate() {
-        y = transformer_layer(g, &format!("ffp.wm.{l}"), lw, y, None, None, None)?;
-    }
+impl FfpWeights {
+    /// Add the FFP: `B̂ = TokenFuser(WM(MLN(S, Δ_cmd)), B_t)`. `bev` is B_t [10000, 256], `s` the
+    /// latent decoder output [16, 256], `ego_fut_preds` the head's [18, 2]. Adds the per-frame input
+    /// [`COMMAND_ONEHOT_INPUT`]. Returns `future_bev` [10000, 256] (an intermediate; mark it).
+    pub fn build(&self, g: &mut Graph, bev: TensorId, s: TensorId, ego_fut_preds: TensorId) -> Result<FfpOutputs> {
+        let w = self;
+        if g.shape(bev) != [N_BEV, C] || g.shape(s) != [N_TOKENS, C] || g.shape(ego_fut_preds) != [N_WAY, 2] {
+            return Err(Error::Graph(format!(
+                "ffp: shapes B_t {:?}, S {:?}, ego_fut_preds {:?}",
+                g.shape(bev),
+                g.shape(s),
+                g.shape(ego_fut_preds)
+            )));
+        }
+        let kn = MatmulOptions { b_layout: BLayout::KN, ..Default::default() };
+        // §4.1 MLN.
+        g.set_stage("ffp.mln");
+        let onehot = g.input(COMMAND_ONEHOT_INPUT, &[1, MODES], DType::F32);
+        let modes = g.tensor("ffp.deltas_by_mode", &[MODES, 2 * FUT_TS], DType::F32);
+        g.copy("ffp.deltas_view", ego_fut_preds, modes)?;
+        let wp = matmul(g, "ffp.wp", onehot, modes, None, None, kn)?;
+        let xhat = layer_norm(g, "ffp.mln.norm", s, None, None, LN_EPS)?;
+        let (rw, rb) = (w.bind(g, "action_mln.reduce.0.weight")?, w.bind(g, "action_mln.reduce.0.bias")?);
+        let c = linear(g, "ffp.mln.reduce", wp, rw, Some(rb), Activation::Relu)?;
+        let (gw, gb) = (w.bind(g, "action_mln.gamma.weight")?, w.bind(g, "action_mln.gamma.bias")?);
+        let (bw, bb) = (w.bind(g, "action_mln.beta.weight")?, w.bind(g, "action_mln.beta.bias")?);
+        let gamma = linear(g, "ffp.mln.gamma", c, gw, Some(gb), Activation::None)?;
+        let beta = linear(g, "ffp.mln.beta", c, bw, Some(bb), Activation::None)?;
+        let scaled = mul(g, "ffp.mln.scaled", xhat, gamma)?;
+        let act_query = add(g, "act_query", scaled, beta)?;
 
-    // §4.3 TokenFuser.
-    g.set_stage("ffp.tokenfuser");
-    let (n1w, n1b) = (w.bind(g, "tokenfuser.norm1.weight")?, w.bind(g, "tokenfuser.norm1.bias")?);
-    let un = group_norm1(g, "ffp.tf.norm1", y, Some(n1w), Some(n1b), GN_EPS)?;
-    let (dw, db) = (w.bind(g, "tokenfuser.dense.weight")?, w.bind(g, "tokenfuser.dense.bias")?);
-    // Vᵀ[r, c] = Σ_s dense.w[r, s]·Un[s, c] + dense.b[r]  ([64, 256], channels last).
-    let vt0 = matmul(g, "ffp.tf.dense", dw, un, None, None, kn)?;
-    let vt = add(g, "ffp.tf.dense_bias", vt0, db)?;
-    let (n2w, n2b) = (w.bind(g, "tokenfuser.norm2.weight")?, w.bind(g, "tokenfuser.norm2.bias")?);
-    let vnt = group_norm1(g, "ffp.tf.norm2", vt, Some(n2w), Some(n2b), GN_EPS)?;
-    let (nw, nb) = (w.bind(g, "tokenfuser.norm.weight")?, w.bind(g, "tokenfuser.norm.bias")?);
-    let bn = group_norm1(g, "ffp.tf.norm", bev, Some(nw), Some(nb), GN_EPS)?;
-    let (f1w, f1b) = (w.bind(g, "tokenfuser.mlp.fc1.weight")?, w.bind(g, "tokenfuser.mlp.fc1.bias")?);
-    let (f2w, f2b) = (w.bind(g, "tokenfuser.mlp.fc2.weight")?, w.bind(g, "tokenfuser.mlp.fc2.bias")?);
-    let h = linear(g, "ffp.tf.fc1", bn, f1w, Some(f1b), Activation::Gelu)?;
-    let mix = linear(g, "ffp.tf.fc2", h, f2w, Some(f2b), Activation::Sigmoid)?;
-    // B̂[p, c] = Σ_r Mix[p, r]·Vn[c, r].
-    matmul(g, "future_bev", mix, vnt, None, None, kn)
+        // §4.2 latent world model (no positional encoding).
+        g.set_stage("ffp.world_model");
+        let mut y = act_query;
+        for (l, lw) in w.world_model.iter().enumerate() {
+            y = transformer_layer(g, &format!("ffp.wm.{l}"), lw, y, None, None, None)?;
+        }
+
+        // §4.3 TokenFuser.
+        g.set_stage("ffp.tokenfuser");
+        let (n1w, n1b) = (w.bind(g, "tokenfuser.norm1.weight")?, w.bind(g, "tokenfuser.norm1.bias")?);
+        let un = group_norm1(g, "ffp.tf.norm1", y, Some(n1w), Some(n1b), GN_EPS)?;
+        let (dw, db) = (w.bind(g, "tokenfuser.dense.weight")?, w.bind(g, "tokenfuser.dense.bias")?);
+        // Vᵀ[r, c] = Σ_s dense.w[r, s]·Un[s, c] + dense.b[r]  ([64, 256], channels last).
+        let vt0 = matmul(g, "ffp.tf.dense", dw, un, None, None, kn)?;
+        let vt = add(g, "ffp.tf.dense_bias", vt0, db)?;
+        let (n2w, n2b) = (w.bind(g, "tokenfuser.norm2.weight")?, w.bind(g, "tokenfuser.norm2.bias")?);
+        let vnt = group_norm1(g, "ffp.tf.norm2", vt, Some(n2w), Some(n2b), GN_EPS)?;
+        let (nw, nb) = (w.bind(g, "tokenfuser.norm.weight")?, w.bind(g, "tokenfuser.norm.bias")?);
+        let bn = group_norm1(g, "ffp.tf.norm", bev, Some(nw), Some(nb), GN_EPS)?;
+        let (f1w, f1b) = (w.bind(g, "tokenfuser.mlp.fc1.weight")?, w.bind(g, "tokenfuser.mlp.fc1.bias")?);
+        let (f2w, f2b) = (w.bind(g, "tokenfuser.mlp.fc2.weight")?, w.bind(g, "tokenfuser.mlp.fc2.bias")?);
+        let h = linear(g, "ffp.tf.fc1", bn, f1w, Some(f1b), Activation::Gelu)?;
+        let mix = linear(g, "ffp.tf.fc2", h, f2w, Some(f2b), Activation::Sigmoid)?;
+        // B̂[p, c] = Σ_r Mix[p, r]·Vn[c, r].
+        Ok(FfpOutputs { future_bev: matmul(g, "future_bev", mix, vnt, None, None, kn)? })
+    }
 }
 
 /// CPU reference of the FFP (same inputs; `k_cmd` selects the mode).

@@ -7,10 +7,21 @@ pub mod geometry;
 pub mod keys;
 pub mod planning_head;
 pub mod scene_state;
+pub mod vars;
 
 use crate::device::Capabilities;
 use crate::error::{Error, Result};
+use crate::kernels::winograd::ConvAlgo;
 use crate::tensor::DType;
+
+/// What a stage's `load` depends on besides the weights (the stages that store no f16 weights
+/// and run no convs ignore it).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct StageOptions {
+    pub precision: Precision,
+    /// Algorithm of the backbone's 3×3 stride-1 convs.
+    pub conv_algo: ConvAlgo,
+}
 
 /// Numeric precision of an engine (`--precision`).
 ///

@@ -13,8 +13,6 @@
 //! Beside the graph builder lives a plain CPU reference of the same head ([`head_reference`]),
 //! built from the kernels' CPU references, for the tests.
 
-use std::borrow::Cow;
-
 use crate::device::GpuContext;
 use crate::error::{Error, Result};
 use crate::graph::{Graph, TensorId};
@@ -25,6 +23,8 @@ use crate::kernels::norm::{
     concat_last_reference, group_norm1_concat, group_norm1_reference, layer_norm, layer_norm_reference,
 };
 use crate::kernels::softmax::{softmax, softmax_reference};
+use crate::model::vars::Vars;
+use crate::model::StageOptions;
 use crate::tensor::{DType, GpuTensor};
 use crate::weights::Weights;
 
@@ -54,18 +54,8 @@ pub const NAVI_GATE_INPUT: &str = "head.navi_gate";
 const LN_EPS: f32 = 1e-5;
 const GN_EPS: f32 = 1e-6;
 
-/// One weight as f32, with its shape checked.
-pub(crate) fn weight<'a>(w: &'a Weights, name: &str, shape: &[usize]) -> Result<Cow<'a, [f32]>> {
-    let v = w.get(name)?;
-    if v.shape != shape {
-        return Err(Error::InvalidArgument(format!("weights: '{name}' has shape {:?}, expected {shape:?}", v.shape)));
-    }
-    Ok(v.to_f32())
-}
-
-pub(crate) fn upload(ctx: &GpuContext, label: &str, shape: &[usize], data: &[f32]) -> Result<GpuTensor> {
-    GpuTensor::from_f32(ctx, label, shape, data, DType::F32)
-}
+/// Who needs the keys, for the errors of [`Vars`].
+const STAGE: &str = "the planning head";
 
 /// `k_cmd` of ssr-head.md §2.3: the index of the first nonzero entry of the one-hot command.
 /// Errors on non-finite entries and on an all-zero command (io.md §2).
@@ -101,8 +91,9 @@ pub struct LayerHost {
 }
 
 impl LayerHost {
-    pub fn load(w: &Weights, p: &str) -> Result<Self> {
-        let g = |s: &str, shape: &[usize]| weight(w, &format!("{p}.{s}"), shape).map(|c| c.into_owned());
+    /// Read the layer under scope `v` (e.g. `pts_bbox_head.latent_decoder.layers.0`).
+    pub fn load(v: &Vars) -> Result<Self> {
+        let g = |s: &str, shape: &[usize]| v.get_vec(shape, s);
         Ok(Self {
             in_w: g("attentions.0.attn.in_proj_weight", &[3 * C, C])?,
             in_b: g("attentions.0.attn.in_proj_bias", &[3 * C])?,
@@ -143,7 +134,9 @@ pub struct LayerGpu {
 
 impl LayerGpu {
     pub fn upload(ctx: &GpuContext, name: &str, h: &LayerHost) -> Result<Self> {
-        let u = |s: &str, shape: &[usize], d: &[f32]| upload(ctx, &format!("{name}.{s}"), shape, d);
+        let u = |s: &str, shape: &[usize], d: &[f32]| {
+            GpuTensor::from_f32(ctx, &format!("{name}.{s}"), shape, d, DType::F32)
+        };
         Ok(Self {
             name: name.to_string(),
             qk_w: u("in_proj_weight[q|k]", &[2 * C, C], &h.in_w[..2 * C * C])?,
@@ -328,8 +321,8 @@ pub fn bev_positional_encoding(row_embed: &[f32], col_embed: &[f32]) -> Vec<f32>
 
 impl HeadHost {
     pub fn load(w: &Weights) -> Result<Self> {
-        let h = "pts_bbox_head";
-        let g = |s: &str, shape: &[usize]| weight(w, &format!("{h}.{s}"), shape).map(|c| c.into_owned());
+        let h = Vars::root(w, STAGE).pp("pts_bbox_head");
+        let g = |s: &str, shape: &[usize]| h.get_vec(shape, s);
         let row = g("positional_encoding.row_embed.weight", &[100, C / 2])?;
         let col = g("positional_encoding.col_embed.weight", &[100, C / 2])?;
         let pos = bev_positional_encoding(&row, &col);
@@ -341,9 +334,8 @@ impl HeadHost {
             lin_ref(&z, &ew, Some(&eb), C, Activation::Sigmoid)
         };
         let gates = [gate(0), gate(1), gate(2)];
-        let latent = (0..3)
-            .map(|l| LayerHost::load(w, &format!("{h}.latent_decoder.layers.{l}")))
-            .collect::<Result<Vec<_>>>()?;
+        let latent =
+            (0..3).map(|l| LayerHost::load(&h.pp(format!("latent_decoder.layers.{l}")))).collect::<Result<Vec<_>>>()?;
         let wp = g("way_point.weight", &[N_WAY, 2 * C])?;
         let way_pos: Vec<f32> = wp.chunks(2 * C).flat_map(|r| r[..C].to_vec()).collect();
         let way_content: Vec<f32> = wp.chunks(2 * C).flat_map(|r| r[C..].to_vec()).collect();
@@ -364,7 +356,7 @@ impl HeadHost {
             latent,
             way_pos,
             way_content,
-            way: LayerHost::load(w, &format!("{h}.way_decoder.layers.0"))?,
+            way: LayerHost::load(&h.pp("way_decoder.layers.0"))?,
             ego,
         })
     }
@@ -391,14 +383,16 @@ pub struct HeadWeights {
 }
 
 impl HeadWeights {
-    /// Read, precompute and upload the head's weights (ssr-head.md §7.2 keys).
-    pub fn load(ctx: &GpuContext, w: &Weights) -> Result<Self> {
+    /// Read, precompute and upload the head's weights (ssr-head.md §7.2 keys). The head is f32 at
+    /// every precision, so `_opts` changes nothing.
+    pub fn load(ctx: &GpuContext, w: &Weights, _opts: &StageOptions) -> Result<Self> {
         Self::from_host(ctx, &HeadHost::load(w)?)
     }
 
     pub fn from_host(ctx: &GpuContext, h: &HeadHost) -> Result<Self> {
         let p = "pts_bbox_head";
-        let u = |s: &str, shape: &[usize], d: &[f32]| upload(ctx, &format!("{p}.{s}"), shape, d);
+        let u =
+            |s: &str, shape: &[usize], d: &[f32]| GpuTensor::from_f32(ctx, &format!("{p}.{s}"), shape, d, DType::F32);
         let latent = h
             .latent
             .iter()
@@ -467,71 +461,75 @@ pub struct HeadOutputs {
 
 /// Add the planning head on `bev` (B_t, [10000, 256]). Adds the per-frame input
 /// [`NAVI_GATE_INPUT`] ([256]). Outputs are intermediates; mark the ones to read back.
-pub fn build_planning_head(g: &mut Graph, w: &HeadWeights, bev: TensorId) -> Result<HeadOutputs> {
-    if g.shape(bev) != [N_BEV, C] {
-        return Err(Error::Graph(format!("head: B_t has shape {:?}, expected [{N_BEV}, {C}]", g.shape(bev))));
+impl HeadWeights {
+    /// Add the head to `g` on B_t `bev` [10000, 256].
+    pub fn build(&self, g: &mut Graph, bev: TensorId) -> Result<HeadOutputs> {
+        let w = self;
+        if g.shape(bev) != [N_BEV, C] {
+            return Err(Error::Graph(format!("head: B_t has shape {:?}, expected [{N_BEV}, {C}]", g.shape(bev))));
+        }
+        // §2.3–2.4: B_navi = B_t ⊙ g(k_cmd).
+        g.set_stage("head.navi");
+        let gate = g.input(NAVI_GATE_INPUT, &[C], DType::F32);
+        let navi = mul(g, "head.bev_navi", bev, gate)?;
+
+        // §2.5 TokenLearner on X = [B_navi | P].
+        g.set_stage("head.tokenlearner");
+        let pos = ext(g, &w.pos, "bev_pos (P)");
+        let (gm, bt) =
+            (ext(g, &w.tl_gamma, "tokenlearner.layer_norm.weight"), ext(g, &w.tl_beta, "tokenlearner.layer_norm.bias"));
+        let xn = group_norm1_concat(g, "head.tl.norm", navi, pos, Some(gm), Some(bt), GN_EPS)?;
+        let (f1w, f1b) =
+            (ext(g, &w.tl_fc1_w, "tokenlearner.mlp.fc1.weight"), ext(g, &w.tl_fc1_b, "tokenlearner.mlp.fc1.bias"));
+        let (f2w, f2b) =
+            (ext(g, &w.tl_fc2_w, "tokenlearner.mlp.fc2.weight"), ext(g, &w.tl_fc2_b, "tokenlearner.mlp.fc2.bias"));
+        let hid = linear(g, "head.tl.fc1", xn, f1w, Some(f1b), Activation::Gelu)?;
+        let m = linear(g, "head.tl.fc2", hid, f2w, Some(f2b), Activation::None)?;
+        // Step 3: M [10000, 16] row-major *viewed* as [16, 10000] (same bytes, no transpose).
+        let logits = g.tensor("head.tl.logits (view of M)", &[N_TOKENS, N_BEV], DType::F32);
+        g.copy("head.tl.view", m, logits)?;
+        let att = softmax(g, "token_attention", logits, 1.0)?;
+        // Step 5: T = A·X over the un-normalised X, in its two halves.
+        let kn = MatmulOptions { b_layout: BLayout::KN, ..Default::default() };
+        let q0 = matmul(g, "scene_tokens", att, navi, None, None, kn)?;
+        let qpos = matmul(g, "head.scene_pos", att, pos, None, None, kn)?;
+
+        // §2.8 latent decoder.
+        g.set_stage("head.latent_decoder");
+        let mut x = q0;
+        for (l, lw) in w.latent.iter().enumerate() {
+            let label =
+                if l + 1 == w.latent.len() { "scene_tokens_decoded".to_string() } else { format!("head.latent.{l}") };
+            x = transformer_layer(g, &label, lw, x, Some(qpos), None, None)?;
+        }
+        let s = x;
+
+        // §2.9–2.10 way decoder: q_in = W0 + Wpos, identity W0, k_in = S + Qpos, v = S.
+        g.set_stage("head.way_decoder");
+        let q_in = ext(g, &w.way_q_in, "way_point (W0 + Wpos)");
+        let w0 = ext(g, &w.way_content, "way_point (W0)");
+        let wq = transformer_layer(g, "head.way", &w.way, w0, None, Some(q_in), Some((s, Some(qpos))))?;
+
+        // §2.11 ego_fut_decoder.
+        g.set_stage("head.ego_fut_decoder");
+        let mut y = wq;
+        for (i, (wt, b)) in w.ego.iter().enumerate() {
+            let (wt, b) = (
+                ext(g, wt, &format!("ego_fut_decoder.{}.weight", 2 * i)),
+                ext(g, b, &format!("ego_fut_decoder.{}.bias", 2 * i)),
+            );
+            let last = i == 2;
+            let label = if last { "ego_fut_preds".to_string() } else { format!("head.ego.{}", 2 * i) };
+            y = linear(g, &label, y, wt, Some(b), if last { Activation::None } else { Activation::Relu })?;
+        }
+        Ok(HeadOutputs {
+            ego_fut_preds: y,
+            scene_tokens: q0,
+            scene_pos: qpos,
+            scene_tokens_decoded: s,
+            token_attention: att,
+        })
     }
-    // §2.3–2.4: B_navi = B_t ⊙ g(k_cmd).
-    g.set_stage("head.navi");
-    let gate = g.input(NAVI_GATE_INPUT, &[C], DType::F32);
-    let navi = mul(g, "head.bev_navi", bev, gate)?;
-
-    // §2.5 TokenLearner on X = [B_navi | P].
-    g.set_stage("head.tokenlearner");
-    let pos = ext(g, &w.pos, "bev_pos (P)");
-    let (gm, bt) =
-        (ext(g, &w.tl_gamma, "tokenlearner.layer_norm.weight"), ext(g, &w.tl_beta, "tokenlearner.layer_norm.bias"));
-    let xn = group_norm1_concat(g, "head.tl.norm", navi, pos, Some(gm), Some(bt), GN_EPS)?;
-    let (f1w, f1b) =
-        (ext(g, &w.tl_fc1_w, "tokenlearner.mlp.fc1.weight"), ext(g, &w.tl_fc1_b, "tokenlearner.mlp.fc1.bias"));
-    let (f2w, f2b) =
-        (ext(g, &w.tl_fc2_w, "tokenlearner.mlp.fc2.weight"), ext(g, &w.tl_fc2_b, "tokenlearner.mlp.fc2.bias"));
-    let hid = linear(g, "head.tl.fc1", xn, f1w, Some(f1b), Activation::Gelu)?;
-    let m = linear(g, "head.tl.fc2", hid, f2w, Some(f2b), Activation::None)?;
-    // Step 3: M [10000, 16] row-major *viewed* as [16, 10000] (same bytes, no transpose).
-    let logits = g.tensor("head.tl.logits (view of M)", &[N_TOKENS, N_BEV], DType::F32);
-    g.copy("head.tl.view", m, logits)?;
-    let att = softmax(g, "token_attention", logits, 1.0)?;
-    // Step 5: T = A·X over the un-normalised X, in its two halves.
-    let kn = MatmulOptions { b_layout: BLayout::KN, ..Default::default() };
-    let q0 = matmul(g, "scene_tokens", att, navi, None, None, kn)?;
-    let qpos = matmul(g, "head.scene_pos", att, pos, None, None, kn)?;
-
-    // §2.8 latent decoder.
-    g.set_stage("head.latent_decoder");
-    let mut x = q0;
-    for (l, lw) in w.latent.iter().enumerate() {
-        let label =
-            if l + 1 == w.latent.len() { "scene_tokens_decoded".to_string() } else { format!("head.latent.{l}") };
-        x = transformer_layer(g, &label, lw, x, Some(qpos), None, None)?;
-    }
-    let s = x;
-
-    // §2.9–2.10 way decoder: q_in = W0 + Wpos, identity W0, k_in = S + Qpos, v = S.
-    g.set_stage("head.way_decoder");
-    let q_in = ext(g, &w.way_q_in, "way_point (W0 + Wpos)");
-    let w0 = ext(g, &w.way_content, "way_point (W0)");
-    let wq = transformer_layer(g, "head.way", &w.way, w0, None, Some(q_in), Some((s, Some(qpos))))?;
-
-    // §2.11 ego_fut_decoder.
-    g.set_stage("head.ego_fut_decoder");
-    let mut y = wq;
-    for (i, (wt, b)) in w.ego.iter().enumerate() {
-        let (wt, b) = (
-            ext(g, wt, &format!("ego_fut_decoder.{}.weight", 2 * i)),
-            ext(g, b, &format!("ego_fut_decoder.{}.bias", 2 * i)),
-        );
-        let last = i == 2;
-        let label = if last { "ego_fut_preds".to_string() } else { format!("head.ego.{}", 2 * i) };
-        y = linear(g, &label, y, wt, Some(b), if last { Activation::None } else { Activation::Relu })?;
-    }
-    Ok(HeadOutputs {
-        ego_fut_preds: y,
-        scene_tokens: q0,
-        scene_pos: qpos,
-        scene_tokens_decoded: s,
-        token_attention: att,
-    })
 }
 
 /// Per-step deltas [3, 6, 2] (flat, as `ego_fut_preds`) → cumulative positions per mode.

@@ -11,6 +11,7 @@ from torch import nn
 import torch.nn.functional as F
 
 from .deform import deform_sample
+from .layers import FFN
 
 PC_RANGE = (-15.0, -30.0, -2.0, 15.0, 30.0, 2.0)
 LN_EPS = 1e-5
@@ -166,19 +167,6 @@ class SpatialCrossAttention(nn.Module):
             slots[idx] += r
         slots = slots / count[:, None]
         return self.output_proj(slots) + query
-
-
-class FFN(nn.Module):
-    """mmcv FFN: layers.0.0 Linear -> ReLU, layers.1 Linear; identity added."""
-
-    def __init__(self, embed_dims=256, feedforward_channels=512):
-        super().__init__()
-        self.layers = nn.Sequential(
-            nn.Sequential(nn.Linear(embed_dims, feedforward_channels), nn.ReLU()),
-            nn.Linear(feedforward_channels, embed_dims))
-
-    def forward(self, x):
-        return x + self.layers(x)
 
 
 class BEVFormerLayer(nn.Module):

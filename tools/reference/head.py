@@ -7,6 +7,8 @@ import torch
 from torch import nn
 import torch.nn.functional as F
 
+from .layers import FFN
+
 LN_EPS = 1e-5
 GN_EPS = 1e-6
 
@@ -107,17 +109,6 @@ class MultiheadAttention(nn.Module):
         o = (A @ vh).transpose(0, 1).reshape(Lq, E)
         out = o @ self.attn.out_proj.weight.t() + self.attn.out_proj.bias
         return identity + out
-
-
-class FFN(nn.Module):
-    def __init__(self, embed_dims=256, feedforward_channels=512):
-        super().__init__()
-        self.layers = nn.Sequential(
-            nn.Sequential(nn.Linear(embed_dims, feedforward_channels), nn.ReLU()),
-            nn.Linear(feedforward_channels, embed_dims))
-
-    def forward(self, x):
-        return x + self.layers(x)
 
 
 class DecoderLayer(nn.Module):
