@@ -64,7 +64,7 @@ fn default_table_is_the_hand_picked_tiles() {
         }
     }
     let gpu = gpu();
-    assert_eq!(*Graph::new(&gpu.ctx).tiles, TileTable::defaults(gpu.ctx.class));
+    assert_eq!(*Graph::new(&gpu.ctx).target().tiles, TileTable::defaults(gpu.ctx.class));
 }
 
 /// GEMMs of at most 16 rows (the head's token matmuls) get one-row tiles on CPU adapters only.
