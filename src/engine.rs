@@ -797,3 +797,48 @@ pub fn validate(frame: &Frame) -> Result<usize> {
     }
     Ok(k)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// (names, shape) of each row of the io.md table that starts at `heading`, the shape from
+    /// column `shape_col`.
+    fn spec_rows(heading: &str, shape_col: usize) -> Vec<(String, String)> {
+        let io = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/docs/spec/io.md")).unwrap();
+        let at = io.find(heading).unwrap_or_else(|| panic!("io.md has no '{heading}'"));
+        let mut rows = Vec::new();
+        for line in io[at..].lines().skip(1).skip_while(|l| !l.starts_with('|')) {
+            if !line.starts_with('|') {
+                break;
+            }
+            let cells: Vec<&str> = line.split('|').map(str::trim).collect();
+            for name in cells[1].split(',').filter_map(|n| n.trim().strip_prefix('`')?.strip_suffix('`')) {
+                rows.push((name.to_string(), cells[shape_col + 1].to_string()));
+            }
+        }
+        rows
+    }
+
+    /// OUTPUTS is what io.md §3.1 and §3.2 list, name for name and shape for shape, and its names
+    /// are distinct.
+    #[test]
+    fn output_table_is_the_spec() {
+        let mut names: Vec<&str> = OUTPUTS.iter().map(|s| s.name).collect();
+        names.sort();
+        names.dedup();
+        assert_eq!(names.len(), OUTPUTS.len(), "a name twice in OUTPUTS");
+        let shape = |s: &OutputSpec| format!("{:?}", s.shape);
+        let bundle: Vec<(String, String)> =
+            OUTPUTS.iter().filter(|s| s.bundle).map(|s| (s.name.to_string(), shape(s))).collect();
+        assert_eq!(spec_rows("### 3.1 Tensors", 2), bundle);
+        let mut dumps: Vec<(String, String)> =
+            OUTPUTS.iter().filter(|s| s.dump).map(|s| (s.name.to_string(), shape(s))).collect();
+        let mut spec = spec_rows("### 3.2 Intermediate tensors", 1);
+        dumps.sort();
+        spec.sort();
+        assert_eq!(spec, dumps);
+        assert_eq!(DUMP_NAMES.len(), dumps.len());
+        assert!(OUTPUTS.iter().filter(|s| s.needs_future_bev).all(|s| s.name == "future_bev"));
+    }
+}
