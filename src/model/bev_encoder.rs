@@ -110,10 +110,6 @@ pub struct EncoderWeights {
 /// Who needs the keys, for the errors of [`Vars`].
 const STAGE: &str = "the BEV encoder";
 
-fn up(ctx: &GpuContext, label: &str, shape: &[usize], data: &[f32], dtype: DType) -> Result<GpuTensor> {
-    GpuTensor::from_f32(ctx, label, shape, data, dtype)
-}
-
 /// The columns [c0, c0 + n) of a row-major [rows, cols] matrix.
 fn columns(m: &[f32], rows: usize, cols: usize, c0: usize, n: usize) -> Vec<f32> {
     (0..rows).flat_map(|r| m[r * cols + c0..r * cols + c0 + n].iter().copied()).collect()
@@ -132,7 +128,7 @@ impl EncoderWeights {
         let pe = head.pp("positional_encoding");
         let row = pe.get(&[BEV_H, EMBED / 2], "row_embed.weight")?;
         let col = pe.get(&[BEV_W, EMBED / 2], "col_embed.weight")?;
-        let bev_pos = up(ctx, "bev_pos", &[NUM_QUERIES, EMBED], &bev_pos_table(&row, &col), f32)?;
+        let bev_pos = GpuTensor::from_f32(ctx, "bev_pos", &[NUM_QUERIES, EMBED], &bev_pos_table(&row, &col), f32)?;
         let t = head.pp("transformer");
         let level = t.get(&[4, EMBED], "level_embeds")?;
         let cams = t.get(&[NUM_CAMS, EMBED], "cams_embeds")?;
@@ -140,7 +136,7 @@ impl EncoderWeights {
             .flat_map(|c| (0..EMBED).map(move |k| (c, k)))
             .map(|(c, k)| cams[c * EMBED + k] + level[k])
             .collect();
-        let cam_level = up(ctx, "cams_embeds + level_embeds[0]", &[NUM_CAMS, 1, 1, EMBED], &cl, f32)?;
+        let cam_level = GpuTensor::from_f32(ctx, "cams_embeds + level_embeds[0]", &[NUM_CAMS, 1, 1, EMBED], &cl, f32)?;
         let m = t.pp("can_bus_mlp");
         let can_w0 = m.upload(ctx, &[128, 18], "0.weight", wd)?;
         let can_b0 = m.upload(ctx, &[128], "0.bias", f32)?;
@@ -160,9 +156,11 @@ impl EncoderWeights {
             let wq = columns(&stacked, OFFLOG, 2 * EMBED, EMBED, EMBED);
             let mut b = tsa.get_vec(&[128], "sampling_offsets.bias")?;
             b.extend_from_slice(&tsa.get(&[64], "attention_weights.bias")?);
-            let tsa_offlog_w_value = up(ctx, &label("tsa offlog (value half)"), &[OFFLOG, EMBED], &wv, wd)?;
-            let tsa_offlog_w_query = up(ctx, &label("tsa offlog (query half)"), &[OFFLOG, EMBED], &wq, wd)?;
-            let tsa_offlog_b = up(ctx, &label("tsa offlog bias"), &[OFFLOG], &b, f32)?;
+            let tsa_offlog_w_value =
+                GpuTensor::from_f32(ctx, &label("tsa offlog (value half)"), &[OFFLOG, EMBED], &wv, wd)?;
+            let tsa_offlog_w_query =
+                GpuTensor::from_f32(ctx, &label("tsa offlog (query half)"), &[OFFLOG, EMBED], &wq, wd)?;
+            let tsa_offlog_b = GpuTensor::from_f32(ctx, &label("tsa offlog bias"), &[OFFLOG], &b, f32)?;
             // SCA: stack → [192, 256].
             let sca = p.pp("attentions.1");
             let d = sca.pp("deformable_attention");
@@ -183,8 +181,8 @@ impl EncoderWeights {
                 tsa_value_b: tsa.upload(ctx, &[EMBED], "value_proj.bias", f32)?,
                 tsa_out_w: tsa.upload(ctx, &[EMBED, EMBED], "output_proj.weight", wd)?,
                 tsa_out_b: tsa.upload(ctx, &[EMBED], "output_proj.bias", f32)?,
-                sca_offlog_w: up(ctx, &label("sca offlog"), &[OFFLOG, EMBED], &s, wd)?,
-                sca_offlog_b: up(ctx, &label("sca offlog bias"), &[OFFLOG], &sb, f32)?,
+                sca_offlog_w: GpuTensor::from_f32(ctx, &label("sca offlog"), &[OFFLOG, EMBED], &s, wd)?,
+                sca_offlog_b: GpuTensor::from_f32(ctx, &label("sca offlog bias"), &[OFFLOG], &sb, f32)?,
                 sca_value_w: d.upload(ctx, &[EMBED, EMBED], "value_proj.weight", wd)?,
                 sca_value_b: d.upload(ctx, &[EMBED], "value_proj.bias", f32)?,
                 sca_out_w: sca.upload(ctx, &[EMBED, EMBED], "output_proj.weight", wd)?,
