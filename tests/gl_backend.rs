@@ -133,11 +133,10 @@ fn empty_safetensors() -> Vec<u8> {
 }
 
 /// A whole frame (seed-7 frame 1, no history) on GL against the float64 golden, within the f32
-/// bounds of tests/end_to_end.rs. Ignored: minutes on llvmpipe (a cold frame with
-/// MESA_SHADER_CACHE_DISABLE=true on a loaded machine; the time and errors go in
-/// docs/reliability.md, "The GL fallback").
+/// bounds of tests/end_to_end.rs. Ignored: too slow for CI on llvmpipe (measured once, cold cache
+/// on a loaded machine: docs/reliability.md, "The GL fallback").
 #[test]
-#[ignore = "a full frame on llvmpipe GL: minutes"]
+#[ignore = "a full frame on llvmpipe GL: 28 min cold on a loaded 2-core machine, 2.6 min warm (docs/reliability.md §9)"]
 fn full_frame_on_gl_matches_the_golden() {
     use ssr_gpu::engine::{CacheDir, Engine, EngineOptions, Frame};
     use ssr_gpu::synthetic::{generate_frame, write_weights_safetensors, Recipe};

@@ -130,12 +130,18 @@ fn comparable_jsonl(path: &Path) -> Vec<serde_json::Value> {
         .collect()
 }
 
-/// Every file of `got` has the same bytes as in `want` (the frame outputs and PNGs named in
-/// `names`), both listings equal.
+/// Every file of `got` named in `names` (the frame outputs and PNGs) has the same bytes as in
+/// `want`; a frame figure (`*.frame.png`), whose caption prints the frame's measured times, the
+/// same picture size.
 fn assert_same_files(want: &Path, got: &Path, names: &[String]) {
     for n in names {
         let (a, b) = (std::fs::read(want.join(n)).unwrap(), std::fs::read(got.join(n)));
         let b = b.unwrap_or_else(|e| panic!("{}: {e}", got.join(n).display()));
+        if n.ends_with(".frame.png") {
+            let size = |bytes: &[u8]| image::load_from_memory(bytes).map(|i| (i.width(), i.height())).unwrap();
+            assert_eq!(size(&a), size(&b), "{n}: the frame figure's size differs from the uninterrupted run's");
+            continue;
+        }
         assert!(a == b, "{n} differs from the uninterrupted run's ({} vs {} bytes)", a.len(), b.len());
     }
 }
@@ -151,7 +157,7 @@ fn scene_run_resumes_bit_identically_after_sigkill_and_stops_cleanly_on_sigint()
     let scene = Scene::load(&demo_dir()).unwrap();
     let stems: Vec<String> = scene.frames.iter().map(|f| file_stem_for(&f.token)).collect();
     let frame_files = |i: usize| -> Vec<String> {
-        ["out.safetensors", "attention.png", "bev.png", "front.png"]
+        ["out.safetensors", "attention.png", "bev.png", "front.png", "frame.png"]
             .iter()
             .map(|k| format!("{}.{k}", stems[i]))
             .collect()

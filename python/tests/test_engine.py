@@ -228,7 +228,8 @@ def test_bad_commands(engine, frame1, tmp_path):
     s = engine.session()
     for bad, want in [("up", "command 'up' is not one of"), (3, "command index 3 is out of range"),
                       (-1, "command index -1"), (np.array([1, 1, 0], np.float32), "is not one-hot"),
-                      (np.array([0, 0, 0.5]), "is not one-hot"), ([0, 1, np.nan], "is not one-hot")]:
+                      (np.array([0, 0, 0.5]), "is not one-hot"),
+                      ([0, 1, np.nan], r"command\[2\] is NaN \(must be finite\)")]:
         with pytest.raises(ssr_gpu.InputError, match=want):
             s.run(**{**frame1, "command": bad})
     f = {**frame1, "command": np.array([1, 1, 0], np.float32)}

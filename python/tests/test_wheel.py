@@ -23,7 +23,7 @@ s = eng.session(outputs=["bev", "token_attention"])
 frame = ssr_gpu.synthetic_frame("frame1", seed=7)
 out = s.run(**frame)
 print(out.command, out.trajectory[-1], out.timing)
-sys.stdout.write("TRAJ " + out.trajectory.tobytes().hex() + " " + out.trajectories.tobytes().hex() + "\n")
+print("TRAJ", out.trajectory.tobytes().hex(), out.trajectories.tobytes().hex())
 """
 
 
