@@ -12,11 +12,11 @@ use std::collections::BTreeMap;
 use std::time::Instant;
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
-use ssr_gpu::graph::Graph;
 use ssr_gpu::kernels::conv2d::{conv2d, Conv2dOptions, FeatureMap, Layout};
 use ssr_gpu::kernels::matmul::Activation;
 use ssr_gpu::kernels::pool::max_pool2d;
 use ssr_gpu::kernels::registry::KernelRegistry;
+use ssr_gpu::kernels::Graph;
 use ssr_gpu::model::backbone::BackboneWeights;
 use ssr_gpu::model::keys::{model_keys, KeyGroup};
 use ssr_gpu::tensor::DType;

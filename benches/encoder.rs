@@ -10,8 +10,8 @@
 //! tuning one kernel without the whole frame (`ssr-gpu bench --per-dispatch` does the frame).
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
-use ssr_gpu::graph::Graph;
 use ssr_gpu::kernels::registry::KernelRegistry;
+use ssr_gpu::kernels::Graph;
 use ssr_gpu::model::bev_encoder::{encoder_flops, EncoderFrameInputs, EncoderWeights};
 use ssr_gpu::model::keys::model_keys;
 use ssr_gpu::tensor::DType;

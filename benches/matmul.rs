@@ -2,9 +2,9 @@
 //! element is one FLOP (2·M·N·K per matmul), so read the throughput as FLOP/s.
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
-use ssr_gpu::graph::Graph;
 use ssr_gpu::kernels::matmul::{self, Activation, BLayout, MatmulOptions};
 use ssr_gpu::kernels::registry::KernelRegistry;
+use ssr_gpu::kernels::Graph;
 use ssr_gpu::tensor::DType;
 use ssr_gpu::{DeviceOptions, GpuContext};
 

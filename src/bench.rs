@@ -83,6 +83,10 @@ pub struct BenchReport {
     pub engine_build_ms: f64,
     /// First frame, including the graph compilation of the session (pipelines, bind groups).
     pub first_frame_ms: f64,
+    /// GPU time per stage of the first frame, ms (empty without timestamps). Against the
+    /// stages' steady times it shows where a cold start goes: a CPU rasteriser such as lavapipe
+    /// JIT-compiles each pipeline at its first dispatch, inside these times.
+    pub first_frame_stages: Vec<(String, f64)>,
     /// Pipelines compiled during the run, and their total compile time (part of the first frame).
     pub pipelines_compiled: usize,
     pub pipeline_compile_ms: f64,
@@ -98,6 +102,8 @@ pub struct BenchReport {
     pub tune_ms: f64,
     /// The slowest pipeline compiles: (kernel label, ms), slowest first.
     pub slowest_compiles: Vec<(String, f64)>,
+    /// Every pipeline compiled: (kernel label, ms, WGSL bytes), slowest first.
+    pub compiles: Vec<(String, f64, usize)>,
     pub frames: usize,
     pub median_ms: f64,
     pub p90_ms: f64,
@@ -148,6 +154,18 @@ fn process_cpu_seconds() -> Option<f64> {
     Some((ticks(11)? + ticks(12)?) / 100.0)
 }
 
+/// Passes of the same stage within a frame summed: (stage, ms) in first-seen order.
+fn sum_by_stage(stage_ns: &[(String, u64)]) -> Vec<(String, f64)> {
+    let mut out: Vec<(String, f64)> = Vec::new();
+    for (name, ns) in stage_ns {
+        match out.iter_mut().find(|(n, _)| n == name) {
+            Some(e) => e.1 += *ns as f64 * 1e-6,
+            None => out.push((name.clone(), *ns as f64 * 1e-6)),
+        }
+    }
+    out
+}
+
 fn percentile(sorted: &[f64], q: f64) -> f64 {
     if sorted.is_empty() {
         return f64::NAN;
@@ -170,8 +188,9 @@ pub fn run(engine: &Engine, frames: &[Frame], opts: &BenchOptions, engine_build_
     session.set_profile_dispatches(opts.per_dispatch && timestamps);
 
     let t0 = Instant::now();
-    session.run(&frames[0])?;
+    let first = session.run(&frames[0])?;
     let first_frame_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let first_frame_stages = sum_by_stage(&first.stage_ns);
 
     let mut wall = Vec::with_capacity(opts.frames);
     let mut cpu = Vec::with_capacity(opts.frames);
@@ -190,15 +209,7 @@ pub fn run(engine: &Engine, frames: &[Frame], opts: &BenchOptions, engine_build_
         if let (Some(c0), Some(c1)) = (c0, c1) {
             cpu.push((c1 - c0) * 1e3);
         }
-        // Sum passes of the same stage within the frame, then collect per stage.
-        let mut frame_stage: Vec<(String, f64)> = Vec::new();
-        for (name, ns) in &out.stage_ns {
-            match frame_stage.iter_mut().find(|(n, _)| n == name) {
-                Some(e) => e.1 += *ns as f64 * 1e-6,
-                None => frame_stage.push((name.clone(), *ns as f64 * 1e-6)),
-            }
-        }
-        for (name, ms) in frame_stage {
+        for (name, ms) in sum_by_stage(&out.stage_ns) {
             match per_stage.iter_mut().find(|(n, _)| *n == name) {
                 Some(e) => e.1.push(ms),
                 None => per_stage.push((name, vec![ms])),
@@ -223,8 +234,10 @@ pub fn run(engine: &Engine, frames: &[Frame], opts: &BenchOptions, engine_build_
         stages.push(StageRow::new(&w.stage, w.dispatches, ms, gflop, mb, peaks.as_ref()));
     }
     let frame_floor_ms = frame_floor_ms(&stages, peaks.as_ref());
-    let mut compiles: Vec<(String, f64)> = engine.pipeline_compiles().into_iter().map(|(l, t)| (l, t * 1e3)).collect();
-    compiles.sort_by(|a, b| b.1.total_cmp(&a.1));
+    let mut records: Vec<(String, f64, usize)> =
+        engine.pipeline_compile_records().into_iter().map(|(l, t, n)| (l, t * 1e3, n)).collect();
+    records.sort_by(|a, b| b.1.total_cmp(&a.1));
+    let compiles: Vec<(String, f64)> = records.iter().map(|(l, t, _)| (l.clone(), *t)).collect();
     Ok(BenchReport {
         adapter: ctx.adapter_info.name.clone(),
         backend: format!("{:?}", ctx.adapter_info.backend),
@@ -237,9 +250,11 @@ pub fn run(engine: &Engine, frames: &[Frame], opts: &BenchOptions, engine_build_
         },
         engine_build_ms,
         first_frame_ms,
+        first_frame_stages,
         pipelines_compiled: compiles.len(),
         pipeline_compile_ms: compiles.iter().map(|c| c.1).sum(),
         slowest_compiles: compiles.into_iter().take(3).collect(),
+        compiles: records,
         pipeline_cache_loaded_bytes: engine.pipeline_cache_loaded_bytes(),
         pipeline_cache_file: engine.pipeline_cache_file().map(|p| p.display().to_string()),
         tiles: engine.tile_table().rows(),
@@ -397,6 +412,7 @@ mod tests {
             timing: "wall",
             engine_build_ms: 1.0,
             first_frame_ms: 2.0,
+            first_frame_stages: vec![],
             pipelines_compiled: 0,
             pipeline_compile_ms: 0.0,
             pipeline_cache_loaded_bytes: 0,
@@ -405,6 +421,7 @@ mod tests {
             tile_source: "defaults".into(),
             tune_ms: 0.0,
             slowest_compiles: vec![],
+            compiles: vec![],
             frames: 1,
             median_ms: 50.0,
             p90_ms: 50.0,

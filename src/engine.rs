@@ -21,12 +21,13 @@ use std::sync::Arc;
 
 use crate::device::{DeviceOptions, GpuContext};
 use crate::error::{Error, Result};
-use crate::graph::{Graph, Plan, TensorId};
+use crate::graph::{Plan, TensorId};
 use crate::kernels::non_finite::count_non_finite;
 use crate::kernels::registry::{default_cache_dir, KernelKey, KernelRegistry};
 use crate::kernels::tuning::{candidate_variants, load_or_tune, TileTable, TuneOptions, TuneReport};
 pub use crate::kernels::tuning::{Autotune, TileSource, AUTOTUNE_ENV};
 pub use crate::kernels::winograd::{ConvAlgo, WinogradTile};
+use crate::kernels::Graph;
 use crate::model::backbone::{BackboneOutputs, BackboneWeights};
 use crate::model::bev_encoder::{EncoderFrameInputs, EncoderOutputs, EncoderWeights};
 use crate::model::future_predictor::{command_onehot, FfpOutputs, FfpWeights, COMMAND_ONEHOT_INPUT};
@@ -411,6 +412,11 @@ impl Engine {
     /// graphs on their first frame of each history mode).
     pub fn pipeline_compiles(&self) -> Vec<(String, f64)> {
         self.inner.registry.compile_times()
+    }
+
+    /// [`pipeline_compiles`](Self::pipeline_compiles) with each pipeline's WGSL size in bytes.
+    pub fn pipeline_compile_records(&self) -> Vec<(String, f64, usize)> {
+        self.inner.registry.compile_records()
     }
 
     pub fn precision(&self) -> Precision {

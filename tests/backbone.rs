@@ -16,7 +16,7 @@ use common::*;
 use std::path::Path;
 
 use ssr_gpu::engine::{ConvAlgo, Precision, WinogradTile};
-use ssr_gpu::graph::Graph;
+use ssr_gpu::kernels::Graph;
 use ssr_gpu::model::backbone::{backbone_reference, build_resnet, resnet_reference, BackboneWeights};
 use ssr_gpu::model::keys::{model_keys, KeyGroup};
 use ssr_gpu::model::StageOptions;

@@ -18,7 +18,7 @@ use common::*;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
-use ssr_gpu::graph::Graph;
+use ssr_gpu::kernels::Graph;
 use ssr_gpu::model::bev_encoder::{EncoderFrameInputs, EncoderOutputs, EncoderWeights};
 use ssr_gpu::model::geometry::{self, NUM_QUERIES};
 use ssr_gpu::model::keys::model_keys;

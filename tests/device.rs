@@ -36,8 +36,8 @@ fn context_reports_adapter_and_capabilities() {
 #[test]
 fn adapter_class_can_be_forced() {
     use ssr_gpu::device::AdapterClass;
-    use ssr_gpu::graph::Graph;
     use ssr_gpu::kernels::tuning::TileTable;
+    use ssr_gpu::kernels::Graph;
     let natural = common::gpu().ctx.class;
     let other = match natural {
         AdapterClass::Cpu => AdapterClass::Gpu,

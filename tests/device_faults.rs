@@ -7,9 +7,10 @@
 mod common;
 use common::*;
 
-use ssr_gpu::graph::{Graph, Plan};
+use ssr_gpu::graph::Plan;
 use ssr_gpu::kernels::registry::{KernelKey, KernelRegistry};
 use ssr_gpu::kernels::softmax::{softmax, softmax_reference};
+use ssr_gpu::kernels::Graph;
 use ssr_gpu::tensor::{DType, GpuTensor};
 use ssr_gpu::{DeviceOptions, Error, GpuContext};
 

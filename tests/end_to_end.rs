@@ -315,7 +315,7 @@ fn check_frame_within(
 /// golden (the fp32 engine's accuracy, issue 19). Three backbones (~170–243 GFLOP each).
 #[test]
 fn seed7_img_feats_every_conv_algo() {
-    use ssr_gpu::graph::Graph;
+    use ssr_gpu::kernels::Graph;
     use ssr_gpu::model::backbone::BackboneWeights;
     let case = case();
     let g = Goldens::load();

@@ -13,11 +13,11 @@ use std::path::Path;
 use std::sync::OnceLock;
 
 use ssr_gpu::device::BackendChoice;
-use ssr_gpu::graph::Graph;
 use ssr_gpu::kernels::conv2d::{self, conv2d_reference, Conv2dOptions, FeatureMap, Layout, RefConv};
 use ssr_gpu::kernels::matmul::{self, matmul_reference, Activation, BLayout};
 use ssr_gpu::kernels::registry::KernelRegistry;
 use ssr_gpu::kernels::softmax::{softmax, softmax_reference};
+use ssr_gpu::kernels::Graph;
 use ssr_gpu::tensor::DType;
 use ssr_gpu::{DeviceOptions, Error, GpuContext};
 

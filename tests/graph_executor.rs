@@ -4,8 +4,8 @@
 mod common;
 use common::*;
 
-use ssr_gpu::graph::Graph;
 use ssr_gpu::kernels::matmul::{self, matmul_reference, Activation, BLayout};
+use ssr_gpu::kernels::Graph;
 use ssr_gpu::tensor::{DType, GpuTensor};
 
 /// x -> 5 chained linear layers (ReLU) -> identity -> y. Each intermediate is dead two ops later, so the pool

@@ -5,8 +5,8 @@
 mod common;
 use common::*;
 
-use ssr_gpu::graph::Graph;
 use ssr_gpu::kernels::attention::{attention, attention_reference, Cols};
+use ssr_gpu::kernels::Graph;
 use ssr_gpu::tensor::DType;
 
 /// Extract columns `col .. col + e` of a row-major [rows, w] buffer.

@@ -6,12 +6,12 @@ mod common;
 use common::*;
 
 use ssr_gpu::device::AdapterClass;
-use ssr_gpu::graph::Graph;
 use ssr_gpu::kernels::elementwise::{self, binary_reference, unary_reference, BinaryOp};
 use ssr_gpu::kernels::norm::{self, concat_last_reference, group_norm1_reference, layer_norm_reference};
 use ssr_gpu::kernels::permute::{self, permute_reference, PermuteVariant};
 use ssr_gpu::kernels::softmax::{self, softmax_reference, SoftmaxVariant};
 use ssr_gpu::kernels::Activation;
+use ssr_gpu::kernels::Graph;
 use ssr_gpu::tensor::{numel, DType};
 
 const BOUND: f64 = 1e-4;

@@ -6,10 +6,10 @@
 mod common;
 use common::*;
 
-use ssr_gpu::graph::Graph;
 use ssr_gpu::kernels::deformable::{
     deformable_sca, deformable_sca_reference, deformable_tsa, deformable_tsa_reference, DeformShape, ROW_PER_HEAD,
 };
+use ssr_gpu::kernels::Graph;
 use ssr_gpu::tensor::DType;
 
 struct TsaCase {

@@ -5,9 +5,9 @@
 mod common;
 use common::*;
 
-use ssr_gpu::graph::Graph;
 use ssr_gpu::kernels::matmul::{self, matmul_reference, Activation, BLayout, MatmulOptions, Tiles};
 use ssr_gpu::kernels::tiles::CPU_WIDE_TILES;
+use ssr_gpu::kernels::Graph;
 use ssr_gpu::tensor::DType;
 
 #[allow(clippy::too_many_arguments)]

@@ -7,8 +7,8 @@ mod common;
 use common::*;
 
 use ssr_gpu::device::AdapterClass;
-use ssr_gpu::graph::Graph;
 use ssr_gpu::kernels::non_finite::{count_non_finite, count_non_finite_reference};
+use ssr_gpu::kernels::Graph;
 use ssr_gpu::tensor::DType;
 
 const SPECIALS: [f32; 3] = [f32::NAN, f32::INFINITY, f32::NEG_INFINITY];

@@ -10,11 +10,11 @@
 mod common;
 use common::*;
 
-use ssr_gpu::graph::Graph;
 use ssr_gpu::kernels::conv2d::{self, conv2d_reference, Conv2dOptions, FeatureMap, Layout, RefConv};
 use ssr_gpu::kernels::matmul::{Activation, Tiles};
 use ssr_gpu::kernels::tiles::CPU_WIDE_KXK_TILES;
 use ssr_gpu::kernels::winograd::{transform_weights, ConvAlgo, WinogradTile};
+use ssr_gpu::kernels::Graph;
 use ssr_gpu::tensor::DType;
 
 const F2: WinogradTile = WinogradTile::F2;

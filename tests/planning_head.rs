@@ -7,7 +7,7 @@ use common::*;
 
 use std::path::Path;
 
-use ssr_gpu::graph::Graph;
+use ssr_gpu::kernels::Graph;
 use ssr_gpu::model::future_predictor::{self as ffp, command_onehot, FfpHost, FfpWeights, COMMAND_ONEHOT_INPUT};
 use ssr_gpu::model::keys::{model_keys, KeyGroup};
 use ssr_gpu::model::planning_head::{self as head, cumulative_trajectories, HeadHost, HeadWeights, NAVI_GATE_INPUT};

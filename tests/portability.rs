@@ -609,8 +609,8 @@ fn the_checker_rejects_bad_shaders() {
 /// to run (every output would be zeros).
 #[test]
 fn a_simulated_adapter_compiles_but_runs_nothing() {
-    use ssr_gpu::graph::Graph;
     use ssr_gpu::kernels::registry::KernelRegistry;
+    use ssr_gpu::kernels::Graph;
     use ssr_gpu::{Error, GpuContext};
     let sim = |s: SimulatedAdapter, class| DeviceOptions { simulate: Some(s), class, ..Default::default() };
     let cpu = GpuContext::new(&sim(SimulatedAdapter::lavapipe(), None)).unwrap();
@@ -719,7 +719,7 @@ fn interface(key: &KernelKey) -> Result<BTreeMap<u32, Declared>, String> {
 /// holding a tensor of the declared element type (an `array<u32>` may view any tensor's bits)
 /// and a whole number of elements.
 fn check_dispatch(
-    g: &ssr_gpu::graph::Graph,
+    g: &ssr_gpu::kernels::Graph,
     d: &ssr_gpu::graph::Dispatch,
     declared: &BTreeMap<u32, Declared>,
 ) -> Result<(), String> {

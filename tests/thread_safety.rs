@@ -19,8 +19,8 @@ mod common;
 /// for bit. Small graphs, so that many interleavings are cheap.
 #[test]
 fn plans_on_two_threads_match_single_threaded_bit_for_bit() {
-    use ssr_gpu::graph::Graph;
     use ssr_gpu::kernels::matmul::{linear, Activation};
+    use ssr_gpu::kernels::Graph;
     use ssr_gpu::tensor::DType;
     let gpu = common::gpu();
     let (m, k, n) = (77, 129, 65);

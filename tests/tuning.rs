@@ -10,7 +10,6 @@ use common::*;
 use std::sync::Arc;
 
 use ssr_gpu::device::AdapterClass;
-use ssr_gpu::graph::Graph;
 use ssr_gpu::kernels::conv2d::{self, conv2d_reference, Conv2dOptions, FeatureMap, Layout, RefConv};
 use ssr_gpu::kernels::matmul::{self, matmul_reference, Activation, BLayout, MatmulOptions, Tiles};
 use ssr_gpu::kernels::registry::KernelRegistry;
@@ -19,6 +18,7 @@ use ssr_gpu::kernels::tuning::{
     cache_path, load_cached, load_or_tune, save_cached, tune_class, Autotune, Candidates, ShapeClass, TileSource,
     TuneKey, TuneOptions, TuneReport,
 };
+use ssr_gpu::kernels::Graph;
 use ssr_gpu::tensor::DType;
 
 const fn t(bm: u32, bn: u32, tm: u32, tn: u32) -> Tiles {

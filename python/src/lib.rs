@@ -364,14 +364,14 @@ impl PyEngine {
     #[pyo3(signature = (outputs=Vec::new(), profile=true))]
     fn session(&self, py: Python<'_>, outputs: Vec<String>, profile: bool) -> PyResult<PySession> {
         for o in &outputs {
-            let known = STANDARD_OUTPUTS.contains(&o.as_str()) || self.dumps.contains(o);
+            let known = standard_outputs().contains(&o.as_str()) || self.dumps.contains(o);
             if !known {
                 let hint = if DUMP_NAMES.contains(&o.as_str()) {
                     format!("'{o}' is an intermediate: build the engine with dumps=[\"{o}\", ...] to return it")
                 } else {
                     format!(
                         "available: {} and the engine's dumps ({}; names from ssr_gpu.DUMP_NAMES)",
-                        STANDARD_OUTPUTS.join(", "),
+                        standard_outputs().join(", "),
                         if self.dumps.is_empty() { "none".to_string() } else { self.dumps.join(", ") }
                     )
                 };
@@ -401,7 +401,22 @@ impl PyEngine {
     }
 }
 
-const STANDARD_OUTPUTS: [&str; 5] = ["bev", "scene_tokens", "token_attention", "ego_fut_preds", "future_bev"];
+/// The outputs a session may return besides the trajectories (always returned): every entry of
+/// the engine's output table with an `Outputs` field, in table order.
+fn standard_outputs() -> Vec<&'static str> {
+    ssr_gpu::engine::OUTPUTS
+        .iter()
+        .filter(|s| s.field.is_some() && !matches!(s.name, "trajectory" | "trajectories"))
+        .map(|s| s.name)
+        .collect()
+}
+
+/// The shape of output `name` in the engine's output table.
+fn output_shape(name: &str) -> PyResult<&'static [usize]> {
+    ssr_gpu::engine::output_spec(name)
+        .map(|s| s.shape)
+        .ok_or_else(|| pyo3::exceptions::PyRuntimeError::new_err(format!("no output '{name}' in the engine's table")))
+}
 
 fn json_to_py<'py>(py: Python<'py>, v: &serde_json::Value) -> PyResult<Bound<'py, PyAny>> {
     py.import("json")?.call_method1("loads", (v.to_string(),))
@@ -629,19 +644,19 @@ impl PyOutputs {
         for (n, ms) in stages {
             timing.set_item(n, ms)?;
         }
-        let opt = |n: &str, v: &mut Vec<f32>, shape: &[usize]| -> PyResult<Option<Py<PyAny>>> {
+        let opt = |n: &str, v: &mut Vec<f32>| -> PyResult<Option<Py<PyAny>>> {
             if want(n) {
-                Ok(Some(array(py, std::mem::take(v), shape)?))
+                Ok(Some(array(py, std::mem::take(v), output_shape(n)?)?))
             } else {
                 Ok(None)
             }
         };
-        let bev = opt("bev", &mut o.bev, &[10_000, 256])?;
-        let scene_tokens = opt("scene_tokens", &mut o.scene_tokens, &[16, 256])?;
-        let token_attention = opt("token_attention", &mut o.token_attention, &[16, 10_000])?;
-        let ego_fut_preds = opt("ego_fut_preds", &mut o.ego_fut_preds, &[3, 6, 2])?;
+        let bev = opt("bev", &mut o.bev)?;
+        let scene_tokens = opt("scene_tokens", &mut o.scene_tokens)?;
+        let token_attention = opt("token_attention", &mut o.token_attention)?;
+        let ego_fut_preds = opt("ego_fut_preds", &mut o.ego_fut_preds)?;
         let future_bev = match o.future_bev.take() {
-            Some(mut f) => opt("future_bev", &mut f, &[10_000, 256])?,
+            Some(mut f) => opt("future_bev", &mut f)?,
             None => None,
         };
         let dumps = PyDict::new(py);
@@ -653,8 +668,8 @@ impl PyOutputs {
         }
         let command = Command::from_index(o.k_cmd).map_or("?", Command::name).to_string();
         Ok(PyOutputs {
-            trajectory: array(py, o.trajectory, &[6, 2])?,
-            trajectories: array(py, o.trajectories, &[3, 6, 2])?,
+            trajectory: array(py, o.trajectory, output_shape("trajectory")?)?,
+            trajectories: array(py, o.trajectories, output_shape("trajectories")?)?,
             command,
             command_index: o.k_cmd,
             history: o.history,
@@ -915,7 +930,7 @@ fn native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(read_route, m)?)?;
     m.add("IMG_SHAPE", IMG_SHAPE.to_vec())?;
     m.add("DUMP_NAMES", DUMP_NAMES.to_vec())?;
-    m.add("OUTPUT_NAMES", STANDARD_OUTPUTS.to_vec())?;
+    m.add("OUTPUT_NAMES", standard_outputs())?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }

@@ -61,3 +61,34 @@ def test_synthetic_weights_are_the_generators(tmp_path):
         assert v[:len(c["first"])].tolist() == c["first"], e["name"]
         checked += 1
     assert checked > 0
+
+
+def _spec_rows(heading, shape_col):
+    """(name, shape) of each row of the docs/spec/io.md table under `heading` (as the Rust
+    engine's output_table_is_the_spec test reads it)."""
+    io = open(os.path.join(REPO, "docs", "spec", "io.md"), encoding="utf-8").read()
+    lines = io[io.index(heading):].splitlines()[1:]
+    while lines and not lines[0].startswith("|"):
+        lines.pop(0)
+    rows = []
+    for line in lines:
+        if not line.startswith("|"):
+            break
+        cells = [c.strip() for c in line.split("|")]
+        for n in cells[1].split(","):
+            n = n.strip()
+            if n.startswith("`") and n.endswith("`"):
+                rows.append((n.strip("`"), cells[shape_col + 1]))
+    return rows
+
+
+def test_output_and_dump_names_are_the_spec():
+    """OUTPUT_NAMES (what Engine.session(outputs=...) accepts besides the trajectories, which it
+    always returns) and DUMP_NAMES come from the engine's output table: io.md §3.1 and §3.2."""
+    bundle = [n for n, _ in _spec_rows("### 3.1 Tensors", 2)]
+    assert bundle[:2] == ["trajectory", "trajectories"]
+    # The §3.1 tensors besides the trajectories, then ego_fut_preds: a §3.2 dump that Outputs
+    # also carries every frame.
+    assert "ego_fut_preds" not in bundle
+    assert ssr_gpu.OUTPUT_NAMES == bundle[2:] + ["ego_fut_preds"]
+    assert sorted(ssr_gpu.DUMP_NAMES) == sorted(n for n, _ in _spec_rows("### 3.2 Intermediate tensors", 1))

@@ -6,10 +6,9 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 
 use super::planner::{self, Assignment};
-use super::{Graph, OpKind, Storage, TensorId, TensorInfo};
+use super::{Graph, OpKind, Pipelines, Storage, TensorId, TensorInfo};
 use crate::device::GpuContext;
 use crate::error::{Error, Result};
-use crate::kernels::registry::KernelRegistry;
 use crate::tensor::{self, create_storage_buffer, decode, encode, encode_for_write, padded_bytes, DType};
 
 /// Memory and work figures of a compiled plan.
@@ -79,7 +78,7 @@ pub struct Plan {
 }
 
 impl Plan {
-    pub(crate) fn build(g: Graph, ctx: &GpuContext, registry: &KernelRegistry) -> Result<Self> {
+    pub(crate) fn build<T>(g: Graph<T>, ctx: &GpuContext, pipelines: &dyn Pipelines) -> Result<Self> {
         let assignment: Assignment = planner::plan(&g.tensors, &g.ops)?;
 
         // Buffers: pooled slots for intermediates, own buffers for inputs and outputs.
@@ -140,13 +139,8 @@ impl Plan {
 
         // Pipelines (compiled in parallel first) and bind groups; consecutive dispatches of one
         // stage share a compute pass.
-        registry.precompile(
-            ctx,
-            g.ops.iter().filter_map(|op| match &op.kind {
-                OpKind::Dispatch(d) => Some(&d.key),
-                _ => None,
-            }),
-        )?;
+        let keys: Vec<&super::KernelKey> = g.kernel_keys().collect();
+        pipelines.precompile(ctx, &keys)?;
         let mut steps: Vec<Step> = Vec::new();
         let mut flops = 0u64;
         let mut dispatches = 0usize;
@@ -155,7 +149,7 @@ impl Plan {
         for op in &g.ops {
             match &op.kind {
                 OpKind::Dispatch(d) => {
-                    let pipeline = registry.get(ctx, &d.key)?;
+                    let pipeline = pipelines.pipeline(ctx, &d.key)?;
                     let layout = pipeline.get_bind_group_layout(0);
                     let mut entries = vec![wgpu::BindGroupEntry {
                         binding: 0,

@@ -7,14 +7,14 @@
 //! assignment, pure logic) and [`executor`] (GPU objects and the per-frame run).
 
 pub mod executor;
+pub mod kernel;
 pub mod planner;
 
 pub use executor::{Plan, PlanStats, RunOutputs, StageWork};
+pub use kernel::{Define, KernelKey, Pipelines};
 
 use crate::device::GpuContext;
 use crate::error::{Error, Result};
-use crate::kernels::registry::KernelKey;
-use crate::kernels::tiles::Target;
 use crate::tensor::{numel, DType, GpuTensor};
 
 /// Handle of a tensor in a [`Graph`].
@@ -110,29 +110,45 @@ impl Op {
 
 /// Graph builder. Kernel modules add ops through [`Graph::dispatch`]; the model builds its
 /// network from those.
-pub struct Graph {
+///
+/// `T` is what the kernels build for (for the engine `kernels::Target`: adapter class, tiles,
+/// f16, subgroup size), carried for them and never read here, so this module knows no kernel;
+/// `kernels::Graph` is the graph the kernels and the model use.
+pub struct Graph<T> {
     pub(crate) tensors: Vec<TensorInfo>,
     pub(crate) ops: Vec<Op>,
     stage: String,
-    /// What the kernels build for (device class, tiles, limits): carried for them; the graph
-    /// itself reads only the dispatch limit.
-    target: Target,
+    max_workgroups_per_dim: u32,
+    target: T,
 }
 
-impl Graph {
-    pub fn new(ctx: &GpuContext) -> Self {
-        Self { tensors: Vec::new(), ops: Vec::new(), stage: "main".into(), target: Target::for_device(ctx) }
+impl<T> Graph<T> {
+    /// An empty graph for `ctx`'s device (its dispatch limit) whose kernels build for `target`.
+    pub fn with_target(ctx: &GpuContext, target: T) -> Self {
+        Self {
+            tensors: Vec::new(),
+            ops: Vec::new(),
+            stage: "main".into(),
+            max_workgroups_per_dim: ctx.caps.max_compute_workgroups_per_dimension,
+            target,
+        }
     }
 
     /// What the kernels build this graph for.
-    pub fn target(&self) -> &Target {
+    pub fn target(&self) -> &T {
         &self.target
     }
 
     /// Change what the kernels build for (a tuned tile table, another adapter class) for every
     /// later op.
-    pub fn target_mut(&mut self) -> &mut Target {
+    pub fn target_mut(&mut self) -> &mut T {
         &mut self.target
+    }
+
+    /// The device's `max_compute_workgroups_per_dimension`, which [`dispatch`](Self::dispatch)
+    /// enforces.
+    pub fn max_workgroups_per_dim(&self) -> u32 {
+        self.max_workgroups_per_dim
     }
 
     fn add(&mut self, name: &str, shape: &[usize], dtype: DType, storage: Storage) -> TensorId {
@@ -238,10 +254,10 @@ impl Graph {
         if d.params.is_empty() || d.params.len() % 4 != 0 {
             return Err(Error::Graph(format!("{label}: params must be a non-empty multiple of 4 bytes")));
         }
-        if d.workgroups.iter().any(|&w| w > self.target.max_workgroups_per_dim) {
+        if d.workgroups.iter().any(|&w| w > self.max_workgroups_per_dim) {
             return Err(Error::Graph(format!(
                 "{label}: dispatch {:?} exceeds max_compute_workgroups_per_dimension {}",
-                d.workgroups, self.target.max_workgroups_per_dim
+                d.workgroups, self.max_workgroups_per_dim
             )));
         }
         self.ops.push(Op { label: label.to_string(), stage: self.stage.clone(), kind: OpKind::Dispatch(d) });
@@ -261,7 +277,7 @@ impl Graph {
     /// Spread `n` workgroups over x and y so that neither exceeds the per-dimension limit.
     /// Shaders recover the linear index as `wg.y * num_workgroups.x + wg.x`.
     pub fn grid_1d(&self, n: u32) -> [u32; 3] {
-        let max = self.target.max_workgroups_per_dim.max(1);
+        let max = self.max_workgroups_per_dim.max(1);
         if n <= max {
             [n.max(1), 1, 1]
         } else {
@@ -271,8 +287,8 @@ impl Graph {
     }
 
     /// Compile into an executable plan.
-    pub fn compile(self, ctx: &GpuContext, registry: &crate::kernels::registry::KernelRegistry) -> Result<Plan> {
-        executor::Plan::build(self, ctx, registry)
+    pub fn compile(self, ctx: &GpuContext, pipelines: &dyn Pipelines) -> Result<Plan> {
+        executor::Plan::build(self, ctx, pipelines)
     }
 }
 

@@ -114,8 +114,8 @@ pub fn plan(tensors: &[TensorInfo], ops: &[Op]) -> Result<Assignment> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::graph::KernelKey;
     use crate::graph::{Binding, Dispatch, OpKind};
-    use crate::kernels::registry::KernelKey;
     use crate::tensor::DType;
 
     fn t(name: &str, n: usize, storage: Storage) -> TensorInfo {

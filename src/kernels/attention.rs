@@ -4,8 +4,9 @@
 //! [`crate::model::planning_head`]).
 
 use crate::error::{Error, Result};
-use crate::graph::{params, Access, Binding, Dispatch, Graph, TensorId};
+use crate::graph::{params, Access, Binding, Dispatch, TensorId};
 use crate::kernels::registry::{Define, KernelKey};
+use crate::kernels::Graph;
 use crate::tensor::DType;
 
 /// `struct Params` of shaders/attention.wgsl.
@@ -114,7 +115,7 @@ pub fn attention(
         Binding { slot: 3, tensor: v.tensor, access: Access::Read },
         Binding { slot: 4, tensor: o, access: Access::Write },
     ];
-    if lq as u32 > g.target().max_workgroups_per_dim || heads as u32 > g.target().max_workgroups_per_dim {
+    if lq as u32 > g.max_workgroups_per_dim() || heads as u32 > g.max_workgroups_per_dim() {
         return Err(Error::Graph(format!("{label}: {lq} queries x {heads} heads exceed the dispatch limit")));
     }
     let workgroups = [lq as u32, heads as u32, 1];

@@ -5,9 +5,10 @@
 //! so they form no circle (`kernels::import_tests`).
 
 use crate::error::{Error, Result};
-use crate::graph::{Graph, TensorId};
+use crate::graph::TensorId;
 use crate::kernels::matmul::Activation;
 use crate::kernels::tiles::Tiles;
+use crate::kernels::Graph;
 use crate::tensor::DType;
 
 /// Memory layout of a feature map.

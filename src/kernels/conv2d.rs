@@ -11,11 +11,12 @@
 //! delivered, so the stem needs no permute) and write an NCHW output (the FPN's img_feats).
 
 use crate::error::{Error, Result};
-use crate::graph::{params, Access, Binding, Dispatch, Graph, TensorId};
+use crate::graph::{params, Access, Binding, Dispatch, TensorId};
 use crate::kernels::matmul::{conv1x1_into, quad_loads_fit, register_tile_code, tile_load_calls, Activation, Tiles};
 use crate::kernels::registry::{Define, KernelKey};
 use crate::kernels::tiles::uniform_rows;
 use crate::kernels::winograd;
+use crate::kernels::Graph;
 use crate::tensor::DType;
 
 /// `struct Params` of shaders/conv2d.wgsl.

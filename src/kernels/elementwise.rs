@@ -7,9 +7,10 @@
 
 use crate::device::AdapterClass;
 use crate::error::{Error, Result};
-use crate::graph::{params, Access, Binding, Dispatch, Graph, TensorId};
+use crate::graph::{params, Access, Binding, Dispatch, TensorId};
 use crate::kernels::matmul::Activation;
 use crate::kernels::registry::{Define, KernelKey};
+use crate::kernels::Graph;
 use crate::tensor::{numel, DType};
 
 /// `struct Params` of shaders/elementwise.wgsl.

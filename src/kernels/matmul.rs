@@ -1,9 +1,10 @@
 //! Matrix multiply / linear layer with fused bias, activation and residual (`shaders/matmul.wgsl`).
 
 use crate::error::{Error, Result};
-use crate::graph::{params, Access, Binding, Dispatch, Graph, TensorId};
+use crate::graph::{params, Access, Binding, Dispatch, TensorId};
 use crate::kernels::registry::{Define, KernelKey};
 use crate::kernels::tiles::uniform_rows;
+use crate::kernels::Graph;
 use crate::tensor::DType;
 
 /// `struct Params` of shaders/matmul.wgsl.

@@ -3,9 +3,10 @@
 //! is not finite by reading back a few u32s instead of scanning every output on the host.
 
 use crate::error::{Error, Result};
-use crate::graph::{params, Access, Binding, Dispatch, Graph, TensorId};
+use crate::graph::{params, Access, Binding, Dispatch, TensorId};
 use crate::kernels::norm::reduce_wg;
 use crate::kernels::registry::{Define, KernelKey};
+use crate::kernels::Graph;
 use crate::tensor::{numel, DType};
 
 /// `struct Params` of shaders/non_finite.wgsl.

@@ -3,9 +3,10 @@
 
 use crate::device::AdapterClass;
 use crate::error::{Error, Result};
-use crate::graph::{params, Access, Binding, Dispatch, Graph, TensorId};
+use crate::graph::{params, Access, Binding, Dispatch, TensorId};
 use crate::kernels::elementwise::launch_shape;
 use crate::kernels::registry::{Define, KernelKey};
+use crate::kernels::Graph;
 use crate::tensor::{numel, DType};
 
 /// `struct Params` of shaders/layer_norm.wgsl.

@@ -5,9 +5,10 @@
 //! as the batched 2-D transpose [6, 3, 245760] → [6, 245760, 3].
 
 use crate::error::{Error, Result};
-use crate::graph::{params, Access, Binding, Dispatch, Graph, TensorId};
+use crate::graph::{params, Access, Binding, Dispatch, TensorId};
 use crate::kernels::elementwise::{collapse_dims, launch_shape, pad4};
 use crate::kernels::registry::{Define, KernelKey};
+use crate::kernels::Graph;
 use crate::tensor::{numel, DType};
 
 /// `struct Params` of shaders/permute.wgsl.
@@ -139,7 +140,7 @@ pub fn permute_into(
     let (entry, workgroups, rows, cols) = match (tiled, transpose) {
         (true, Some((b, r, c))) => {
             let wgs = [(r as u32).div_ceil(TILE), (c as u32).div_ceil(TILE), b as u32];
-            if wgs.iter().any(|&w| w > g.target().max_workgroups_per_dim) {
+            if wgs.iter().any(|&w| w > g.max_workgroups_per_dim()) {
                 return Err(Error::Graph(format!("{label}: transpose grid {wgs:?} too large")));
             }
             ("tile", wgs, r, c)

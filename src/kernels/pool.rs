@@ -1,9 +1,10 @@
 //! Max-pooling over NHWC feature maps (`shaders/max_pool.wgsl`) and its CPU reference.
 
 use crate::error::{Error, Result};
-use crate::graph::{params, Access, Binding, Dispatch, Graph};
+use crate::graph::{params, Access, Binding, Dispatch};
 use crate::kernels::conv2d::{out_size, FeatureMap, Layout};
 use crate::kernels::registry::{Define, KernelKey};
+use crate::kernels::Graph;
 
 /// `struct Params` of shaders/max_pool.wgsl.
 #[repr(C)]

@@ -1,9 +1,10 @@
 //! Row softmax over the last axis with an optional pre-scale (`shaders/softmax.wgsl`).
 
 use crate::error::{Error, Result};
-use crate::graph::{params, Access, Binding, Dispatch, Graph, TensorId};
+use crate::graph::{params, Access, Binding, Dispatch, TensorId};
 use crate::kernels::norm::reduce_wg;
 use crate::kernels::registry::{Define, KernelKey};
+use crate::kernels::Graph;
 use crate::tensor::{numel, DType};
 
 /// `struct Params` of shaders/softmax.wgsl.

@@ -211,7 +211,7 @@ pub fn small_m_tiles(class: AdapterClass, m: usize) -> Option<Tiles> {
 /// Whether a register-tiled kernel (matmul, conv2d) with these tiles may treat its A-tile row
 /// offset as uniform per subgroup: true where each row of the workgroup (BN / TN invocations) is
 /// a whole number of subgroups. Only CPU adapters qualify (`cpu_subgroup_size` is
-/// [`crate::graph::Graph::cpu_subgroup_size`]): there a subgroup is a SIMD vector of consecutive
+/// [`Target::cpu_subgroup_size`]): there a subgroup is a SIMD vector of consecutive
 /// invocations (lavapipe: 8), which Vulkan does not promise in general.
 pub fn uniform_rows(cpu_subgroup_size: Option<u32>, t: &Tiles) -> bool {
     cpu_subgroup_size.is_some_and(|s| (t.bn / t.tn) % s == 0)
@@ -249,8 +249,8 @@ impl TileTable {
 }
 
 /// What the kernels build for: the adapter class (workgroup shapes), the tiles per shape class,
-/// f16 support, the dispatch limit and the CPU subgroup size. Every [`crate::graph::Graph`] carries
-/// one; only the kernels read it.
+/// f16 support and the CPU subgroup size. Every [`crate::kernels::Graph`] carries one, which the
+/// graph itself never reads (its only device fact, the dispatch limit, it takes from the device).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Target {
     /// Adapter class, so that kernels pick the tile shapes of the hardware they will run on.
@@ -260,7 +260,6 @@ pub struct Target {
     pub tiles: Arc<TileTable>,
     /// Whether f16 kernels may be used.
     pub shader_f16: bool,
-    pub max_workgroups_per_dim: u32,
     /// [`crate::device::Capabilities::fixed_subgroup_size`], on CPU adapters only (see
     /// [`uniform_rows`]).
     pub cpu_subgroup_size: Option<u32>,
@@ -273,7 +272,6 @@ impl Target {
             class: ctx.class,
             tiles: Arc::new(TileTable::defaults(ctx.class)),
             shader_f16: ctx.caps.shader_f16,
-            max_workgroups_per_dim: ctx.caps.max_compute_workgroups_per_dimension,
             // The CPU class on a CPU device only: forcing the class on a GPU does not make its
             // subgroups SIMD vectors of consecutive invocations.
             cpu_subgroup_size: ctx

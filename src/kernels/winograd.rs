@@ -23,11 +23,12 @@ use std::fmt::Write as _;
 
 use crate::device::AdapterClass;
 use crate::error::{Error, Result};
-use crate::graph::{self, params, Access, Binding, Dispatch, Graph, TensorId};
+use crate::graph::{self, params, Access, Binding, Dispatch, TensorId};
 use crate::kernels::conv::{out_size, Conv2dOptions, FeatureMap, Layout};
 pub use crate::kernels::conv::{ConvAlgo, WinogradTile};
 use crate::kernels::matmul::{matmul, Activation, BLayout, MatmulOptions};
 use crate::kernels::registry::{Define, KernelKey};
+use crate::kernels::Graph;
 use crate::tensor::DType;
 
 /// `struct Params` of shaders/winograd_input.wgsl.

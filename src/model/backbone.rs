@@ -22,11 +22,12 @@
 
 use crate::device::GpuContext;
 use crate::error::{Error, Result};
-use crate::graph::{Graph, TensorId};
+use crate::graph::TensorId;
 use crate::kernels::conv2d::{conv2d, relayout_oihw_to_ohwi, Conv2dOptions, FeatureMap, Layout};
 use crate::kernels::matmul::Activation;
 use crate::kernels::pool::max_pool2d;
 use crate::kernels::winograd::{transform_weights, ConvAlgo, WinogradTile};
+use crate::kernels::Graph;
 use crate::model::vars::Vars;
 use crate::model::{Precision, StageOptions};
 use crate::tensor::{DType, GpuTensor};

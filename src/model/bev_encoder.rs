@@ -24,12 +24,13 @@
 
 use crate::device::GpuContext;
 use crate::error::{Error, Result};
-use crate::graph::{Graph, TensorId};
+use crate::graph::TensorId;
 use crate::kernels::deformable::{deformable_sca, deformable_tsa};
 use crate::kernels::elementwise::add;
 use crate::kernels::matmul::{linear, linear_residual, Activation};
 use crate::kernels::norm::layer_norm;
 use crate::kernels::permute::permute;
+use crate::kernels::Graph;
 use crate::model::geometry::{self, CameraGeometry, BEV_H, BEV_W, NUM_ANCHORS, NUM_CAMS, NUM_QUERIES};
 use crate::model::vars::Vars;
 use crate::model::StageOptions;

@@ -11,10 +11,11 @@
 
 use crate::device::GpuContext;
 use crate::error::{Error, Result};
-use crate::graph::{Graph, TensorId};
+use crate::graph::TensorId;
 use crate::kernels::elementwise::{add, mul};
 use crate::kernels::matmul::{linear, matmul, matmul_reference, Activation, BLayout, MatmulOptions};
 use crate::kernels::norm::{group_norm1, group_norm1_reference, layer_norm, layer_norm_reference};
+use crate::kernels::Graph;
 use crate::model::planning_head::{
     lin_ref, transformer_layer, transformer_layer_reference, LayerGpu, LayerHost, C, FUT_TS, MODES, N_BEV, N_TOKENS,
     N_WAY,

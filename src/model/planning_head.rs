@@ -15,7 +15,7 @@
 
 use crate::device::GpuContext;
 use crate::error::{Error, Result};
-use crate::graph::{Graph, TensorId};
+use crate::graph::TensorId;
 use crate::kernels::attention::{attention, attention_reference, Cols};
 use crate::kernels::elementwise::{add, mul};
 use crate::kernels::matmul::{linear, linear_residual, matmul, matmul_reference, Activation, BLayout, MatmulOptions};
@@ -23,6 +23,7 @@ use crate::kernels::norm::{
     concat_last_reference, group_norm1_concat, group_norm1_reference, layer_norm, layer_norm_reference,
 };
 use crate::kernels::softmax::{softmax, softmax_reference};
+use crate::kernels::Graph;
 use crate::model::vars::Vars;
 use crate::model::StageOptions;
 use crate::tensor::{DType, GpuTensor};

@@ -7,8 +7,9 @@ pub mod shared_run;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
-use ssr_gpu::graph::{Graph, Plan, RunOutputs};
+use ssr_gpu::graph::{Plan, RunOutputs};
 use ssr_gpu::kernels::registry::KernelRegistry;
+use ssr_gpu::kernels::Graph;
 use ssr_gpu::{DeviceOptions, GpuContext};
 
 pub struct Gpu {

@@ -16,13 +16,13 @@ use serde::{Deserialize, Serialize};
 
 use crate::device::{AdapterClass, GpuContext};
 use crate::error::Result;
-use crate::graph::Graph;
 use crate::kernels::conv2d::{self, Conv2dOptions, FeatureMap, Layout, RefConv};
 use crate::kernels::matmul::{self, Activation, BLayout, MatmulOptions};
 use crate::kernels::registry::KernelRegistry;
 pub use crate::kernels::tiles::{
     small_m_tiles, ConvClass, MatmulClass, TileTable, Tiles, CPU_WIDE_KXK_TILES, CPU_WIDE_TILES, SMALL_M,
 };
+use crate::kernels::Graph;
 use crate::tensor::DType;
 
 mod cache;
