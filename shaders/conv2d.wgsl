@@ -12,7 +12,7 @@
 // out = ReLU(bn3(conv3(x)) + shortcut)).
 //
 // Header constants: BM, BN, BK, TM, TN (tiles as in matmul.wgsl), KH, KW, STRIDE, PAD,
-// INPUT_NCHW, OUTPUT_NCHW, HAS_BIAS, HAS_RESIDUAL, ACT (KH, KW, STRIDE: u32; PAD: i32), VEC4_OUT
+// INPUT_NCHW, OUTPUT_NCHW, HAS_RESIDUAL, ACT (KH, KW, STRIDE: u32; PAD: i32), VEC4_OUT
 // (NHWC output, C_out % 4 == 0: y and the residual stored as vec4), VEC4_A (NHWC input with
 // C_in % 4 == 0: a quad of 4 consecutive k is 4 consecutive channels of one tap, loaded as one
 // vec4), VEC4_B (K % 4 == 0: the weight tile loaded by quads of k likewise).
@@ -39,8 +39,9 @@ struct Params {
     // This dispatch sums k in [k_begin, k_end) (a K split: see conv2d.rs).
     k_begin: u32,
     k_end: u32,
+    // EPI_* bits (block_bias.wgsl): bias and a ReLU (the residual, a binding, is HAS_RESIDUAL).
+    epilogue: u32,
     _pad0: u32,
-    _pad1: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -197,25 +198,20 @@ fn main(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wg:
 // Epilogue of output channels col..col+3 of pixel r (col % 4 == 0: all in range or none).
 fn store4(r: u32, col: u32, acc: vec4<f32>, b: vec4<f32>) {
     if (r < p.m && col < p.n) {
-        var v = acc;
-        if (HAS_BIAS) {
-            v += b;
-        }
+        var v = select(acc, acc + b, epi(EPI_BIAS));
         let o = (r * p.n + col) / 4u;
         if (HAS_RESIDUAL) {
             v += vec4<f32>(residual[o]);
         }
-        y[o] = vec4<Y_T>(vec4<f32>(activate(v.x, ACT), activate(v.y, ACT), activate(v.z, ACT), activate(v.w, ACT)));
+        v = vec4<f32>(activate(v.x, ACT), activate(v.y, ACT), activate(v.z, ACT), activate(v.w, ACT));
+        y[o] = vec4<Y_T>(select(v, max(v, vec4<f32>(0.0)), epi(EPI_RELU)));
     }
 }
 //!else
 // Epilogue of one output element: bias, residual, activation, layout, bounds.
 fn store1(r: u32, col: u32, acc: f32, b: f32) {
     if (r < p.m && col < p.n) {
-        var v = acc;
-        if (HAS_BIAS) {
-            v += b;
-        }
+        var v = select(acc, acc + b, epi(EPI_BIAS));
         var o = r * p.n + col;
         if (OUTPUT_NCHW) {
             let howo = p.ho * p.wo;
@@ -224,7 +220,8 @@ fn store1(r: u32, col: u32, acc: f32, b: f32) {
         if (HAS_RESIDUAL) {
             v += f32(residual[o]);
         }
-        y[o] = Y_T(activate(v, ACT));
+        v = activate(v, ACT);
+        y[o] = Y_T(select(v, max(v, 0.0), epi(EPI_RELU)));
     }
 }
 

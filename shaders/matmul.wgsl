@@ -1,16 +1,16 @@
 // Tiled matrix multiply with a fused epilogue:
 //   C[b] = act(A[b] · op(B[b]) + bias) + residual[b]
-//   (with RESIDUAL_BEFORE_ACT: act(A[b] · op(B[b]) + bias + residual[b]), the conv epilogue of a
-//   1×1 convolution run as a GEMM)
+//   (with EPI_RESIDUAL_BEFORE_ACT: act(A[b] · op(B[b]) + bias + residual[b]), the conv epilogue of
+//   a 1×1 convolution run as a GEMM). Bias, a ReLU and the residual's place are switched by the
+//   EPI_* bits of Params.epilogue (block_bias.wgsl); ACT is the variant's other activation.
 // A: [M, K] row-major. B: [K, N] (B_TRANSPOSED = false) or [N, K] (true: nn.Linear weights as
 // stored). bias: [N]. residual and C: [M, N]. Batches along workgroup z with element strides.
 //
 // Each invocation computes a TM x TN block; the workgroup a BM x BN tile, stepping K by BK through
-// workgroup memory. The header supplies BM, BN, BK, TM, TN, B_TRANSPOSED, HAS_BIAS, HAS_RESIDUAL,
-// RESIDUAL_BEFORE_ACT, ACT, VEC4_OUT (N % 4 == 0: C and the residual stored as vec4), VEC4_A /
-// VEC4_B (K % 4 == 0, B as [N, K] for VEC4_B: the tile loads read 4 consecutive k of one row as
-// one vec4), and the storage element types
-// A_T, B_T, R_T (residual), C_T as aliases (f32 or f16). Loads convert to f32: tiles,
+// workgroup memory. The header supplies BM, BN, BK, TM, TN, B_TRANSPOSED, HAS_RESIDUAL, ACT,
+// VEC4_OUT (N % 4 == 0: C and the residual stored as vec4), VEC4_A / VEC4_B (K % 4 == 0, B as
+// [N, K] for VEC4_B: the tile loads read 4 consecutive k of one row as one vec4), and the storage
+// element types A_T, B_T, R_T (residual), C_T as aliases (f32 or f16). Loads convert to f32: tiles,
 // accumulation and epilogue are f32 whatever the storage. Bias is f32.
 // Big per-invocation blocks suit CPU rasterisers (one invocation = one SIMD lane); GPUs get
 // smaller blocks and more invocations. Any M, N, K: tiles are zero-filled past the edges and the
@@ -27,8 +27,10 @@ struct Params {
     stride_a: u32,
     stride_b: u32,
     stride_c: u32,
+    // EPI_* bits (block_bias.wgsl): bias, a ReLU, and whether the residual joins before the
+    // activation (the residual itself, a binding, is HAS_RESIDUAL).
+    epilogue: u32,
     _pad0: u32,
-    _pad1: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -167,18 +169,17 @@ fn load_b_elem(e: u32, col0: u32, k0: u32, b_base: u32) {
 // Epilogue of 4 output columns col..col+3 (col % 4 == 0, so all four are in range or none).
 fn store4(base: u32, r: u32, col: u32, x: vec4<f32>, b: vec4<f32>) {
     if (r < p.m && col < p.n) {
-        var v = x;
-        if (HAS_BIAS) {
-            v += b;
-        }
+        let v0 = select(x, x + b, epi(EPI_BIAS));
         let o = (base + r * p.n + col) / 4u;
-        if (HAS_RESIDUAL && RESIDUAL_BEFORE_ACT) {
-            v += vec4<f32>(residual[o]);
+        let before = HAS_RESIDUAL && epi(EPI_RESIDUAL_BEFORE_ACT);
+        var res = vec4<f32>(0.0);
+        if (HAS_RESIDUAL) {
+            res = vec4<f32>(residual[o]);
         }
+        var v = select(v0, v0 + res, before);
         v = vec4<f32>(activate(v.x, ACT), activate(v.y, ACT), activate(v.z, ACT), activate(v.w, ACT));
-        if (HAS_RESIDUAL && !RESIDUAL_BEFORE_ACT) {
-            v += vec4<f32>(residual[o]);
-        }
+        v = select(v, max(v, vec4<f32>(0.0)), epi(EPI_RELU));
+        v = select(v, v + res, HAS_RESIDUAL && !before);
         c[o] = vec4<C_T>(v);
     }
 }
@@ -186,18 +187,17 @@ fn store4(base: u32, r: u32, col: u32, x: vec4<f32>, b: vec4<f32>) {
 // Epilogue of one output element: bias, activation, residual, bounds.
 fn store1(base: u32, r: u32, col: u32, x: f32, b: f32) {
     if (r < p.m && col < p.n) {
-        var v = x;
-        if (HAS_BIAS) {
-            v += b;
-        }
+        let v0 = select(x, x + b, epi(EPI_BIAS));
         let o = base + r * p.n + col;
-        if (HAS_RESIDUAL && RESIDUAL_BEFORE_ACT) {
-            v += f32(residual[o]);
+        let before = HAS_RESIDUAL && epi(EPI_RESIDUAL_BEFORE_ACT);
+        var res = 0.0;
+        if (HAS_RESIDUAL) {
+            res = f32(residual[o]);
         }
+        var v = select(v0, v0 + res, before);
         v = activate(v, ACT);
-        if (HAS_RESIDUAL && !RESIDUAL_BEFORE_ACT) {
-            v += f32(residual[o]);
-        }
+        v = select(v, max(v, 0.0), epi(EPI_RELU));
+        v = select(v, v + res, HAS_RESIDUAL && !before);
         c[o] = C_T(v);
     }
 }

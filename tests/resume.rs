@@ -218,17 +218,25 @@ fn scene_run_resumes_bit_identically_after_sigkill_and_stops_cleanly_on_sigint()
     assert_eq!(listing(&out), finished, "after SIGINT: the finished frames, nothing partial, no results");
     assert_same_files(&reference, &out, &finished);
 
-    // 4. A resume (the finished frames kept) SIGKILLed at a random moment within 1.5 frame times
-    // after it started computing the next frame from the last kept one's saved BEV.
+    // 4. A resume (the finished frames kept) SIGKILLed at a random moment within 0.6 frame times
+    // after it started computing the next frame from the last kept one's saved BEV: inside that
+    // frame (its first frame with history also compiles the history plan, so it takes longer
+    // than a reference frame). The kill must be what ended it (session 11's run drew 1.35 frame
+    // times, and the child had finished before the signal).
     let mut run = Run::start(&weights, &cache, &out, true, tmp.path().join("sigkill.log"));
     run.wait_until("the resumed run starts computing", |r| r.log().contains("continues from"));
     let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().subsec_nanos();
-    let delay = frame_s * 1.5 * (nanos % 1000) as f64 / 1000.0;
+    let delay = frame_s * 0.6 * (nanos % 1000) as f64 / 1000.0;
     eprintln!("SIGKILL in {delay:.1} s (a frame takes {frame_s:.1} s)");
     std::thread::sleep(Duration::from_secs_f64(delay));
-    let _ = run.child.kill(); // an error only if it already finished
+    let _ = run.child.kill(); // an error only if it already finished, which the assert below reports
     let (st, log) = run.wait();
     eprintln!("SIGKILLed child ({st}):\n{log}");
+    {
+        use std::os::unix::process::ExitStatusExt;
+        assert_eq!(st.signal(), Some(9), "the child was not SIGKILLed mid-frame ({st}):\n{log}");
+    }
+    assert!(!log.contains(&format!("child: frame {done} written")), "frame {done} finished before the kill:\n{log}");
     assert!(log.contains(&format!("resume: {done} of 3 frames verified and kept")), "{log}");
     let token = &scene.frames[done].token;
     assert!(log.contains(&format!("frame {done} (token '{token}') continues from frame {}", done - 1)), "{log}");

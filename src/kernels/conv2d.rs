@@ -12,7 +12,9 @@
 
 use crate::error::{Error, Result};
 use crate::graph::{params, Access, Binding, Dispatch, TensorId};
-use crate::kernels::matmul::{conv1x1_into, quad_loads_fit, register_tile_code, tile_load_calls, Activation, Tiles};
+use crate::kernels::matmul::{
+    conv1x1_into, epilogue_bits, quad_loads_fit, register_tile_code, tile_load_calls, Activation, Tiles,
+};
 use crate::kernels::registry::{Define, KernelKey};
 use crate::kernels::tiles::uniform_rows;
 use crate::kernels::winograd;
@@ -33,7 +35,9 @@ struct Conv2dParams {
     wo: u32,
     k_begin: u32,
     k_end: u32,
-    _pad: [u32; 2],
+    /// [`epilogue_bits`] (the residual, if any, always joins before the activation).
+    epilogue: u32,
+    _pad: u32,
 }
 
 pub use crate::kernels::conv::{out_size, Conv2dOptions, FeatureMap, Layout, MAX_K_PER_DISPATCH};
@@ -144,6 +148,8 @@ pub fn conv2d(
         let (row_decl, a_load) = im2col_code(&tiles, vec4_a);
         let (acc_decl, acc_step, acc_store) =
             register_tile_code(&tiles, uniform_rows(g.target().cpu_subgroup_size, &tiles), "");
+        let (epilogue, act_code) =
+            epilogue_bits(if last { opts.act } else { Activation::None }, last && bias.is_some(), prev.is_some(), true);
         let mut defines = tiles.defines();
         defines.extend([
             Define::U32("KH", opts.kh as u32),
@@ -155,9 +161,8 @@ pub fn conv2d(
             Define::Bool("VEC4_OUT", opts.output == Layout::Nhwc && cout % 4 == 0),
             Define::Bool("VEC4_A", vec4_a),
             Define::Bool("VEC4_B", vec4_b),
-            Define::Bool("HAS_BIAS", last && bias.is_some()),
+            Define::U32("ACT", act_code),
             Define::Bool("HAS_RESIDUAL", prev.is_some()),
-            Define::U32("ACT", if last { opts.act.code() } else { Activation::None.code() }),
             Define::Type("X_T", g.dtype(x.id)),
             Define::Type("W_T", g.dtype(w)),
             Define::Type("R_T", res_dtype),
@@ -181,7 +186,8 @@ pub fn conv2d(
             wo: wo as u32,
             k_begin: kb as u32,
             k_end: ke as u32,
-            _pad: [0; 2],
+            epilogue,
+            _pad: 0,
         });
         let ph = g.placeholder();
         let bindings = vec![

@@ -17,7 +17,26 @@ struct MatmulParams {
     stride_a: u32,
     stride_b: u32,
     stride_c: u32,
-    _pad: [u32; 2],
+    /// [`epilogue_bits`].
+    epilogue: u32,
+    _pad: u32,
+}
+
+/// `Params.epilogue` of the register-tiled kernels (matmul, conv2d; the EPI_* constants of
+/// shaders/block_bias.wgsl): bias, a ReLU, and the residual joining before the activation.
+/// Uniform switches rather than variant constants, so that one pipeline per tile shape (and
+/// residual or not) serves all of them: each variant of the big CPU tiles is seconds of LLVM JIT
+/// on a cold lavapipe (docs/perf.md, session 11). Returns the bits and the variant's `ACT`
+/// (identity for a ReLU, which the bit applies).
+pub(crate) fn epilogue_bits(act: Activation, bias: bool, residual: bool, residual_before_act: bool) -> (u32, u32) {
+    const EPI_RELU: u32 = 1;
+    const EPI_RESIDUAL_BEFORE_ACT: u32 = 2;
+    const EPI_BIAS: u32 = 4;
+    let relu = act == Activation::Relu;
+    let bits = if relu { EPI_RELU } else { 0 }
+        | if residual && residual_before_act { EPI_RESIDUAL_BEFORE_ACT } else { 0 }
+        | if bias { EPI_BIAS } else { 0 };
+    (bits, if relu { Activation::None.code() } else { act.code() })
 }
 
 /// Activation applied in a kernel epilogue (`shaders/activation.wgsl`).
@@ -298,6 +317,8 @@ fn matmul_into(
         .or_else(|| crate::kernels::tiles::small_m_tiles(g.target().class, m))
         .unwrap_or_else(|| g.target().tiles.matmul(n, k));
     tiles.validate()?;
+    let (epilogue_bits, act_code) =
+        epilogue_bits(opts.act, bias.is_some(), residual.is_some(), epilogue == Epilogue::ResidualBeforeAct);
     let mut defines = tiles.defines();
     // vec4 tile loads along k: K % 4 == 0 keeps every quad (and every batch base) 4-aligned, and
     // the quads of a tile must share out evenly among the invocations.
@@ -307,10 +328,8 @@ fn matmul_into(
         Define::Bool("VEC4_A", vec4_a),
         Define::Bool("VEC4_B", vec4_b),
         Define::Bool("B_TRANSPOSED", opts.b_layout == BLayout::NK),
-        Define::Bool("HAS_BIAS", bias.is_some()),
+        Define::U32("ACT", act_code),
         Define::Bool("HAS_RESIDUAL", residual.is_some()),
-        Define::Bool("RESIDUAL_BEFORE_ACT", epilogue == Epilogue::ResidualBeforeAct),
-        Define::U32("ACT", opts.act.code()),
         Define::Bool("VEC4_OUT", n % 4 == 0),
         Define::Type("A_T", g.dtype(a)),
         Define::Type("B_T", g.dtype(b)),
@@ -335,7 +354,8 @@ fn matmul_into(
         stride_a: (m * k) as u32,
         stride_b: if b_batched { n * k } else { 0 } as u32,
         stride_c: (m * n) as u32,
-        _pad: [0; 2],
+        epilogue: epilogue_bits,
+        _pad: 0,
     });
     let ph = g.placeholder();
     let bindings = vec![
