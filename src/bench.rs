@@ -237,7 +237,6 @@ pub fn run(engine: &Engine, frames: &[Frame], opts: &BenchOptions, engine_build_
     let mut records: Vec<(String, f64, usize)> =
         engine.pipeline_compile_records().into_iter().map(|(l, t, n)| (l, t * 1e3, n)).collect();
     records.sort_by(|a, b| b.1.total_cmp(&a.1));
-    let compiles: Vec<(String, f64)> = records.iter().map(|(l, t, _)| (l.clone(), *t)).collect();
     Ok(BenchReport {
         adapter: ctx.adapter_info.name.clone(),
         backend: format!("{:?}", ctx.adapter_info.backend),
@@ -251,9 +250,9 @@ pub fn run(engine: &Engine, frames: &[Frame], opts: &BenchOptions, engine_build_
         engine_build_ms,
         first_frame_ms,
         first_frame_stages,
-        pipelines_compiled: compiles.len(),
-        pipeline_compile_ms: compiles.iter().map(|c| c.1).sum(),
-        slowest_compiles: compiles.into_iter().take(3).collect(),
+        pipelines_compiled: records.len(),
+        pipeline_compile_ms: records.iter().map(|c| c.1).sum(),
+        slowest_compiles: records.iter().take(3).map(|(l, t, _)| (l.clone(), *t)).collect(),
         compiles: records,
         pipeline_cache_loaded_bytes: engine.pipeline_cache_loaded_bytes(),
         pipeline_cache_file: engine.pipeline_cache_file().map(|p| p.display().to_string()),
