@@ -10,8 +10,10 @@
 //! small factor above the measured errors (README: fp32 ≤ 5.4e-6, f16 ≤ 1.3e-3), on both the
 //! whole-tensor L2 ratio and max|err| / max|ref|.
 //!
-//! Cost: the tests run 8 full frames (~286 GFLOP each; 30–90 s per frame on lavapipe): 4 through
-//! the library, 2 through the `infer --tensors` command line, 2 through `infer --precision f16`.
+//! Cost: the tests run 10 full frames (~286 GFLOP each; 30–90 s per frame on lavapipe) and two
+//! backbones: 4 frames through the library (two sessions and a second engine), 2 through the
+//! `infer --tensors` command line, 2 through `infer --precision f16`, 2 with the GPU class's
+//! configuration.
 
 mod common;
 use common::{errors, Errors};
@@ -311,8 +313,10 @@ fn check_frame_within(
 }
 
 /// img_feats of frame 1 through the backbone + FPN alone, with each algorithm of the 3×3 stride-1
-/// convs (implicit GEMM, Winograd F(2×2,3×3), F(4×4,3×3)), within 1e-5 relative of the float64
-/// golden (the fp32 engine's accuracy, issue 19). Three backbones (~170–243 GFLOP each).
+/// convs other than the default (implicit GEMM, Winograd F(2×2,3×3)), within 1e-5 relative of the
+/// float64 golden (the fp32 engine's accuracy, issue 19). The default, `ConvAlgo::Auto` (F(4×4,3×3)
+/// at every such conv), is what every full frame of this suite runs, and frame 1's img_feats is
+/// checked against the same golden there. Two backbones (~170–243 GFLOP each).
 #[test]
 fn seed7_img_feats_every_conv_algo() {
     use ssr_gpu::kernels::Graph;
@@ -322,7 +326,11 @@ fn seed7_img_feats_every_conv_algo() {
     let gpu = common::gpu();
     let w = Weights::open_unchecked(&case.weights_path()).unwrap();
     let img = case.frame("frame1").img;
-    let algos = [ConvAlgo::ImplicitGemm, ConvAlgo::Winograd(WinogradTile::F2), ConvAlgo::Winograd(WinogradTile::F4)];
+    let algos = [ConvAlgo::ImplicitGemm, ConvAlgo::Winograd(WinogradTile::F2)];
+    // The default is the third algorithm: Winograd F(4×4) wherever it applies.
+    for (cin, cout) in [(64, 64), (128, 128), (256, 256), (512, 512)] {
+        assert_eq!(ConvAlgo::Auto.winograd_tile(3, 1, cin, cout), Some(WinogradTile::F4));
+    }
     let mut failures = Vec::new();
     for algo in algos {
         let bw = BackboneWeights::load(
@@ -349,8 +357,12 @@ fn seed7_img_feats_every_conv_algo() {
     assert!(failures.is_empty(), "{failures:#?}");
 }
 
-/// Frames 1, 2, 3 through one session vs the goldens, with a second session of the same engine
-/// running frame 3 between frames 1 and 2 of the first (it must neither see nor clobber its state).
+/// Frames 1 and 2 through one session vs the goldens, with a second session of the same engine
+/// running frame 3 between them (it must neither see nor clobber the first one's state); then a
+/// second engine, started from a corrupt pipeline cache file, runs frame 3 in a session with
+/// profiling passes and must give the first engine's frame 3 bit for bit. (That a new scene token
+/// resets a session that has history is checked bit for bit by tests/capi.rs, the soak and the
+/// Python module's tests.)
 #[test]
 fn seed7_one_session_matches_goldens_and_sessions_are_independent() {
     let case = case();
@@ -361,16 +373,8 @@ fn seed7_one_session_matches_goldens_and_sessions_are_independent() {
     check_frame(&g, &mut a, case, "frame1", false);
     let b3 = check_frame(&g, &mut b, case, "frame3", false);
     check_frame(&g, &mut a, case, "frame2", true);
-    let a3 = check_frame(&g, &mut a, case, "frame3", false);
-    // The same frame without history in two sessions (different buffers, different plans, the
-    // other run with profiling passes) must give bit-identical results: the kernels are
-    // deterministic (no atomics, fixed reduction orders).
-    assert_eq!(a3.bev, b3.bev, "frame3 bev differs between sessions");
-    assert_eq!(a3.trajectories, b3.trajectories, "frame3 trajectories differ between sessions");
-    assert_eq!(a3.token_attention, b3.token_attention);
-    assert_eq!(a3.future_bev, b3.future_bev);
     // The sessions' own counters agree with the device's (checked per frame in check_frame).
-    assert_eq!(a.submits(), 3);
+    assert_eq!(a.submits(), 2);
     assert_eq!(b.submits(), 1);
 
     // The sessions saved the engine's pipeline cache; a second engine start loads it. A corrupt
@@ -392,10 +396,16 @@ fn seed7_one_session_matches_goldens_and_sessions_are_independent() {
     drop(warm);
     std::fs::write(&file, b"not a pipeline cache").unwrap();
     let corrupt = Engine::new(&case.weights_path(), case_options(case.dir.path(), Precision::F32)).unwrap();
-    let c3 = corrupt.session().unwrap().run(&case.frame("frame3")).unwrap();
-    assert_eq!(c3.bev, a3.bev, "corrupt-cache engine: bev differs from the cold engine's");
-    assert_eq!(c3.trajectories, a3.trajectories);
-    assert_eq!(c3.future_bev, a3.future_bev);
+    let mut c = corrupt.session().unwrap();
+    c.set_profiling(true);
+    let c3 = c.run(&case.frame("frame3")).unwrap();
+    // The same frame without history in two sessions (different engines, buffers and plans, one
+    // with profiling passes) must give bit-identical results: the kernels are deterministic (no
+    // atomics, fixed reduction orders), and a corrupt cache file only means a cold start.
+    assert_eq!(c3.bev, b3.bev, "corrupt-cache engine: bev differs from the cold engine's");
+    assert_eq!(c3.trajectories, b3.trajectories, "corrupt-cache engine: trajectories differ");
+    assert_eq!(c3.token_attention, b3.token_attention);
+    assert_eq!(c3.future_bev, b3.future_bev);
     assert_ne!(std::fs::read(&file).unwrap(), b"not a pipeline cache", "the session replaced the corrupt file");
 }
 

@@ -5,6 +5,12 @@
 //! f16 storage variants (input, weight, residual, output each f32 or f16; max-pool in f16) against
 //! the references on the f16-rounded inputs: f32 rounding is all that is left for an f32 output,
 //! half an f16 ulp more for an f16 one.
+//!
+//! Cost: lavapipe JIT-compiles each pipeline variant at its first dispatch, and a variant with the
+//! CPU class's 32×32 register blocks takes 40–90 s (docs/perf.md, session 12), one with 8×8
+//! blocks a few seconds. So the shape, epilogue and storage sweeps run with the GPU class's
+//! default tiles for their conv class ([`case`]), and `cpu_class_default_tiles` runs each variant
+//! of the CPU class's defaults that the model runs once, on sizes off the tile grid.
 
 mod common;
 use common::*;
@@ -12,7 +18,8 @@ use common::*;
 use ssr_gpu::kernels::conv2d::{self, conv2d_reference, Conv2dOptions, FeatureMap, Layout, RefConv};
 use ssr_gpu::kernels::matmul::{Activation, Tiles};
 use ssr_gpu::kernels::pool::{max_pool2d, max_pool_reference};
-use ssr_gpu::kernels::tiles::{CPU_WIDE_KXK_TILES, CPU_WIDE_TILES};
+use ssr_gpu::device::AdapterClass;
+use ssr_gpu::kernels::tiles::{ConvClass, CPU_WIDE_KXK_TILES, CPU_WIDE_TILES};
 use ssr_gpu::kernels::Graph;
 use ssr_gpu::tensor::DType;
 
@@ -47,6 +54,8 @@ struct Types {
 const ALL_F32: Types = Types { x: DType::F32, w: DType::F32, r: DType::F32, y: DType::F32 };
 const ALL_F16: Types = Types { x: DType::F16, w: DType::F16, r: DType::F16, y: DType::F16 };
 
+/// A case with the GPU class's default tiles of its conv class (see the file's cost note; which
+/// tiles a conv gets is `conv_classes_pick_their_tiles`), NHWC in and out, bias, f32.
 fn case(n: usize, h: usize, w: usize, cin: usize, cout: usize, k: usize, stride: usize, pad: usize) -> Case {
     Case {
         n,
@@ -62,7 +71,7 @@ fn case(n: usize, h: usize, w: usize, cin: usize, cout: usize, k: usize, stride:
         act: Activation::None,
         bias: true,
         residual: false,
-        tiles: None,
+        tiles: Some(ConvClass::of(cout, k, k).default_tiles(AdapterClass::Gpu)),
         types: ALL_F32,
     }
 }
@@ -196,15 +205,15 @@ fn nchw_output_and_residual() {
     check(71, c);
 }
 
+/// The tuner's candidate tiles (the CPU class's defaults run in `cpu_class_default_tiles`), each on
+/// a 3×3/2 conv with C_in = 13 (scalar im2col and weight loads) and C_in = 12 (vec4 loads), and a
+/// 7×7/2 conv reading NCHW.
 #[test]
 fn every_tile_configuration() {
     let tiles = [
         Tiles { bm: 128, bn: 128, bk: 8, tm: 16, tn: 16 },
-        // (256x64 / 32x8 is the default for C_out <= 64 and runs in the stem tests.)
-        // The CPU defaults for C_out > 64: 1×1 and k×k.
-        CPU_WIDE_TILES,
-        CPU_WIDE_KXK_TILES,
         Tiles { bm: 128, bn: 128, bk: 8, tm: 8, tn: 8 },
+        Tiles { bm: 128, bn: 64, bk: 8, tm: 8, tn: 8 },
         Tiles { bm: 32, bn: 32, bk: 8, tm: 4, tn: 4 },
     ];
     for (i, t) in tiles.into_iter().enumerate() {
@@ -223,6 +232,74 @@ fn every_tile_configuration() {
         c.tiles = Some(t);
         check(90 + i as u64, c);
     }
+}
+
+/// The CPU class's default tiles (what an engine on lavapipe runs), each pipeline variant the
+/// model runs with them once: the element types and vec4 flags of the model's layers (C_in and
+/// C_out multiples of 4), with M, C_out and the spatial size off the tile grid. In f32 and as the
+/// f16 engine runs them (f16 weights and maps; the stem reads the f32 image).
+#[test]
+fn cpu_class_default_tiles() {
+    let cpu = |mut c: Case, ty: Types| {
+        c.tiles = Some(ConvClass::of(c.cout, c.k, c.k).default_tiles(AdapterClass::Cpu));
+        c.types = ty;
+        c
+    };
+    let stem16 = Types { x: DType::F32, ..ALL_F16 };
+    for (seed, ty, stem_ty) in [(700, ALL_F32, ALL_F32), (710, ALL_F16, stem16)] {
+        // Stem 7×7/2 from the NCHW image (narrow k×k: 256×64 tiles, 32×8 blocks).
+        let mut c = case(1, 37, 29, 3, 64, 7, 2, 3);
+        c.input = Layout::Nchw;
+        c.act = Activation::Relu;
+        check(seed, cpu(c, stem_ty));
+        // Narrow 3×3/1 and 1×1/1 (layer1), the 1×1 with the shortcut.
+        let mut c = case(2, 9, 7, 64, 60, 3, 1, 1);
+        c.act = Activation::Relu;
+        check(seed + 1, cpu(c, ty));
+        let mut c = case(2, 9, 7, 64, 60, 1, 1, 0);
+        c.act = Activation::Relu;
+        c.residual = true;
+        check(seed + 2, cpu(c, ty));
+        // Wide 1×1/1 (a GEMM with 32×32 blocks), without and with the shortcut.
+        let mut c = case(1, 13, 11, 64, 260, 1, 1, 0);
+        c.act = Activation::Relu;
+        check(seed + 3, cpu(c, ty));
+        c.residual = true;
+        check(seed + 4, cpu(c, ty));
+        // Wide 1×1/2 (the downsample shortcut) and 3×3/2 (32×16 blocks).
+        check(seed + 5, cpu(case(1, 13, 11, 64, 260, 1, 2, 0), ty));
+        let mut c = case(1, 13, 11, 64, 132, 3, 2, 1);
+        c.act = Activation::Relu;
+        check(seed + 6, cpu(c, ty));
+    }
+}
+
+/// Which tiles a conv gets without explicit ones: the adapter class's default for its conv class
+/// (C_out ≤ 64 or not, 1×1 or k×k).
+#[test]
+fn conv_classes_pick_their_tiles() {
+    use ssr_gpu::kernels::tiles::TileTable;
+    assert_eq!(ConvClass::of(64, 1, 1), ConvClass::Narrow1x1);
+    assert_eq!(ConvClass::of(64, 7, 7), ConvClass::NarrowKxK);
+    assert_eq!(ConvClass::of(65, 1, 1), ConvClass::Wide1x1);
+    assert_eq!(ConvClass::of(65, 3, 3), ConvClass::WideKxK);
+    assert_eq!(ConvClass::of(2048, 1, 3), ConvClass::WideKxK);
+    let cpu = TileTable::defaults(AdapterClass::Cpu);
+    assert_eq!(cpu.conv(256, 1, 1), CPU_WIDE_TILES);
+    assert_eq!(cpu.conv(512, 3, 3), CPU_WIDE_KXK_TILES);
+    assert_eq!(cpu.conv(64, 7, 7), Tiles { bm: 256, bn: 64, bk: 8, tm: 32, tn: 8 });
+    assert_eq!(cpu.conv(64, 1, 1), Tiles { bm: 256, bn: 64, bk: 8, tm: 32, tn: 8 });
+    let gpu_class = TileTable::defaults(AdapterClass::Gpu);
+    for (cout, k) in [(256, 1), (512, 3)] {
+        assert_eq!(gpu_class.conv(cout, k, k), Tiles { bm: 128, bn: 128, bk: 8, tm: 8, tn: 8 });
+    }
+    for k in [1, 3, 7] {
+        assert_eq!(gpu_class.conv(64, k, k), Tiles { bm: 128, bn: 64, bk: 8, tm: 8, tn: 8 });
+    }
+    // A graph without explicit tiles looks its conv's class up in its target's table.
+    let ctx = &gpu().ctx;
+    let g = Graph::new(ctx);
+    assert_eq!(g.target().tiles.conv(260, 1, 1), TileTable::defaults(ctx.class).conv(260, 1, 1));
 }
 
 #[test]
@@ -277,7 +354,9 @@ fn max_pool_3x3_s2_p1_odd_sizes() {
 /// and a forced small split with residual, ReLU and NCHW output.
 #[test]
 fn long_k_is_split() {
-    check(900, case(1, 3, 4, 512, 130, 3, 2, 1));
+    let mut c = case(1, 3, 4, 512, 132, 3, 2, 1);
+    c.tiles = None; // the adapter's default (on lavapipe the CPU class's 32×16 blocks)
+    check(900, c);
     let mut c = case(2, 5, 6, 4100, 40, 1, 1, 0);
     c.residual = true;
     c.act = Activation::Relu;

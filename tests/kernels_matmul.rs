@@ -1,12 +1,19 @@
 //! The matmul kernel against its CPU reference: awkward sizes (not tile multiples, including 1),
-//! both B layouts, every epilogue, batches, and both tile configurations; f16 storage of each
+//! both B layouts, every epilogue, batches, and every tile configuration; f16 storage of each
 //! operand (A, B, residual, C) against the reference on the f16-rounded inputs.
+//!
+//! Cost: lavapipe JIT-compiles each pipeline variant at its first dispatch, about a minute for
+//! one with the CPU class's 32×32 register blocks and a few seconds with 8×8 blocks
+//! (docs/perf.md, session 12). So the sweeps run with the GPU class's default tiles for their
+//! matmul class ([`check_typed`] with `tiles: None`), and `cpu_class_default_tiles` runs the CPU
+//! class's defaults, each variant the model runs with them once, on sizes off the tile grid.
 
 mod common;
 use common::*;
 
 use ssr_gpu::kernels::matmul::{self, matmul_reference, Activation, BLayout, MatmulOptions, Tiles};
-use ssr_gpu::kernels::tiles::CPU_WIDE_TILES;
+use ssr_gpu::device::AdapterClass;
+use ssr_gpu::kernels::tiles::{small_m_tiles, MatmulClass, TileTable, CPU_WIDE_TILES};
 use ssr_gpu::kernels::Graph;
 use ssr_gpu::tensor::DType;
 
@@ -50,7 +57,8 @@ const F32_OUTPUT_BOUND: f64 = 1e-5;
 const F16_OUTPUT_BOUND: f64 = 1e-3;
 
 /// Run one case against the reference on the stored (f16-rounded) inputs: [`F32_OUTPUT_BOUND`] or
-/// [`F16_OUTPUT_BOUND`] by the type of C. Returns the measured errors.
+/// [`F16_OUTPUT_BOUND`] by the type of C. Returns the measured errors. `tiles: None` runs the GPU
+/// class's default tiles of the case's matmul class (see the file's cost note).
 #[allow(clippy::too_many_arguments)]
 fn check_typed(
     seed: u64,
@@ -88,6 +96,7 @@ fn check_typed(
     let tbias = bias.then(|| g.input("bias", &[n], DType::F32));
     let c_shape: Vec<usize> = if batch > 1 { vec![batch, m, n] } else { vec![m, n] };
     let tres = residual.then(|| g.input("res", &c_shape, ty.r));
+    let tiles = tiles.or(Some(MatmulClass::of(n, k).default_tiles(AdapterClass::Gpu)));
     let opts = MatmulOptions { b_layout: layout, act, tiles, out_dtype: ty.c };
     let c = matmul::matmul(&mut g, "c", ta, tb, tbias, tres, opts).unwrap();
     g.mark_output(c).unwrap();
@@ -163,16 +172,9 @@ fn batched_and_shared_b() {
 
 #[test]
 fn every_tile_configuration() {
-    let all = [
-        CPU_TILES,
-        GPU_TILES,
-        SMALL_TILES,
-        SMALL_M_TILES,
-        CPU_NARROW_TILES,
-        GPU_NARROW_TILES,
-        CPU_192_TILES,
-        CPU_WIDE_TILES,
-    ];
+    // (The CPU class's defaults, 32×32, 32×8, 16×12 and the small-M tile, run in
+    // cpu_class_default_tiles.)
+    let all = [CPU_TILES, GPU_TILES, SMALL_TILES, GPU_NARROW_TILES];
     for (i, t) in all.into_iter().enumerate() {
         check(300 + i as u64, 1, 150, 260, 67, BLayout::NK, Activation::Gelu, true, true, false, Some(t));
         check(310 + i as u64, 2, 3, 5, 300, BLayout::KN, Activation::None, false, false, true, Some(t));
@@ -180,8 +182,43 @@ fn every_tile_configuration() {
     // The narrow classes' tiles at the model's widths, rows off the tile grid: N = 192 (offsets +
     // logits) and 64.
     for (i, t) in [CPU_NARROW_TILES, GPU_NARROW_TILES, CPU_192_TILES].into_iter().enumerate() {
+        // (N = 192 and 64 are multiples of 4, as in the model, so these are the model's variants.)
         check(320 + i as u64, 1, 301, 192, 45, BLayout::NK, Activation::None, true, false, false, Some(t));
         check(330 + i as u64, 1, 263, 64, 70, BLayout::NK, Activation::Gelu, true, true, false, Some(t));
+    }
+}
+
+/// The CPU class's default tiles (what an engine on lavapipe runs), each pipeline variant the
+/// model runs with them once: B as [N, K] (the linears' weights), K and N multiples of 4 (vec4
+/// loads and stores, as at the model's widths), M and N off the tile grid. The wide classes (32×32
+/// blocks) without and with a residual, also with f16 weights (the f16 engine's encoder linears)
+/// and with GELU (an activation that is a variant constant); the narrow class (32×8), the
+/// 192-column class (16×12) and the small-M tile (M ≤ 16: the planning head's token matmuls).
+#[test]
+fn cpu_class_default_tiles() {
+    let cpu = TileTable::defaults(AdapterClass::Cpu);
+    let tiles = |m: usize, n: usize, k: usize| small_m_tiles(AdapterClass::Cpu, m).unwrap_or(cpu.matmul(n, k));
+    assert_eq!(tiles(150, 260, 68), CPU_WIDE_TILES);
+    assert_eq!(tiles(301, 60, 68), CPU_NARROW_TILES);
+    assert_eq!(tiles(263, 192, 68), CPU_192_TILES);
+    assert_eq!(tiles(16, 260, 300), SMALL_M_TILES);
+    let nk = BLayout::NK;
+    let mut seed = 700;
+    for ty in [ALL_F32, F16_WEIGHTS] {
+        for res in [false, true] {
+            check_typed(seed, 1, 150, 260, 68, nk, Activation::None, true, res, false, Some(tiles(150, 260, 68)), ty);
+            seed += 1;
+        }
+    }
+    let cases = [
+        (150, 260, 68, Activation::Gelu, false),
+        (301, 60, 68, Activation::None, true),
+        (263, 192, 68, Activation::None, false),
+        (16, 260, 300, Activation::None, false),
+    ];
+    for (m, n, k, act, res) in cases {
+        check(seed, 1, m, n, k, nk, act, true, res, false, Some(tiles(m, n, k)));
+        seed += 1;
     }
 }
 
@@ -200,8 +237,11 @@ fn rejects_mismatched_shapes() {
 /// lavapipe; the matmul must not.)
 #[test]
 fn long_k() {
-    check(400, 1, 16, 512, 10000, BLayout::KN, Activation::None, false, false, false, None);
-    check(401, 1, 130, 70, 4608, BLayout::NK, Activation::Relu, true, true, false, None);
+    // The CPU class's tiles: the small-M one and the 192-column class's (N = 70 is off every grid).
+    check(400, 1, 16, 512, 10000, BLayout::KN, Activation::None, false, false, false, Some(SMALL_M_TILES));
+    check(401, 1, 130, 70, 4608, BLayout::NK, Activation::Relu, true, true, false, Some(CPU_192_TILES));
+    // The GPU class's.
+    check(404, 1, 130, 70, 4608, BLayout::NK, Activation::Relu, true, true, false, None);
     // lavapipe ends a shader invocation's loops after 65 535 iterations in all. While the tile
     // loads were loops inside the K loop, these lost most of their output at K = 10 000: the
     // one-row tile (8 invocations, 128 B loads per K step) and the 32×32 block (32 + 32).
