@@ -1,6 +1,7 @@
-//! The whole model through the public API against the seed-7 goldens (tests/README.md): frames 1,
-//! 2, 3 through ONE session (frame 2 uses frame 1's BEV, frame 3 resets the scene), a second
-//! session interleaved in the same engine (sessions must not share state), input validation with
+//! The whole model through the public API against the seed-7 goldens (tests/README.md): frames 1
+//! and 2 through ONE session (frame 2 uses frame 1's BEV), a second session of the same engine
+//! running frame 3 (another scene) between them (sessions must not share state), a second engine
+//! from a corrupt pipeline cache, the GPU class's configuration, input validation with
 //! typed errors, and the `ssr-gpu infer` command line; frames 1 and 2 through
 //! `ssr-gpu infer --precision f16` against the same goldens with the f16 bounds. The two
 //! command-line runs are shared with the Python module's tests (tests/shared_runs.json).
@@ -10,10 +11,10 @@
 //! small factor above the measured errors (README: fp32 ≤ 5.4e-6, f16 ≤ 1.3e-3), on both the
 //! whole-tensor L2 ratio and max|err| / max|ref|.
 //!
-//! Cost: the tests run 10 full frames (~286 GFLOP each; 30–90 s per frame on lavapipe) and two
-//! backbones: 4 frames through the library (two sessions and a second engine), 2 through the
-//! `infer --tensors` command line, 2 through `infer --precision f16`, 2 with the GPU class's
-//! configuration.
+//! Cost: the tests run 9 full frames (~286 GFLOP each; 30–90 s per frame on lavapipe; f16 and the
+//! GPU class's tiles several times that) and two backbones on two cameras: 4 frames through the
+//! library (two sessions and a second engine), 2 through the `infer --tensors` command line, 2
+//! through `infer --precision f16`, 1 with the GPU class's configuration.
 
 mod common;
 use common::{errors, Errors};
@@ -314,9 +315,11 @@ fn check_frame_within(
 
 /// img_feats of frame 1 through the backbone + FPN alone, with each algorithm of the 3×3 stride-1
 /// convs other than the default (implicit GEMM, Winograd F(2×2,3×3)), within 1e-5 relative of the
-/// float64 golden (the fp32 engine's accuracy, issue 19). The default, `ConvAlgo::Auto` (F(4×4,3×3)
-/// at every such conv), is what every full frame of this suite runs, and frame 1's img_feats is
-/// checked against the same golden there. Two backbones (~170–243 GFLOP each).
+/// float64 golden (the fp32 engine's accuracy, issue 19), on two of the six cameras (the backbone
+/// runs each camera on its own; the same kernel variants as a batch of six). The default,
+/// `ConvAlgo::Auto` (F(4×4,3×3) at every such conv), is what every full frame of this suite runs,
+/// and frame 1's img_feats is checked against the same golden there. Two thirds of a backbone
+/// (~170–243 GFLOP for six cameras).
 #[test]
 fn seed7_img_feats_every_conv_algo() {
     use ssr_gpu::kernels::Graph;
@@ -325,7 +328,16 @@ fn seed7_img_feats_every_conv_algo() {
     let g = Goldens::load();
     let gpu = common::gpu();
     let w = Weights::open_unchecked(&case.weights_path()).unwrap();
-    let img = case.frame("frame1").img;
+    // Cameras 0 (front) and 3 (back, the most BEV hits): their images, and the golden's slices.
+    const CAMS: [usize; 2] = [0, 3];
+    let [n, c, h, w_] = ssr_gpu::engine::IMG_SHAPE;
+    let full = case.frame("frame1").img;
+    let img: Vec<f32> = CAMS.iter().flat_map(|&k| full[k * c * h * w_..(k + 1) * c * h * w_].iter().copied()).collect();
+    assert_eq!(n, 6);
+    let want_full = g.w.get_f32("frame1.img_feats").unwrap();
+    assert_eq!(want_full.len(), 6 * 256 * 12 * 20, "frame1.img_feats is stored whole");
+    let per_cam = 256 * 12 * 20;
+    let want: Vec<f32> = CAMS.iter().flat_map(|&k| want_full[k * per_cam..(k + 1) * per_cam].iter().copied()).collect();
     let algos = [ConvAlgo::ImplicitGemm, ConvAlgo::Winograd(WinogradTile::F2)];
     // The default is the third algorithm: Winograd F(4×4) wherever it applies.
     for (cin, cout) in [(64, 64), (128, 128), (256, 256), (512, 512)] {
@@ -340,13 +352,14 @@ fn seed7_img_feats_every_conv_algo() {
         )
         .unwrap();
         let mut graph = Graph::new(&gpu.ctx);
-        let x = graph.input("img", &ssr_gpu::engine::IMG_SHAPE, ssr_gpu::tensor::DType::F32);
+        let x = graph.input("img", &[CAMS.len(), c, h, w_], ssr_gpu::tensor::DType::F32);
         let feats = bw.build(&mut graph, x).unwrap().img_feats;
         graph.mark_output(feats).unwrap();
         let (_, out) = common::run(graph, &[("img", &img)]);
-        let (got, want) = g.pair("frame1", "img_feats", &out.tensors["img_feats"]).unwrap();
-        let e = errors(&got, &want);
-        eprintln!("frame1.img_feats with {algo}: {e}");
+        let got = &out.tensors["img_feats"];
+        assert_eq!(got.len(), want.len());
+        let e = errors(got, &want);
+        eprintln!("frame1.img_feats, cameras {CAMS:?}, with {algo}: {e}");
         if !(e.l2 <= IMG_FEATS_FP32_REL && e.max < FP32_BOUNDS.max) {
             failures.push(format!(
                 "{algo}: img_feats {e}; bounds {IMG_FEATS_FP32_REL:e} (L2), {:e} (max)",
@@ -518,9 +531,13 @@ fn cli_infer_two_frames() {
 
 /// The discrete-GPU configuration run through the whole model (issue 19): the GPU class forced on
 /// this adapter ([`DeviceOptions::class`]: the GPU tile table, no CPU-only subgroup broadcast, the
-/// GPU workgroup sizes of the element-wise, norm and sampling kernels), frames 1 and 2 (history)
-/// against the goldens, every golden tensor within the f32 bounds of the Vulkan default
-/// ([`FP32_BOUNDS`]). Two full frames.
+/// GPU workgroup sizes of the element-wise, norm and sampling kernels), frame 1 against the
+/// goldens, every golden tensor within the f32 bounds of the Vulkan default ([`FP32_BOUNDS`]). One
+/// full frame, the most expensive of the suite on lavapipe (the GPU tiles' 8×8 blocks run at a
+/// fraction of the CPU tiles' speed there). Frame 2 runs the same kernel variants on other data:
+/// its history plan only binds the previous BEV where frame 1 binds x (bev_encoder.rs), and the
+/// history path is checked against the goldens by the CPU class's frames 2 (library, command line,
+/// f16).
 #[test]
 fn seed7_gpu_class_matches_goldens() {
     use ssr_gpu::device::{AdapterClass, DeviceOptions};
@@ -539,12 +556,10 @@ fn seed7_gpu_class_matches_goldens() {
     assert_eq!(*engine.tile_table(), TileTable::defaults(AdapterClass::Gpu));
     let mut s = engine.session().unwrap();
     let mut failures = Vec::new();
-    for (name, history) in [("frame1", false), ("frame2", true)] {
-        let t0 = std::time::Instant::now();
-        let out = s.run(&case.frame(name)).unwrap();
-        eprintln!("GPU class {name}: wall {:.1} s", t0.elapsed().as_secs_f64());
-        assert_eq!(out.history, history, "{name}: history");
-        failures.extend(golden_failures(&g, name, &out, FP32_BOUNDS));
-    }
+    let t0 = std::time::Instant::now();
+    let out = s.run(&case.frame("frame1")).unwrap();
+    eprintln!("GPU class frame1: wall {:.1} s", t0.elapsed().as_secs_f64());
+    assert!(!out.history, "frame1: history");
+    failures.extend(golden_failures(&g, "frame1", &out, FP32_BOUNDS));
     assert!(failures.is_empty(), "{failures:#?}");
 }
