@@ -304,8 +304,21 @@ fn env_nonempty(name: &str) -> Option<String> {
     std::env::var(name).ok().filter(|s| !s.trim().is_empty())
 }
 
+/// The instance flags of a release build in every build, so that a test build writes the same
+/// SPIR-V as the release binaries. wgpu's debug-build default adds `DEBUG` (naga embeds the WGSL
+/// and line info in the SPIR-V), which changes every shader's key in Mesa's on-disk cache, so a
+/// release run after the tests (bench, the Python module) would JIT-compile every pipeline again
+/// (tests/README.md, session 12). `WGPU_DEBUG=1` and `WGPU_VALIDATION=1` still turn them on.
+pub fn instance_flags() -> wgpu::InstanceFlags {
+    wgpu::InstanceFlags::VALIDATION_INDIRECT_CALL.with_env()
+}
+
 fn make_instance(backends: wgpu::Backends) -> wgpu::Instance {
-    wgpu::Instance::new(wgpu::InstanceDescriptor { backends, ..wgpu::InstanceDescriptor::new_without_display_handle() })
+    wgpu::Instance::new(wgpu::InstanceDescriptor {
+        backends,
+        flags: instance_flags(),
+        ..wgpu::InstanceDescriptor::new_without_display_handle()
+    })
 }
 
 /// All adapters visible on the given backends (both primary and GL when `backends` is `None`).
@@ -425,6 +438,7 @@ impl GpuContext {
         };
         let instance = wgpu::Instance::new(wgpu::InstanceDescriptor {
             backends: wgpu::Backends::NOOP,
+            flags: instance_flags(),
             backend_options: wgpu::BackendOptions { noop, ..Default::default() },
             ..wgpu::InstanceDescriptor::new_without_display_handle()
         });
