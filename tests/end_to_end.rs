@@ -534,10 +534,10 @@ fn cli_infer_two_frames() {
 /// GPU workgroup sizes of the element-wise, norm and sampling kernels), frame 1 against the
 /// goldens, every golden tensor within the f32 bounds of the Vulkan default ([`FP32_BOUNDS`]). One
 /// full frame, the most expensive of the suite on lavapipe (the GPU tiles' 8×8 blocks run at a
-/// fraction of the CPU tiles' speed there). Frame 2 runs the same kernel variants on other data:
-/// its history plan only binds the previous BEV where frame 1 binds x (bev_encoder.rs), and the
-/// history path is checked against the goldens by the CPU class's frames 2 (library, command line,
-/// f16).
+/// fraction of the CPU tiles' speed there). Frame 2 runs the same kernels on other bindings: its
+/// history plan binds the previous BEV and Q0 as the TSA slots where frame 1 binds x twice, with
+/// one more value projection of the same shape (bev_encoder.rs), and the history path is checked
+/// against the goldens by the CPU class's frames 2 (library, command line, f16).
 #[test]
 fn seed7_gpu_class_matches_goldens() {
     use ssr_gpu::device::{AdapterClass, DeviceOptions};
