@@ -15,10 +15,10 @@
 mod common;
 use common::*;
 
+use ssr_gpu::device::AdapterClass;
 use ssr_gpu::kernels::conv2d::{self, conv2d_reference, Conv2dOptions, FeatureMap, Layout, RefConv};
 use ssr_gpu::kernels::matmul::{Activation, Tiles};
 use ssr_gpu::kernels::pool::{max_pool2d, max_pool_reference};
-use ssr_gpu::device::AdapterClass;
 use ssr_gpu::kernels::tiles::{ConvClass, CPU_WIDE_KXK_TILES, CPU_WIDE_TILES};
 use ssr_gpu::kernels::Graph;
 use ssr_gpu::tensor::DType;

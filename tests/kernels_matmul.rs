@@ -11,8 +11,8 @@
 mod common;
 use common::*;
 
-use ssr_gpu::kernels::matmul::{self, matmul_reference, Activation, BLayout, MatmulOptions, Tiles};
 use ssr_gpu::device::AdapterClass;
+use ssr_gpu::kernels::matmul::{self, matmul_reference, Activation, BLayout, MatmulOptions, Tiles};
 use ssr_gpu::kernels::tiles::{small_m_tiles, MatmulClass, TileTable, CPU_WIDE_TILES};
 use ssr_gpu::kernels::Graph;
 use ssr_gpu::tensor::DType;
