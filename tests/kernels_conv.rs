@@ -9,8 +9,8 @@
 //! Cost: lavapipe JIT-compiles each pipeline variant at its first dispatch, and a variant with the
 //! CPU class's 32×32 register blocks takes 40–90 s (docs/perf.md, session 12), one with 8×8
 //! blocks a few seconds. So the shape, epilogue and storage sweeps run with the GPU class's
-//! default tiles for their conv class ([`case`]), and `cpu_class_default_tiles` runs each variant
-//! of the CPU class's defaults that the model runs once, on sizes off the tile grid.
+//! default tiles for their conv class ([`case`]), and `cpu_class_default_tiles` runs the CPU
+//! class's defaults in the variants of the model's layers, on sizes off the tile grid.
 
 mod common;
 use common::*;
@@ -234,8 +234,8 @@ fn every_tile_configuration() {
     }
 }
 
-/// The CPU class's default tiles (what an engine on lavapipe runs), each pipeline variant the
-/// model runs with them once: the element types and vec4 flags of the model's layers (C_in and
+/// The CPU class's default tiles (what an engine on lavapipe runs), in the variants of the model's
+/// main layers, once each: the element types and vec4 flags of the model's layers (C_in and
 /// C_out multiples of 4), with M, C_out and the spatial size off the tile grid. In f32 and as the
 /// f16 engine runs them (f16 weights and maps; the stem reads the f32 image).
 #[test]

@@ -6,7 +6,7 @@
 //! one with the CPU class's 32×32 register blocks and a few seconds with 8×8 blocks
 //! (docs/perf.md, session 12). So the sweeps run with the GPU class's default tiles for their
 //! matmul class ([`check_typed`] with `tiles: None`), and `cpu_class_default_tiles` runs the CPU
-//! class's defaults, each variant the model runs with them once, on sizes off the tile grid.
+//! class's defaults in the variants of the model's main layers, on sizes off the tile grid.
 
 mod common;
 use common::*;
@@ -188,8 +188,8 @@ fn every_tile_configuration() {
     }
 }
 
-/// The CPU class's default tiles (what an engine on lavapipe runs), each pipeline variant the
-/// model runs with them once: B as [N, K] (the linears' weights), K and N multiples of 4 (vec4
+/// The CPU class's default tiles (what an engine on lavapipe runs), in the variants of the model's
+/// main layers: B as [N, K] (the linears' weights), K and N multiples of 4 (vec4
 /// loads and stores, as at the model's widths), M and N off the tile grid. The wide classes (32×32
 /// blocks) without and with a residual, also with f16 weights (the f16 engine's encoder linears)
 /// and with GELU (an activation that is a variant constant); the narrow class (32×8), the
