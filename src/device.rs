@@ -309,7 +309,7 @@ fn env_nonempty(name: &str) -> Option<String> {
 /// and line info in the SPIR-V), which changes every shader's key in Mesa's on-disk cache, so a
 /// release run after the tests (bench, the Python module) would JIT-compile every pipeline again
 /// (tests/README.md, session 12). `WGPU_DEBUG=1` and `WGPU_VALIDATION=1` still turn them on.
-pub fn instance_flags() -> wgpu::InstanceFlags {
+fn instance_flags() -> wgpu::InstanceFlags {
     wgpu::InstanceFlags::VALIDATION_INDIRECT_CALL.with_env()
 }
 

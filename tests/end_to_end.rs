@@ -331,13 +331,16 @@ fn seed7_img_feats_every_conv_algo() {
     // Cameras 0 (front) and 3 (back, the most BEV hits): their images, and the golden's slices.
     const CAMS: [usize; 2] = [0, 3];
     let [n, c, h, w_] = ssr_gpu::engine::IMG_SHAPE;
-    let full = case.frame("frame1").img;
-    let img: Vec<f32> = CAMS.iter().flat_map(|&k| full[k * c * h * w_..(k + 1) * c * h * w_].iter().copied()).collect();
     assert_eq!(n, 6);
+    // The cameras' slices of a [6, …] tensor.
+    let cams = |v: &[f32]| -> Vec<f32> {
+        let per = v.len() / n;
+        CAMS.iter().flat_map(|&k| v[k * per..(k + 1) * per].iter().copied()).collect()
+    };
+    let img = cams(&case.frame("frame1").img);
     let want_full = g.w.get_f32("frame1.img_feats").unwrap();
     assert_eq!(want_full.len(), 6 * 256 * 12 * 20, "frame1.img_feats is stored whole");
-    let per_cam = 256 * 12 * 20;
-    let want: Vec<f32> = CAMS.iter().flat_map(|&k| want_full[k * per_cam..(k + 1) * per_cam].iter().copied()).collect();
+    let want = cams(&want_full);
     let algos = [ConvAlgo::ImplicitGemm, ConvAlgo::Winograd(WinogradTile::F2)];
     // The default is the third algorithm: Winograd F(4×4) wherever it applies.
     for (cin, cout) in [(64, 64), (128, 128), (256, 256), (512, 512)] {
@@ -555,11 +558,10 @@ fn seed7_gpu_class_matches_goldens() {
     assert_eq!(ctx.class, AdapterClass::Gpu);
     assert_eq!(*engine.tile_table(), TileTable::defaults(AdapterClass::Gpu));
     let mut s = engine.session().unwrap();
-    let mut failures = Vec::new();
     let t0 = std::time::Instant::now();
     let out = s.run(&case.frame("frame1")).unwrap();
     eprintln!("GPU class frame1: wall {:.1} s", t0.elapsed().as_secs_f64());
     assert!(!out.history, "frame1: history");
-    failures.extend(golden_failures(&g, "frame1", &out, FP32_BOUNDS));
+    let failures = golden_failures(&g, "frame1", &out, FP32_BOUNDS);
     assert!(failures.is_empty(), "{failures:#?}");
 }

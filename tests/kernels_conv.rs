@@ -7,7 +7,7 @@
 //! half an f16 ulp more for an f16 one.
 //!
 //! Cost: lavapipe JIT-compiles each pipeline variant at its first dispatch, and a variant with the
-//! CPU class's 32×32 register blocks takes 40–90 s (docs/perf.md, session 12), one with 8×8
+//! CPU class's 32×32 register blocks takes 36–90 s (docs/perf.md, session 12), one with 8×8
 //! blocks a few seconds. So the shape, epilogue and storage sweeps run with the GPU class's
 //! default tiles for their conv class ([`case`]), and `cpu_class_default_tiles` runs the CPU
 //! class's defaults in the variants of the model's layers, on sizes off the tile grid.
@@ -296,7 +296,8 @@ fn conv_classes_pick_their_tiles() {
     for k in [1, 3, 7] {
         assert_eq!(gpu_class.conv(64, k, k), Tiles { bm: 128, bn: 64, bk: 8, tm: 8, tn: 8 });
     }
-    // A graph without explicit tiles looks its conv's class up in its target's table.
+    // The graph's target holds its adapter class's defaults (a conv without explicit tiles reads
+    // them there: `long_k_is_split` runs one).
     let ctx = &gpu().ctx;
     let g = Graph::new(ctx);
     assert_eq!(g.target().tiles.conv(260, 1, 1), TileTable::defaults(ctx.class).conv(260, 1, 1));
