@@ -179,7 +179,8 @@ fn main(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wg:
         //!gen a_load
         // load_b_elem(tid + l * THREADS, ..) for l < BN·BK / THREADS, straight-line (generated):
         // lavapipe ends a shader invocation's loops after 65 535 iterations in all (its loop
-        // limiter), so the K loop must be the only loop (docs/perf.md).
+        // limiter), so the K loop must be the only loop (docs/perf.md) but for the residual
+        // variants' row loop of the stores after it (at most TM iterations).
         //!gen b_load
         workgroupBarrier();
 
@@ -190,7 +191,8 @@ fn main(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wg:
 
     let r0 = row0 + lid.y * TM;
     let c0 = col0 + lid.x * TN;
-    // store4(r0 + i, c0 + 4j, acc_i_j) for every block element (generated).
+    // store4(r0 + i, c0 + 4j, acc_i_j) for every block element (generated: straight-line, or a
+    // loop over the rows on CPU adapters when there is a residual, matmul.rs stores_in_row_loop).
     //!gen acc_store
 }
 

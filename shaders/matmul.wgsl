@@ -80,7 +80,7 @@ fn main(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wg:
         // for l < BN·BK / THREADS, as straight-line calls (generated): lavapipe ends every loop of
         // a shader invocation after 65 535 iterations in all (its loop limiter), so loops nested
         // in the K loop silently cut long reductions short (docs/perf.md). The K loop is the only
-        // loop.
+        // loop but for the residual variants' row loop of the stores (at most TM iterations).
         //!gen tile_loads
         workgroupBarrier();
 
@@ -91,7 +91,9 @@ fn main(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wg:
 
     let r0 = row0 + lid.y * TM;
     let c0 = col0 + lid.x * TN;
-    // store4(c_base, r0 + i, c0 + 4j, acc_i_j) for every block element (generated).
+    // store4(c_base, r0 + i, c0 + 4j, acc_i_j) for every block element (generated: straight-line,
+    // or a loop over the rows on CPU adapters when there is a residual, matmul.rs
+    // stores_in_row_loop).
     //!gen acc_store
 }
 

@@ -472,3 +472,52 @@ fn max_pool_f16_is_exact() {
     check_pool_as(671, 3, 10, 13, 64, DType::F16);
     check_pool_as(672, 2, 1, 1, 3, DType::F16);
 }
+
+/// The conv's residual epilogue (`act(acc + bias + residual)`) stored in a loop over the block's
+/// rows (CPU class, `matmul::stores_in_row_loop`) against the straight-line stores (GPU class),
+/// same tiles: bit-identical. A 3×3 stride-2 conv with ReLU, M and C_out off the tile grid.
+#[test]
+fn residual_row_loop_stores_match_straight_line_stores_bit_for_bit() {
+    let gpu = gpu();
+    let (h, w, cin, cout) = (13, 11, 20, 70);
+    let (ho, wo) = ((h + 2 - 3) / 2 + 1, (w + 2 - 3) / 2 + 1);
+    let mut rng = Rng::new(909);
+    let x = rng.vec(h * w * cin, -1.0, 1.0);
+    let wt = rng.vec(cout * 9 * cin, -0.2, 0.2);
+    let (b, r) = (rng.vec(cout, -0.5, 0.5), rng.vec(ho * wo * cout, -1.0, 1.0));
+    let tiles = ConvClass::of(cout, 3, 3).default_tiles(AdapterClass::Gpu);
+    let run_as = |class: AdapterClass| {
+        let mut g = Graph::new(&gpu.ctx);
+        g.target_mut().class = class;
+        let tx = g.input("x", &FeatureMap::graph_shape(Layout::Nhwc, 1, h, w, cin), DType::F32);
+        let tw = g.input("w", &[cout, 9 * cin], DType::F32);
+        let tb = g.input("b", &[cout], DType::F32);
+        let tr = g.input("r", &FeatureMap::graph_shape(Layout::Nhwc, 1, ho, wo, cout), DType::F32);
+        let fm = FeatureMap::wrap(&g, tx, Layout::Nhwc, 1, h, w, cin).unwrap();
+        let mut opts = Conv2dOptions::square(3, 2, 1).act(Activation::Relu);
+        opts.tiles = Some(tiles);
+        let y = conv2d::conv2d(&mut g, "y", fm, tw, Some(tb), Some(tr), opts).unwrap();
+        g.mark_output(y.id).unwrap();
+        let (_, out) = run(g, &[("x", &x), ("w", &wt), ("b", &b), ("r", &r)]);
+        out.tensors["y"].clone()
+    };
+    let (looped, straight) = (run_as(AdapterClass::Cpu), run_as(AdapterClass::Gpu));
+    let geo = RefConv {
+        n: 1,
+        h,
+        w,
+        cin,
+        cout,
+        kh: 3,
+        kw: 3,
+        stride: 2,
+        pad: 1,
+        input: Layout::Nhwc,
+        output: Layout::Nhwc,
+        act: Activation::Relu,
+    };
+    let want = conv2d_reference(&x, &wt, Some(&b), Some(&r), geo);
+    assert_close("row-loop stores", &looped, &want, F32_OUTPUT_BOUND);
+    let differ = looped.iter().zip(&straight).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
+    assert_eq!(differ, 0, "{differ} of {} outputs differ between the row-loop and straight-line stores", looped.len());
+}

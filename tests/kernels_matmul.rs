@@ -222,6 +222,50 @@ fn cpu_class_default_tiles() {
     }
 }
 
+/// The store phase of a variant with a residual is a loop over the block's rows on CPU adapters
+/// (`matmul::stores_in_row_loop`: it halves lavapipe's JIT time of a 32×32 block, docs/perf.md
+/// session 13) and straight-line code on GPUs. Both must store the same bits: the same residual
+/// GEMM (ReLU, bias, M and N off the tile grid) built for each class with the same tiles, and the
+/// generated code of each form.
+#[test]
+fn residual_row_loop_stores_match_straight_line_stores_bit_for_bit() {
+    assert!(matmul::stores_in_row_loop(AdapterClass::Cpu, true));
+    assert!(!matmul::stores_in_row_loop(AdapterClass::Cpu, false));
+    assert!(!matmul::stores_in_row_loop(AdapterClass::Gpu, true));
+    let (_, _, looped) = matmul::register_tile_code(&CPU_WIDE_TILES, false, "c_base, ", true);
+    let (_, _, straight) = matmul::register_tile_code(&CPU_WIDE_TILES, false, "c_base, ", false);
+    assert_eq!(looped.matches("store4(").count(), 8, "{looped}");
+    assert!(looped.contains("for (var i = 0u; i < rows; i++)"), "{looped}");
+    assert_eq!(straight.matches("store4(").count(), 256);
+    assert!(!straight.contains("for ("));
+
+    let gpu = gpu();
+    let (m, n, k) = (150, 260, 68);
+    let mut rng = Rng::new(808);
+    let (a, b) = (rng.vec(m * k, -1.0, 1.0), rng.vec(n * k, -1.0, 1.0));
+    let (bias, res) = (rng.vec(n, -0.5, 0.5), rng.vec(m * n, -1.0, 1.0));
+    // The GPU class's 8×8 blocks: seconds to JIT in either form (a 32×32 block: a minute).
+    let tiles = MatmulClass::of(n, k).default_tiles(AdapterClass::Gpu);
+    let run_as = |class: AdapterClass| {
+        let mut g = Graph::new(&gpu.ctx);
+        g.target_mut().class = class;
+        let ta = g.input("a", &[m, k], DType::F32);
+        let tb = g.input("b", &[n, k], DType::F32);
+        let tbias = g.input("bias", &[n], DType::F32);
+        let tres = g.input("res", &[m, n], DType::F32);
+        let opts = MatmulOptions { act: Activation::Relu, tiles: Some(tiles), ..Default::default() };
+        let c = matmul::matmul(&mut g, "c", ta, tb, Some(tbias), Some(tres), opts).unwrap();
+        g.mark_output(c).unwrap();
+        let (_, out) = run(g, &[("a", &a), ("b", &b), ("bias", &bias), ("res", &res)]);
+        out.tensors["c"].clone()
+    };
+    let (looped, straight) = (run_as(AdapterClass::Cpu), run_as(AdapterClass::Gpu));
+    let want = matmul_reference(&a, &b, Some(&bias), Some(&res), 1, m, n, k, BLayout::NK, Activation::Relu);
+    assert_close("row-loop stores", &looped, &want, F32_OUTPUT_BOUND);
+    let differ = looped.iter().zip(&straight).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
+    assert_eq!(differ, 0, "{differ} of {} outputs differ between the row-loop and straight-line stores", m * n);
+}
+
 #[test]
 fn rejects_mismatched_shapes() {
     let gpu = gpu();

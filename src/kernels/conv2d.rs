@@ -13,7 +13,8 @@
 use crate::error::{Error, Result};
 use crate::graph::{params, Access, Binding, Dispatch, TensorId};
 use crate::kernels::matmul::{
-    conv1x1_into, epilogue_bits, quad_loads_fit, register_tile_code, tile_load_calls, Activation, Tiles,
+    conv1x1_into, epilogue_bits, quad_loads_fit, register_tile_code, stores_in_row_loop, tile_load_calls, Activation,
+    Tiles,
 };
 use crate::kernels::registry::{Define, KernelKey};
 use crate::kernels::tiles::uniform_rows;
@@ -146,8 +147,12 @@ pub fn conv2d(
         let out = if last { y } else { g.tensor(&format!("{label} (K {kb}..{ke})"), &out_shape, DType::F32) };
         let res_dtype = prev.map_or(DType::F32, |r| g.dtype(r));
         let (row_decl, a_load) = im2col_code(&tiles, vec4_a);
-        let (acc_decl, acc_step, acc_store) =
-            register_tile_code(&tiles, uniform_rows(g.target().cpu_subgroup_size, &tiles), "");
+        let (acc_decl, acc_step, acc_store) = register_tile_code(
+            &tiles,
+            uniform_rows(g.target().cpu_subgroup_size, &tiles),
+            "",
+            stores_in_row_loop(g.target().class, prev.is_some()),
+        );
         let (epilogue, act_code) =
             epilogue_bits(if last { opts.act } else { Activation::None }, last && bias.is_some(), prev.is_some(), true);
         let mut defines = tiles.defines();

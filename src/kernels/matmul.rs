@@ -1,5 +1,6 @@
 //! Matrix multiply / linear layer with fused bias, activation and residual (`shaders/matmul.wgsl`).
 
+use crate::device::AdapterClass;
 use crate::error::{Error, Result};
 use crate::graph::{params, Access, Binding, Dispatch, TensorId};
 use crate::kernels::registry::{Define, KernelKey};
@@ -337,8 +338,12 @@ fn matmul_into(
         Define::Type("C_T", g.dtype(c)),
     ]);
     let key = KernelKey::new("matmul", "main", defines);
-    let (decl, step, store) =
-        register_tile_code(&tiles, uniform_rows(g.target().cpu_subgroup_size, &tiles), "c_base, ");
+    let (decl, step, store) = register_tile_code(
+        &tiles,
+        uniform_rows(g.target().cpu_subgroup_size, &tiles),
+        "c_base, ",
+        stores_in_row_loop(g.target().class, residual.is_some()),
+    );
     let loads = tile_load_calls(&tiles, tiles.bm, vec4_a, "load_a_elem", "row0, k0, a_base")
         + &tile_load_calls(&tiles, tiles.bn, vec4_b, "load_b_elem", "col0, k0, b_base");
     let key = key
@@ -378,16 +383,50 @@ fn matmul_into(
 /// FMA block of one whole K step (all BK values of k), and the stores `store4(<store_args>r, col,
 /// acc, bias)` (the matmul passes its batch base first, the conv nothing). Shared with the
 /// convolution kernel, which uses the same register tile and workgroup-memory layout.
-pub fn register_tile_code(t: &Tiles, uniform_rows: bool, store_args: &str) -> (String, String, String) {
+///
+/// With `row_loop` ([`stores_in_row_loop`]) the stores run in a loop over the block's rows, one
+/// row of TN / 4 `store4` per iteration, from per-column-quad arrays `col_<j>[i]`; otherwise they
+/// are TM · TN / 4 straight-line calls. The same values reach the same `store4`, so results are
+/// bit-identical either way.
+pub fn register_tile_code(t: &Tiles, uniform_rows: bool, store_args: &str, row_loop: bool) -> (String, String, String) {
     use std::fmt::Write as _;
     let (mut decl, mut store) = (tile_bases_code(t, uniform_rows), bias_loads_code(t));
     for i in 0..t.tm {
         for j in 0..t.tn / 4 {
             let _ = writeln!(decl, "    var acc_{i}_{j} = vec4<f32>(0.0);");
-            let _ = writeln!(store, "    store4({store_args}r0 + {i}u, c0 + {}u, acc_{i}_{j}, bias_{j});", 4 * j);
+            if !row_loop {
+                let _ = writeln!(store, "    store4({store_args}r0 + {i}u, c0 + {}u, acc_{i}_{j}, bias_{j});", 4 * j);
+            }
         }
     }
+    if row_loop {
+        for j in 0..t.tn / 4 {
+            let column: Vec<String> = (0..t.tm).map(|i| format!("acc_{i}_{j}")).collect();
+            let _ = writeln!(store, "    var col_{j} = array<vec4<f32>, {}>({});", t.tm, column.join(", "));
+        }
+        // A run-time trip count (the rows left in M), so that the shader compiler keeps the loop
+        // instead of unrolling it back into straight-line stores.
+        let _ = writeln!(store, "    let rows = select(0u, min({}u, p.m - r0), r0 < p.m);", t.tm);
+        let _ = writeln!(store, "    for (var i = 0u; i < rows; i++) {{");
+        for j in 0..t.tn / 4 {
+            let _ = writeln!(store, "        store4({store_args}r0 + i, c0 + {}u, col_{j}[i], bias_{j});", 4 * j);
+        }
+        let _ = writeln!(store, "    }}");
+    }
     (decl, k_step_code(t), store)
+}
+
+/// Whether a register-tiled kernel stores its block in a loop over rows
+/// ([`register_tile_code`]): on CPU adapters, for the variants with a residual. lavapipe turns
+/// every buffer access with per-lane addresses into a loop over the SIMD lanes, and LLVM's time
+/// for a 32×32 block grows with those loops while its accumulators are live: the residual's loads
+/// double the straight-line store phase, which then costs more to JIT than the FMA block. In a
+/// loop the stores and loads are emitted once per column quad (docs/perf.md, session 13). Without
+/// a residual the loop gains nothing (its per-column arrays cost as much to compile as the stores
+/// they replace), and on GPUs a dynamically indexed array would live in slow local memory. The
+/// loop adds at most TM iterations to lavapipe's loop limiter (65 535 in all per invocation).
+pub fn stores_in_row_loop(class: AdapterClass, has_residual: bool) -> bool {
+    class == AdapterClass::Cpu && has_residual
 }
 
 /// The loads of one K step into a tile of `extent` rows (BM for A, BN for B) as straight-line calls
