@@ -34,8 +34,10 @@ cargo build --release --locked
 # The C++ embedding example against the release libssr_gpu.so and libssr_gpu.a, as README builds it
 # (tests/capi.rs builds it again against the test build's library and runs it on frames).
 make -C examples/c all static BUILD="$(mktemp -d)"
+# --release: the tests link the dependencies the release build (and the wheel's build) compiled
+# instead of compiling them all again in the dev profile, about 5 of CI's minutes (tests/README.md).
 # --no-fail-fast: one failing test binary does not hide the results of the others.
-cargo test --locked --no-fail-fast
+cargo test --release --locked --no-fail-fast
 # The main job (README's demo command, the bundled scene's 3 full frames with synthetic weights)
 # ran in the tests above: tests/export_scene.rs runs `ssr-gpu demo` as scripts/demo.sh does and
 # checks its JSON lines, bundles and pictures.
@@ -47,10 +49,10 @@ if [ "$full" = 1 ]; then
 else
     ./target/release/ssr-gpu bench --frames 1 --warmup 0
 fi
-# The benchmarks must build: compiled in the test profile, whose dependencies cargo test built
-# (`cargo bench --no-run` would build them all again in the release profile with the
-# dev-dependencies' features, ~5 min on 2 cores, for the same source).
-cargo test --locked --benches --no-run
+# The benchmarks must build: compiled as tests in the release profile, whose dependencies (the
+# dev-dependencies' too) cargo test built; `cargo bench --no-run` would compile them in the bench
+# profile, a target directory of its own.
+cargo test --release --locked --benches --no-run
 if [ -d tools/tests ]; then
     (cd tools && "$PYTHON" -m pytest -q tests)
 fi
@@ -58,5 +60,5 @@ fi
 # repository root, so that python/ssr_gpu (the sources, without the compiled part) is not imported.
 "$PYTHON" -m pytest -q -p no:cacheprovider python/tests
 if [ "$full" = 1 ]; then
-    cargo test --locked --test resume -- --ignored
+    cargo test --release --locked --test resume -- --ignored
 fi

@@ -39,7 +39,7 @@ struct Params {
     // This dispatch sums k in [k_begin, k_end) (a K split: see conv2d.rs).
     k_begin: u32,
     k_end: u32,
-    // EPI_* bits (block_bias.wgsl): bias and a ReLU (the residual, a binding, is HAS_RESIDUAL).
+    // EPI_* bits (block_bias.wgsl): bias, a ReLU and the residual (in a HAS_RESIDUAL variant).
     epilogue: u32,
     _pad0: u32,
 }
@@ -179,8 +179,8 @@ fn main(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wg:
         //!gen a_load
         // load_b_elem(tid + l * THREADS, ..) for l < BN·BK / THREADS, straight-line (generated):
         // lavapipe ends a shader invocation's loops after 65 535 iterations in all (its loop
-        // limiter), so the K loop must be the only loop (docs/perf.md) but for the residual
-        // variants' row loop of the stores after it (at most TM iterations).
+        // limiter), so the K loop must be the only loop (docs/perf.md) but for the row loop of
+        // the stores after it on CPU adapters (at most TM iterations).
         //!gen b_load
         workgroupBarrier();
 
@@ -191,8 +191,8 @@ fn main(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wg:
 
     let r0 = row0 + lid.y * TM;
     let c0 = col0 + lid.x * TN;
-    // store4(r0 + i, c0 + 4j, acc_i_j) for every block element (generated: straight-line, or a
-    // loop over the rows on CPU adapters when there is a residual, matmul.rs stores_in_row_loop).
+    // store4(r0 + i, c0 + 4j, acc_i_j) for every block element (generated: a loop over the rows
+    // on CPU adapters, else straight-line; matmul.rs stores_in_row_loop).
     //!gen acc_store
 }
 
@@ -202,7 +202,7 @@ fn store4(r: u32, col: u32, acc: vec4<f32>, b: vec4<f32>) {
     if (r < p.m && col < p.n) {
         var v = select(acc, acc + b, epi(EPI_BIAS));
         let o = (r * p.n + col) / 4u;
-        if (HAS_RESIDUAL) {
+        if (residual_on()) {
             v += vec4<f32>(residual[o]);
         }
         v = vec4<f32>(activate(v.x, ACT), activate(v.y, ACT), activate(v.z, ACT), activate(v.w, ACT));
@@ -219,7 +219,7 @@ fn store1(r: u32, col: u32, acc: f32, b: f32) {
             let howo = p.ho * p.wo;
             o = ((r / howo) * p.n + col) * howo + r % howo;
         }
-        if (HAS_RESIDUAL) {
+        if (residual_on()) {
             v += f32(residual[o]);
         }
         v = activate(v, ACT);

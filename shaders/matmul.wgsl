@@ -27,8 +27,8 @@ struct Params {
     stride_a: u32,
     stride_b: u32,
     stride_c: u32,
-    // EPI_* bits (block_bias.wgsl): bias, a ReLU, and whether the residual joins before the
-    // activation (the residual itself, a binding, is HAS_RESIDUAL).
+    // EPI_* bits (block_bias.wgsl): bias, a ReLU, the residual (in a HAS_RESIDUAL variant) and
+    // whether it joins before the activation.
     epilogue: u32,
     _pad0: u32,
 }
@@ -80,7 +80,7 @@ fn main(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wg:
         // for l < BN·BK / THREADS, as straight-line calls (generated): lavapipe ends every loop of
         // a shader invocation after 65 535 iterations in all (its loop limiter), so loops nested
         // in the K loop silently cut long reductions short (docs/perf.md). The K loop is the only
-        // loop but for the residual variants' row loop of the stores (at most TM iterations).
+        // loop but for the row loop of the stores on CPU adapters (at most TM iterations).
         //!gen tile_loads
         workgroupBarrier();
 
@@ -91,9 +91,8 @@ fn main(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wg:
 
     let r0 = row0 + lid.y * TM;
     let c0 = col0 + lid.x * TN;
-    // store4(c_base, r0 + i, c0 + 4j, acc_i_j) for every block element (generated: straight-line,
-    // or a loop over the rows on CPU adapters when there is a residual, matmul.rs
-    // stores_in_row_loop).
+    // store4(c_base, r0 + i, c0 + 4j, acc_i_j) for every block element (generated: a loop over
+    // the rows on CPU adapters, else straight-line; matmul.rs stores_in_row_loop).
     //!gen acc_store
 }
 
@@ -173,15 +172,16 @@ fn store4(base: u32, r: u32, col: u32, x: vec4<f32>, b: vec4<f32>) {
     if (r < p.m && col < p.n) {
         let v0 = select(x, x + b, epi(EPI_BIAS));
         let o = (base + r * p.n + col) / 4u;
-        let before = HAS_RESIDUAL && epi(EPI_RESIDUAL_BEFORE_ACT);
+        let with_res = residual_on();
+        let before = with_res && epi(EPI_RESIDUAL_BEFORE_ACT);
         var res = vec4<f32>(0.0);
-        if (HAS_RESIDUAL) {
+        if (with_res) {
             res = vec4<f32>(residual[o]);
         }
         var v = select(v0, v0 + res, before);
         v = vec4<f32>(activate(v.x, ACT), activate(v.y, ACT), activate(v.z, ACT), activate(v.w, ACT));
         v = select(v, max(v, vec4<f32>(0.0)), epi(EPI_RELU));
-        v = select(v, v + res, HAS_RESIDUAL && !before);
+        v = select(v, v + res, with_res && !before);
         c[o] = vec4<C_T>(v);
     }
 }
@@ -191,15 +191,16 @@ fn store1(base: u32, r: u32, col: u32, x: f32, b: f32) {
     if (r < p.m && col < p.n) {
         let v0 = select(x, x + b, epi(EPI_BIAS));
         let o = base + r * p.n + col;
-        let before = HAS_RESIDUAL && epi(EPI_RESIDUAL_BEFORE_ACT);
+        let with_res = residual_on();
+        let before = with_res && epi(EPI_RESIDUAL_BEFORE_ACT);
         var res = 0.0;
-        if (HAS_RESIDUAL) {
+        if (with_res) {
             res = f32(residual[o]);
         }
         var v = select(v0, v0 + res, before);
         v = activate(v, ACT);
         v = select(v, max(v, 0.0), epi(EPI_RELU));
-        v = select(v, v + res, HAS_RESIDUAL && !before);
+        v = select(v, v + res, with_res && !before);
         c[o] = C_T(v);
     }
 }

@@ -1,7 +1,9 @@
 // Max-pool over an NHWC map: y[n, oy, ox, c] = max over the WIN x WIN window at
 // (oy * STRIDE - PAD, ox * STRIDE - PAD) of x[n, iy, ix, c]. Padding acts as -inf (out-of-range
 // taps are skipped, as in PyTorch). One invocation per output element, 1-D grid spread over x/y
-// (index = (wg.y * num_workgroups.x + wg.x) * WG + lid.x).
+// (index = (wg.y * num_workgroups.x + wg.x) * WG + lid.x). A 1 x 1 window without padding is the
+// strided subsample x[n, oy * STRIDE, ox * STRIDE, c], copied as it is (NaN and -0.0 too, which a
+// max with -inf need not keep): pool.rs `subsample`.
 //
 // Header constants: WIN, STRIDE, PAD, VEC4. Header alias X_T: the element type of input and output
 // (f32 or f16; the max is exact in either). VEC4 (C % 4 == 0): one invocation per output pixel and
@@ -48,6 +50,10 @@ fn main(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wg:
     let oy = t2 % p.ho;
     let img = t2 / p.ho;
     let base = img * p.h * p.w * p.c + c;
+    if (WIN == 1u && PAD == 0) {
+        y[idx] = x[base + (oy * STRIDE * p.w + ox * STRIDE) * p.c];
+        return;
+    }
     let iy0 = i32(oy * STRIDE) - PAD;
     let ix0 = i32(ox * STRIDE) - PAD;
     var m = V(bitcast<f32>(0xff800000u)); // -inf

@@ -18,7 +18,7 @@ use common::*;
 use ssr_gpu::device::AdapterClass;
 use ssr_gpu::kernels::conv2d::{self, conv2d_reference, Conv2dOptions, FeatureMap, Layout, RefConv};
 use ssr_gpu::kernels::matmul::{Activation, Tiles};
-use ssr_gpu::kernels::pool::{max_pool2d, max_pool_reference};
+use ssr_gpu::kernels::pool::{max_pool2d, max_pool_reference, subsample};
 use ssr_gpu::kernels::tiles::{ConvClass, CPU_WIDE_KXK_TILES, CPU_WIDE_TILES};
 use ssr_gpu::kernels::Graph;
 use ssr_gpu::tensor::DType;
@@ -520,4 +520,114 @@ fn residual_row_loop_stores_match_straight_line_stores_bit_for_bit() {
     assert_close("row-loop stores", &looped, &want, F32_OUTPUT_BOUND);
     let differ = looped.iter().zip(&straight).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
     assert_eq!(differ, 0, "{differ} of {} outputs differ between the row-loop and straight-line stores", looped.len());
+}
+
+/// A 1×1 window of the max-pool kernel is the strided subsample (`pool::subsample`): every kept
+/// value copied bit for bit, NaN (payload and sign), ±inf and −0.0 included, which a max with −∞
+/// need not keep. Odd sizes, C off the quads (scalar path) and on them (vec4), strides 2 and 3,
+/// f32 and f16, NaN-poisoned output; specials also off the grid, where they must not show.
+#[test]
+fn subsample_copies_every_bit() {
+    let gpu = gpu();
+    let specials = [f32::from_bits(0x7fc0_1234), f32::from_bits(0xffc0_0001), f32::INFINITY, f32::NEG_INFINITY, -0.0];
+    for (seed, n, h, w, c, s, dtype) in [
+        (730, 1, 13, 11, 70, 2, DType::F32),
+        (731, 3, 9, 6, 24, 2, DType::F32),
+        (732, 2, 10, 7, 5, 3, DType::F32),
+        (733, 2, 13, 11, 64, 2, DType::F16),
+        (734, 1, 7, 9, 6, 3, DType::F16),
+    ] {
+        let mut rng = Rng::new(seed);
+        let mut x = rng.vec(n * h * w * c, -1.0, 1.0);
+        let (ho, wo) = ((h - 1) / s + 1, (w - 1) / s + 1);
+        for (j, &v) in specials.iter().enumerate() {
+            let img = j % n;
+            let (oy, ox, ch) = ((j * 3) % ho, (j * 5 + 1) % wo, (j * 7) % c);
+            x[((img * h + oy * s) * w + ox * s) * c + ch] = v;
+            // Off the grid (rows oy·s ± 1 are never sampled): must not reach the output.
+            let off = if oy * s + 1 < h { oy * s + 1 } else { oy * s - 1 };
+            x[((img * h + off) * w + ox * s) * c + ch] = v;
+        }
+        let x = as_stored(&x, dtype);
+        let mut g = Graph::new(&gpu.ctx);
+        let tx = g.input("x", &[n * h * w, c], dtype);
+        let fm = FeatureMap::wrap(&g, tx, Layout::Nhwc, n, h, w, c).unwrap();
+        let y = subsample(&mut g, "y", fm, s).unwrap();
+        assert_eq!((y.n, y.h, y.w, y.c), (n, ho, wo, c));
+        g.mark_output(y.id).unwrap();
+        let (_, out) = run(g, &[("x", &x)]);
+        let mut want = Vec::with_capacity(n * ho * wo * c);
+        for img in 0..n {
+            for oy in 0..ho {
+                for ox in 0..wo {
+                    let at = ((img * h + oy * s) * w + ox * s) * c;
+                    want.extend_from_slice(&x[at..at + c]);
+                }
+            }
+        }
+        let got = &out.tensors["y"];
+        assert_eq!(got.len(), want.len());
+        let differ = got.iter().zip(&want).filter(|(a, b)| a.to_bits() != b.to_bits()).count();
+        assert_eq!(differ, 0, "subsample n{n} {h}x{w}x{c} /{s} {dtype:?}: {differ} values differ in their bits");
+        let kept = want.iter().filter(|v| !v.is_finite() || v.to_bits() == (-0.0f32).to_bits()).count();
+        assert_eq!(kept, specials.len(), "every special value on the grid is in the output once");
+    }
+}
+
+/// On CPU adapters a strided 1×1 conv (ResNet's downsample shortcut) runs as the subsample and the
+/// 1×1 GEMM (`conv2d::conv2d`), so a cold lavapipe compiles no conv variant for it; elsewhere it is
+/// the conv kernel. Both sum the same products in the same k order with the same epilogue, so with
+/// the same tiles they agree bit for bit: residual, ReLU and bias, C_in on and off the quads, M and
+/// C_out off the tile grid, f32 and f16 storage; and both match the reference.
+#[test]
+fn strided_1x1_conv_as_subsample_and_gemm_matches_the_conv_kernel_bit_for_bit() {
+    let gpu = gpu();
+    for (seed, n, h, w, cin, cout, ty) in
+        [(740, 1, 13, 11, 64, 70, ALL_F32), (741, 3, 9, 6, 37, 40, ALL_F32), (742, 2, 11, 9, 24, 36, ALL_F16)]
+    {
+        let (ho, wo) = ((h - 1) / 2 + 1, (w - 1) / 2 + 1);
+        let mut rng = Rng::new(seed);
+        let x = as_stored(&rng.vec(n * h * w * cin, -1.0, 1.0), ty.x);
+        let wt = as_stored(&rng.vec(cout * cin, -0.3, 0.3), ty.w);
+        let (b, r) = (rng.vec(cout, -0.5, 0.5), as_stored(&rng.vec(n * ho * wo * cout, -1.0, 1.0), ty.r));
+        let tiles = ConvClass::of(cout, 1, 1).default_tiles(AdapterClass::Gpu);
+        let run_as = |class: AdapterClass| {
+            let mut g = Graph::new(&gpu.ctx);
+            g.target_mut().class = class;
+            let tx = g.input("x", &FeatureMap::graph_shape(Layout::Nhwc, n, h, w, cin), ty.x);
+            let tw = g.input("w", &[cout, cin], ty.w);
+            let tb = g.input("b", &[cout], DType::F32);
+            let tr = g.input("r", &FeatureMap::graph_shape(Layout::Nhwc, n, ho, wo, cout), ty.r);
+            let fm = FeatureMap::wrap(&g, tx, Layout::Nhwc, n, h, w, cin).unwrap();
+            let mut opts = Conv2dOptions::square(1, 2, 0).act(Activation::Relu).out_dtype(ty.y);
+            opts.tiles = Some(tiles);
+            let y = conv2d::conv2d(&mut g, "y", fm, tw, Some(tb), Some(tr), opts).unwrap();
+            g.mark_output(y.id).unwrap();
+            let shaders: Vec<&str> = g.kernel_keys().map(|k| k.shader).collect();
+            let (_, out) = run(g, &[("x", &x), ("w", &wt), ("b", &b), ("r", &r)]);
+            (shaders, out.tensors["y"].clone())
+        };
+        let ((cpu_shaders, via_gemm), (gpu_shaders, via_conv)) = (run_as(AdapterClass::Cpu), run_as(AdapterClass::Gpu));
+        assert_eq!(cpu_shaders, ["max_pool", "matmul"], "CPU class: subsample, then the GEMM");
+        assert_eq!(gpu_shaders, ["conv2d"], "GPU class: the conv kernel");
+        let geo = RefConv {
+            n,
+            h,
+            w,
+            cin,
+            cout,
+            kh: 1,
+            kw: 1,
+            stride: 2,
+            pad: 0,
+            input: Layout::Nhwc,
+            output: Layout::Nhwc,
+            act: Activation::Relu,
+        };
+        let want = conv2d_reference(&x, &wt, Some(&b), Some(&r), geo);
+        let bound = if ty.y == DType::F16 { F16_OUTPUT_BOUND } else { F32_OUTPUT_BOUND };
+        assert_close("1×1/2 as subsample + GEMM", &via_gemm, &want, bound);
+        let differ = via_gemm.iter().zip(&via_conv).filter(|(a, b)| a.to_bits() != b.to_bits()).count();
+        assert_eq!(differ, 0, "seed {seed}: {differ} of {} outputs differ from the conv kernel's", via_gemm.len());
+    }
 }

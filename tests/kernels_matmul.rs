@@ -134,7 +134,7 @@ const CPU_TILES: Tiles = Tiles { bm: 128, bn: 128, bk: 8, tm: 16, tn: 16 };
 const GPU_TILES: Tiles = Tiles { bm: 128, bn: 128, bk: 8, tm: 8, tn: 8 };
 const SMALL_TILES: Tiles = Tiles { bm: 32, bn: 32, bk: 8, tm: 4, tn: 4 };
 /// `tuning::small_m_tiles` on CPU adapters: one row of 8 invocations (WG_Y = 1).
-const SMALL_M_TILES: Tiles = Tiles { bm: 16, bn: 128, bk: 8, tm: 16, tn: 16 };
+const SMALL_M_TILES: Tiles = Tiles { bm: 16, bn: 32, bk: 8, tm: 16, tn: 4 };
 /// `MatmulClass::default_tiles` of the narrow classes: N ≤ 64 (CPU, GPU) and the 192-column class
 /// (CPU: 12 columns per invocation, three vec4 accumulators per row).
 const CPU_NARROW_TILES: Tiles = Tiles { bm: 256, bn: 64, bk: 8, tm: 32, tn: 8 };
@@ -222,11 +222,13 @@ fn cpu_class_default_tiles() {
     }
 }
 
-/// The store phase of a variant with a residual is a loop over the block's rows on CPU adapters
+/// On CPU adapters the register-tiled variants store their block in a loop over its rows
 /// (`matmul::stores_in_row_loop`: it halves lavapipe's JIT time of a 32×32 block, docs/perf.md
-/// session 13) and straight-line code on GPUs. Both must store the same bits: the same residual
-/// GEMM (ReLU, bias, M and N off the tile grid) built for each class with the same tiles, and the
-/// generated code of each form.
+/// session 13) and read the residual behind a run-time switch, so a GEMM with and one without a
+/// residual are one pipeline (session 18); on GPUs the stores are straight-line code and a
+/// variant has the residual code only when it reads one. Both forms must store the same bits: the
+/// same GEMM (ReLU, bias, M and N off the tile grid) with and without a residual, built for each
+/// class with the same tiles, and the generated code of each form.
 #[test]
 fn residual_row_loop_stores_match_straight_line_stores_bit_for_bit() {
     assert!(matmul::stores_in_row_loop(AdapterClass::Cpu, true));
@@ -246,7 +248,7 @@ fn residual_row_loop_stores_match_straight_line_stores_bit_for_bit() {
     let (bias, res) = (rng.vec(n, -0.5, 0.5), rng.vec(m * n, -1.0, 1.0));
     // The GPU class's 8×8 blocks: seconds to JIT in either form (a 32×32 block: a minute).
     let tiles = MatmulClass::of(n, k).default_tiles(AdapterClass::Gpu);
-    let run_as = |class: AdapterClass| {
+    let run_as = |class: AdapterClass, with_res: bool| {
         let mut g = Graph::new(&gpu.ctx);
         g.target_mut().class = class;
         let ta = g.input("a", &[m, k], DType::F32);
@@ -254,16 +256,36 @@ fn residual_row_loop_stores_match_straight_line_stores_bit_for_bit() {
         let tbias = g.input("bias", &[n], DType::F32);
         let tres = g.input("res", &[m, n], DType::F32);
         let opts = MatmulOptions { act: Activation::Relu, tiles: Some(tiles), ..Default::default() };
-        let c = matmul::matmul(&mut g, "c", ta, tb, Some(tbias), Some(tres), opts).unwrap();
+        let c = matmul::matmul(&mut g, "c", ta, tb, Some(tbias), with_res.then_some(tres), opts).unwrap();
         g.mark_output(c).unwrap();
+        let key = g.kernel_keys().next().unwrap().clone();
         let (_, out) = run(g, &[("a", &a), ("b", &b), ("bias", &bias), ("res", &res)]);
-        out.tensors["c"].clone()
+        (key, out.tensors["c"].clone())
     };
-    let (looped, straight) = (run_as(AdapterClass::Cpu), run_as(AdapterClass::Gpu));
-    let want = matmul_reference(&a, &b, Some(&bias), Some(&res), 1, m, n, k, BLayout::NK, Activation::Relu);
-    assert_close("row-loop stores", &looped, &want, F32_OUTPUT_BOUND);
-    let differ = looped.iter().zip(&straight).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
-    assert_eq!(differ, 0, "{differ} of {} outputs differ between the row-loop and straight-line stores", m * n);
+    for with_res in [true, false] {
+        let ((cpu_key, looped), (gpu_key, straight)) =
+            (run_as(AdapterClass::Cpu, with_res), run_as(AdapterClass::Gpu, with_res));
+        assert!(cpu_key.label().contains("HAS_RESIDUAL=1"), "{}", cpu_key.label());
+        assert_eq!(gpu_key.label().contains("HAS_RESIDUAL=1"), with_res, "{}", gpu_key.label());
+        let want = matmul_reference(
+            &a,
+            &b,
+            Some(&bias),
+            with_res.then_some(&res[..]),
+            1,
+            m,
+            n,
+            k,
+            BLayout::NK,
+            Activation::Relu,
+        );
+        assert_close(&format!("row-loop stores, residual {with_res}"), &looped, &want, F32_OUTPUT_BOUND);
+        let differ = looped.iter().zip(&straight).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
+        assert_eq!(differ, 0, "residual {with_res}: {differ} of {} outputs differ between the two store forms", m * n);
+    }
+    // One CPU pipeline for both GEMMs, two on the GPU class.
+    assert_eq!(run_as(AdapterClass::Cpu, true).0, run_as(AdapterClass::Cpu, false).0);
+    assert_ne!(run_as(AdapterClass::Gpu, true).0, run_as(AdapterClass::Gpu, false).0);
 }
 
 #[test]

@@ -10,12 +10,14 @@
 //! ([`relayout_oihw_to_ohwi`]). The kernel can also read an NCHW input (the camera images as
 //! delivered, so the stem needs no permute) and write an NCHW output (the FPN's img_feats).
 
+use crate::device::AdapterClass;
 use crate::error::{Error, Result};
 use crate::graph::{params, Access, Binding, Dispatch, TensorId};
 use crate::kernels::matmul::{
-    conv1x1_into, epilogue_bits, quad_loads_fit, register_tile_code, stores_in_row_loop, tile_load_calls, Activation,
-    Tiles,
+    conv1x1_into, epilogue_bits, quad_loads_fit, register_tile_code, residual_variant, stores_in_row_loop,
+    tile_load_calls, Activation, Tiles,
 };
+use crate::kernels::pool::subsample;
 use crate::kernels::registry::{Define, KernelKey};
 use crate::kernels::tiles::uniform_rows;
 use crate::kernels::winograd;
@@ -121,11 +123,18 @@ pub fn conv2d(
 
     // A 1×1 stride-1 conv from and to NHWC is a plain GEMM of the map [M, C_in] with the weight
     // [C_out, C_in]: the matmul kernel runs it without the im2col address arithmetic (~20 % less
-    // CPU on lavapipe at layer1's 256→64, docs/perf.md), with the conv epilogue.
-    let plain_gemm = opts.kh == 1 && opts.kw == 1 && opts.stride == 1 && opts.pad == 0;
-    if plain_gemm && x.layout == Layout::Nhwc && opts.output == Layout::Nhwc && k <= opts.max_k_per_dispatch {
+    // CPU on lavapipe at layer1's 256→64, docs/perf.md), with the conv epilogue. On CPU adapters a
+    // strided 1×1 conv (ResNet's downsample shortcuts) is that GEMM of the subsampled map: the
+    // GEMM's 32×32 variant is compiled anyway, and a conv variant of its own would cost lavapipe
+    // as many seconds of JIT again at a cold start, for a copy of a quarter of the map
+    // (docs/perf.md, session 18).
+    let one_by_one = opts.kh == 1 && opts.kw == 1 && opts.pad == 0;
+    let strided_gemm = one_by_one && opts.stride > 1 && g.target().class == AdapterClass::Cpu;
+    let gemm = (one_by_one && opts.stride == 1) || strided_gemm;
+    if gemm && x.layout == Layout::Nhwc && opts.output == Layout::Nhwc && k <= opts.max_k_per_dispatch {
+        let a = if strided_gemm { subsample(g, &format!("{label} (subsample)"), x, opts.stride)?.id } else { x.id };
         let y = g.tensor(label, &out_shape, opts.out_dtype);
-        conv1x1_into(g, label, x.id, w, bias, residual, y, opts.act, tiles)?;
+        conv1x1_into(g, label, a, w, bias, residual, y, opts.act, tiles)?;
         return Ok(FeatureMap { id: y, n: x.n, h: ho, w: wo, c: cout, layout: opts.output });
     }
 
@@ -145,13 +154,13 @@ pub fn conv2d(
         let last = i + 1 == ranges.len();
         // Partial sums of a K split stay f32 whatever the output type.
         let out = if last { y } else { g.tensor(&format!("{label} (K {kb}..{ke})"), &out_shape, DType::F32) };
-        let res_dtype = prev.map_or(DType::F32, |r| g.dtype(r));
+        let (residual_code, res_dtype) = residual_variant(g.target().class, prev.map(|r| g.dtype(r)), g.dtype(out));
         let (row_decl, a_load) = im2col_code(&tiles, vec4_a);
         let (acc_decl, acc_step, acc_store) = register_tile_code(
             &tiles,
             uniform_rows(g.target().cpu_subgroup_size, &tiles),
             "",
-            stores_in_row_loop(g.target().class, prev.is_some()),
+            stores_in_row_loop(g.target().class, residual_code),
         );
         let (epilogue, act_code) =
             epilogue_bits(if last { opts.act } else { Activation::None }, last && bias.is_some(), prev.is_some(), true);
@@ -167,7 +176,7 @@ pub fn conv2d(
             Define::Bool("VEC4_A", vec4_a),
             Define::Bool("VEC4_B", vec4_b),
             Define::U32("ACT", act_code),
-            Define::Bool("HAS_RESIDUAL", prev.is_some()),
+            Define::Bool("HAS_RESIDUAL", residual_code),
             Define::Type("X_T", g.dtype(x.id)),
             Define::Type("W_T", g.dtype(w)),
             Define::Type("R_T", res_dtype),

@@ -24,20 +24,37 @@ struct MatmulParams {
 }
 
 /// `Params.epilogue` of the register-tiled kernels (matmul, conv2d; the EPI_* constants of
-/// shaders/block_bias.wgsl): bias, a ReLU, and the residual joining before the activation.
-/// Uniform switches rather than variant constants, so that one pipeline per tile shape (and
-/// residual or not) serves all of them: each variant of the big CPU tiles is seconds of LLVM JIT
-/// on a cold lavapipe (docs/perf.md, session 11). Returns the bits and the variant's `ACT`
+/// shaders/block_bias.wgsl): bias, a ReLU, the residual, and the residual joining before the
+/// activation. Uniform switches rather than variant constants, so that one pipeline per tile
+/// shape serves all of them: each variant of the big CPU tiles is seconds of LLVM JIT on a cold
+/// lavapipe (docs/perf.md, sessions 11 and 18). Returns the bits and the variant's `ACT`
 /// (identity for a ReLU, which the bit applies).
 pub(crate) fn epilogue_bits(act: Activation, bias: bool, residual: bool, residual_before_act: bool) -> (u32, u32) {
     const EPI_RELU: u32 = 1;
     const EPI_RESIDUAL_BEFORE_ACT: u32 = 2;
     const EPI_BIAS: u32 = 4;
+    const EPI_RESIDUAL: u32 = 8;
     let relu = act == Activation::Relu;
     let bits = if relu { EPI_RELU } else { 0 }
         | if residual && residual_before_act { EPI_RESIDUAL_BEFORE_ACT } else { 0 }
-        | if bias { EPI_BIAS } else { 0 };
+        | if bias { EPI_BIAS } else { 0 }
+        | if residual { EPI_RESIDUAL } else { 0 };
     (bits, if relu { Activation::None.code() } else { act.code() })
+}
+
+/// The residual part of a register-tiled variant (matmul, conv2d): its `HAS_RESIDUAL` (the
+/// variant has the code to read a residual) and `R_T`, for a dispatch with a residual of element
+/// type `residual` (or none) writing `out`. On CPU adapters every variant has the code, behind the
+/// `EPI_RESIDUAL` switch, so that a tile shape used with and without a residual is one pipeline
+/// (each 32×32 one is seconds of lavapipe JIT; its stores are a row loop there, where the switch
+/// is one branch per column quad: [`stores_in_row_loop`]). Without a residual, `R_T` is then the
+/// output's type (a residual has its type), so the f16 engine's variants merge too. Elsewhere a
+/// variant has the residual code only when it reads one.
+pub(crate) fn residual_variant(class: AdapterClass, residual: Option<DType>, out: DType) -> (bool, DType) {
+    match class {
+        AdapterClass::Cpu => (true, residual.unwrap_or(out)),
+        AdapterClass::Gpu => (residual.is_some(), residual.unwrap_or(DType::F32)),
+    }
 }
 
 /// Activation applied in a kernel epilogue (`shaders/activation.wgsl`).
@@ -320,6 +337,7 @@ fn matmul_into(
     tiles.validate()?;
     let (epilogue_bits, act_code) =
         epilogue_bits(opts.act, bias.is_some(), residual.is_some(), epilogue == Epilogue::ResidualBeforeAct);
+    let (residual_code, residual_dtype) = residual_variant(g.target().class, residual.map(|r| g.dtype(r)), g.dtype(c));
     let mut defines = tiles.defines();
     // vec4 tile loads along k: K % 4 == 0 keeps every quad (and every batch base) 4-aligned, and
     // the quads of a tile must share out evenly among the invocations.
@@ -330,11 +348,11 @@ fn matmul_into(
         Define::Bool("VEC4_B", vec4_b),
         Define::Bool("B_TRANSPOSED", opts.b_layout == BLayout::NK),
         Define::U32("ACT", act_code),
-        Define::Bool("HAS_RESIDUAL", residual.is_some()),
+        Define::Bool("HAS_RESIDUAL", residual_code),
         Define::Bool("VEC4_OUT", n % 4 == 0),
         Define::Type("A_T", g.dtype(a)),
         Define::Type("B_T", g.dtype(b)),
-        Define::Type("R_T", residual.map_or(DType::F32, |r| g.dtype(r))),
+        Define::Type("R_T", residual_dtype),
         Define::Type("C_T", g.dtype(c)),
     ]);
     let key = KernelKey::new("matmul", "main", defines);
@@ -342,7 +360,7 @@ fn matmul_into(
         &tiles,
         uniform_rows(g.target().cpu_subgroup_size, &tiles),
         "c_base, ",
-        stores_in_row_loop(g.target().class, residual.is_some()),
+        stores_in_row_loop(g.target().class, residual_code),
     );
     let loads = tile_load_calls(&tiles, tiles.bm, vec4_a, "load_a_elem", "row0, k0, a_base")
         + &tile_load_calls(&tiles, tiles.bn, vec4_b, "load_b_elem", "col0, k0, b_base");
@@ -417,16 +435,17 @@ pub fn register_tile_code(t: &Tiles, uniform_rows: bool, store_args: &str, row_l
 }
 
 /// Whether a register-tiled kernel stores its block in a loop over rows
-/// ([`register_tile_code`]): on CPU adapters, for the variants with a residual. lavapipe turns
-/// every buffer access with per-lane addresses into a loop over the SIMD lanes, and LLVM's time
-/// for a 32×32 block grows with those loops while its accumulators are live: the residual's loads
-/// double the straight-line store phase, which then costs more to JIT than the FMA block. In a
-/// loop the stores and loads are emitted once per column quad (docs/perf.md, session 13). Without
-/// a residual the loop gains nothing (its per-column arrays cost as much to compile as the stores
-/// they replace), and on GPUs a dynamically indexed array would live in slow local memory. The
-/// loop adds at most TM iterations to lavapipe's loop limiter (65 535 in all per invocation).
-pub fn stores_in_row_loop(class: AdapterClass, has_residual: bool) -> bool {
-    class == AdapterClass::Cpu && has_residual
+/// ([`register_tile_code`]): on CPU adapters, for the variants with the residual code (there:
+/// all, [`residual_variant`]). lavapipe turns every buffer access with per-lane addresses into a
+/// loop over the SIMD lanes, and LLVM's time for a 32×32 block grows with those loops while its
+/// accumulators are live: the residual's loads double the straight-line store phase, which then
+/// costs more to JIT than the FMA block. In a loop the stores and loads are emitted once per column
+/// quad (docs/perf.md, session 13). Without residual code the loop gains nothing (its per-column
+/// arrays cost as much to compile as the stores they replace), and on GPUs a dynamically indexed
+/// array would live in slow local memory. The loop adds at most TM iterations to lavapipe's loop
+/// limiter (65 535 in all per invocation).
+pub fn stores_in_row_loop(class: AdapterClass, has_residual_code: bool) -> bool {
+    class == AdapterClass::Cpu && has_residual_code
 }
 
 /// The loads of one K step into a tile of `extent` rows (BM for A, BN for B) as straight-line calls

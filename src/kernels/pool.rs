@@ -2,7 +2,7 @@
 
 use crate::error::{Error, Result};
 use crate::graph::{params, Access, Binding, Dispatch};
-use crate::kernels::conv2d::{out_size, FeatureMap, Layout};
+use crate::kernels::conv::{out_size, FeatureMap, Layout};
 use crate::kernels::registry::{Define, KernelKey};
 use crate::kernels::Graph;
 
@@ -77,6 +77,13 @@ pub fn max_pool2d(
     let bytes = (dtype.size() * (x.numel() + total)) as u64;
     g.dispatch(label, Dispatch { key, params, bindings, workgroups, flops, bytes })?;
     Ok(FeatureMap { id: y, n: x.n, h: ho, w: wo, c: x.c, layout: Layout::Nhwc })
+}
+
+/// The strided subsample `y[n, oy, ox, c] = x[n, oy·stride, ox·stride, c]` of an NHWC map, copied
+/// bit for bit (NaN and −0.0 included): the max-pool kernel with a 1×1 window. On CPU adapters a
+/// 1×1 convolution of stride > 1 runs as this and a GEMM (`conv2d::conv2d`).
+pub fn subsample(g: &mut Graph, label: &str, x: FeatureMap, stride: usize) -> Result<FeatureMap> {
+    max_pool2d(g, label, x, 1, stride, 0)
 }
 
 /// CPU reference of [`max_pool2d`] on an NHWC map `[n, h, w, c]`.

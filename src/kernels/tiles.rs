@@ -201,11 +201,13 @@ pub const SMALL_M: usize = 16;
 
 /// Tiles for a GEMM of at most [`SMALL_M`] rows on a CPU adapter, ahead of the class table: the
 /// planning head's token matmuls (M = 16 scene tokens: T = A·X with K = 10 000, the decoders'
-/// projections). One row of 8 invocations covers all rows, so no part of the tile idles and the
-/// A-row reads are uniform (docs/perf.md). Not tuned (the class table is keyed by N and K); None
+/// projections) and the CAN-bus MLP (M = 1). One row of 8 invocations covers all rows, so no part
+/// of the tile idles and the A-row reads are uniform (docs/perf.md). Blocks of 16×4: these GEMMs
+/// are milliseconds of a frame, and a 16×16 block took lavapipe seconds of JIT per variant at a
+/// cold start (docs/perf.md, session 18). Not tuned (the class table is keyed by N and K); None
 /// elsewhere.
 pub fn small_m_tiles(class: AdapterClass, m: usize) -> Option<Tiles> {
-    (class == AdapterClass::Cpu && m <= SMALL_M).then_some(t(16, 128, 16, 16))
+    (class == AdapterClass::Cpu && m <= SMALL_M).then_some(t(16, 32, 16, 4))
 }
 
 /// Whether a register-tiled kernel (matmul, conv2d) with these tiles may treat its A-tile row
