@@ -15,7 +15,14 @@ for a in "$@"; do
         *) echo "test.sh: unknown option $a (use --full)" >&2; exit 2 ;;
     esac
 done
+# System packages first; then the release build (the engine's dependencies: most of the compiling)
+# runs while setup.sh --python downloads the Python wheels, and the wheel's build that follows waits
+# for it and reuses what it compiled.
+bash scripts/setup.sh
+cargo build --release --locked &
+release_build=$!
 bash scripts/setup.sh --python
+wait "$release_build"
 # The Python tools and every test that calls Python use the virtual environment setup.sh made.
 export PYTHON="$(pwd)/.venv/bin/python"
 if [ -z "${XDG_RUNTIME_DIR:-}" ] || [ ! -d "${XDG_RUNTIME_DIR}" ]; then
@@ -29,7 +36,6 @@ export SSR_GPU_CACHE_DIR="${SSR_GPU_CACHE_DIR:-$(mktemp -d)}"
 # tests compare with them bit for bit. Fresh per run, so a reused run is always of this tree.
 export SSR_GPU_SUITE_DIR="$(mktemp -d)"
 export SSR_GPU_REQUIRE_BACKEND="${SSR_GPU_REQUIRE_BACKEND:-Vulkan}"
-cargo build --release --locked
 ./target/release/ssr-gpu info
 # The C++ embedding example against the release libssr_gpu.so and libssr_gpu.a, as README builds it
 # (tests/capi.rs builds it again against the test build's library and runs it on frames).
