@@ -11,8 +11,8 @@
 // The residual is both: HAS_RESIDUAL (a constant) says whether the variant has the code to read
 // one, and EPI_RESIDUAL whether this dispatch adds it. On CPU adapters every register-tiled
 // variant has the code and stores its block in a loop over rows, where the switch costs one
-// branch per column quad, so the GPU-free cold start compiles one pipeline per tile shape instead
-// of two (matmul.rs `residual_switch`). Elsewhere the stores are straight-line code, where the
+// branch per column quad, so a cold start on lavapipe compiles one pipeline per tile shape
+// instead of two (matmul.rs `residual_variant`). Elsewhere the stores are straight-line code, where the
 // switch in every unrolled store made lavapipe's JIT 2.7x slower (the 32x32 register tile), so
 // there a variant without a residual has none of its code.
 const EPI_RELU: u32 = 1u; // max(v, 0) after ACT
