@@ -12,9 +12,9 @@
 // one, and EPI_RESIDUAL whether this dispatch adds it. On CPU adapters every register-tiled
 // variant has the code and stores its block in a loop over rows, where the switch costs one
 // branch per column quad, so a cold start on lavapipe compiles one pipeline per tile shape
-// instead of two (matmul.rs `residual_variant`). Elsewhere the stores are straight-line code, where the
-// switch in every unrolled store made lavapipe's JIT 2.7x slower (the 32x32 register tile), so
-// there a variant without a residual has none of its code.
+// instead of two (matmul.rs `residual_variant`). Elsewhere the stores are straight-line code,
+// where the switch in every unrolled store made lavapipe's JIT 2.7x slower (the 32x32 register
+// tile), so there a variant without a residual has none of its code.
 const EPI_RELU: u32 = 1u; // max(v, 0) after ACT
 const EPI_RESIDUAL_BEFORE_ACT: u32 = 2u; // the residual joins before the activation, not after
 const EPI_BIAS: u32 = 4u;
