@@ -262,11 +262,13 @@ fn residual_row_loop_stores_match_straight_line_stores_bit_for_bit() {
         let (_, out) = run(g, &[("a", &a), ("b", &b), ("bias", &bias), ("res", &res)]);
         (key, out.tensors["c"].clone())
     };
+    let mut keys = Vec::new();
     for with_res in [true, false] {
         let ((cpu_key, looped), (gpu_key, straight)) =
             (run_as(AdapterClass::Cpu, with_res), run_as(AdapterClass::Gpu, with_res));
         assert!(cpu_key.label().contains("HAS_RESIDUAL=1"), "{}", cpu_key.label());
         assert_eq!(gpu_key.label().contains("HAS_RESIDUAL=1"), with_res, "{}", gpu_key.label());
+        keys.push((cpu_key, gpu_key));
         let want = matmul_reference(
             &a,
             &b,
@@ -284,8 +286,9 @@ fn residual_row_loop_stores_match_straight_line_stores_bit_for_bit() {
         assert_eq!(differ, 0, "residual {with_res}: {differ} of {} outputs differ between the two store forms", m * n);
     }
     // One CPU pipeline for both GEMMs, two on the GPU class.
-    assert_eq!(run_as(AdapterClass::Cpu, true).0, run_as(AdapterClass::Cpu, false).0);
-    assert_ne!(run_as(AdapterClass::Gpu, true).0, run_as(AdapterClass::Gpu, false).0);
+    let [(cpu_res, gpu_res), (cpu_none, gpu_none)] = &keys[..] else { unreachable!() };
+    assert_eq!(cpu_res, cpu_none);
+    assert_ne!(gpu_res, gpu_none);
 }
 
 #[test]
