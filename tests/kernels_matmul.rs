@@ -133,7 +133,8 @@ fn check_typed(
 const CPU_TILES: Tiles = Tiles { bm: 128, bn: 128, bk: 8, tm: 16, tn: 16 };
 const GPU_TILES: Tiles = Tiles { bm: 128, bn: 128, bk: 8, tm: 8, tn: 8 };
 const SMALL_TILES: Tiles = Tiles { bm: 32, bn: 32, bk: 8, tm: 4, tn: 4 };
-/// `tuning::small_m_tiles` on CPU adapters: one row of 8 invocations (WG_Y = 1).
+/// `tuning::small_m_tiles` on CPU adapters: one row of 8 invocations (WG_Y = 1), scalar loads and
+/// stores there.
 const SMALL_M_TILES: Tiles = Tiles { bm: 16, bn: 32, bk: 8, tm: 16, tn: 4 };
 /// `MatmulClass::default_tiles` of the narrow classes: N ≤ 64 (CPU, GPU) and the 192-column class
 /// (CPU: 12 columns per invocation, three vec4 accumulators per row).
@@ -192,8 +193,9 @@ fn every_tile_configuration() {
 /// main layers: B as [N, K] (the linears' weights), K and N multiples of 4 (vec4
 /// loads and stores, as at the model's widths), M and N off the tile grid. The wide classes (32×32
 /// blocks) without and with a residual, also with f16 weights (the f16 engine's encoder linears)
-/// and with GELU (an activation that is a variant constant); the narrow class (32×8), the
-/// 192-column class (16×12) and the small-M tile (M ≤ 16: the planning head's token matmuls).
+/// and with GELU (a run-time switch on CPU adapters); the narrow class (32×8), the 192-column
+/// class (16×12) and the small-M tile (M ≤ 32: the planning head's token matmuls, scalar loads
+/// and stores: `small_m_gemms_share_one_pipeline_per_b_layout`).
 #[test]
 fn cpu_class_default_tiles() {
     let cpu = TileTable::defaults(AdapterClass::Cpu);
@@ -201,6 +203,7 @@ fn cpu_class_default_tiles() {
     assert_eq!(tiles(150, 260, 68), CPU_WIDE_TILES);
     assert_eq!(tiles(301, 60, 68), CPU_NARROW_TILES);
     assert_eq!(tiles(263, 192, 68), CPU_192_TILES);
+    assert_eq!(tiles(18, 2, 256), SMALL_M_TILES);
     assert_eq!(tiles(16, 260, 300), SMALL_M_TILES);
     let nk = BLayout::NK;
     let mut seed = 700;
@@ -224,11 +227,12 @@ fn cpu_class_default_tiles() {
 
 /// On CPU adapters the register-tiled variants store their block in a loop over its rows
 /// (`matmul::stores_in_row_loop`: it halves lavapipe's JIT time of a 32×32 block, docs/perf.md
-/// session 13) and read the residual behind a run-time switch, so a GEMM with and one without a
-/// residual are one pipeline (session 18); on GPUs the stores are straight-line code and a
-/// variant has the residual code only when it reads one. Both forms must store the same bits: the
-/// same GEMM (ReLU, bias, M and N off the tile grid) with and without a residual, built for each
-/// class with the same tiles, and the generated code of each form.
+/// session 13) and read the residual and apply GELU behind run-time switches, so GEMMs with and
+/// without a residual, with a ReLU or GELU, are one pipeline (sessions 18 and 19); on GPUs the
+/// stores are straight-line code, a variant has the residual code only when it reads one, and
+/// GELU is the constant ACT. Both forms must store the same bits: the same GEMM (bias, M and N
+/// off the tile grid) with and without a residual, with a ReLU and with GELU, built for each class
+/// with the same tiles, and the generated code of each form.
 #[test]
 fn residual_row_loop_stores_match_straight_line_stores_bit_for_bit() {
     assert!(matmul::stores_in_row_loop(AdapterClass::Cpu, true));
@@ -248,14 +252,14 @@ fn residual_row_loop_stores_match_straight_line_stores_bit_for_bit() {
     let (bias, res) = (rng.vec(n, -0.5, 0.5), rng.vec(m * n, -1.0, 1.0));
     // The GPU class's 8×8 blocks: seconds to JIT in either form (a 32×32 block: a minute).
     let tiles = MatmulClass::of(n, k).default_tiles(AdapterClass::Gpu);
-    let run_as = |class: AdapterClass, with_res: bool| {
+    let run_as = |class: AdapterClass, with_res: bool, act: Activation| {
         let mut g = Graph::new(&gpu.ctx);
         g.target_mut().class = class;
         let ta = g.input("a", &[m, k], DType::F32);
         let tb = g.input("b", &[n, k], DType::F32);
         let tbias = g.input("bias", &[n], DType::F32);
         let tres = g.input("res", &[m, n], DType::F32);
-        let opts = MatmulOptions { act: Activation::Relu, tiles: Some(tiles), ..Default::default() };
+        let opts = MatmulOptions { act, tiles: Some(tiles), ..Default::default() };
         let c = matmul::matmul(&mut g, "c", ta, tb, Some(tbias), with_res.then_some(tres), opts).unwrap();
         g.mark_output(c).unwrap();
         let key = g.kernel_keys().next().unwrap().clone();
@@ -263,32 +267,81 @@ fn residual_row_loop_stores_match_straight_line_stores_bit_for_bit() {
         (key, out.tensors["c"].clone())
     };
     let mut keys = Vec::new();
-    for with_res in [true, false] {
+    for (with_res, act) in [(true, Activation::Relu), (false, Activation::Relu), (true, Activation::Gelu)] {
         let ((cpu_key, looped), (gpu_key, straight)) =
-            (run_as(AdapterClass::Cpu, with_res), run_as(AdapterClass::Gpu, with_res));
+            (run_as(AdapterClass::Cpu, with_res, act), run_as(AdapterClass::Gpu, with_res, act));
         assert!(cpu_key.label().contains("HAS_RESIDUAL=1"), "{}", cpu_key.label());
         assert_eq!(gpu_key.label().contains("HAS_RESIDUAL=1"), with_res, "{}", gpu_key.label());
         keys.push((cpu_key, gpu_key));
-        let want = matmul_reference(
-            &a,
-            &b,
-            Some(&bias),
-            with_res.then_some(&res[..]),
-            1,
-            m,
-            n,
-            k,
-            BLayout::NK,
-            Activation::Relu,
-        );
-        assert_close(&format!("row-loop stores, residual {with_res}"), &looped, &want, F32_OUTPUT_BOUND);
+        let want = matmul_reference(&a, &b, Some(&bias), with_res.then_some(&res[..]), 1, m, n, k, BLayout::NK, act);
+        let what = format!("row-loop stores, residual {with_res}, {act:?}");
+        assert_close(&what, &looped, &want, F32_OUTPUT_BOUND);
         let differ = looped.iter().zip(&straight).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
-        assert_eq!(differ, 0, "residual {with_res}: {differ} of {} outputs differ between the two store forms", m * n);
+        assert_eq!(differ, 0, "{what}: {differ} of {} outputs differ between the two store forms", m * n);
     }
-    // One CPU pipeline for both GEMMs, two on the GPU class.
-    let [(cpu_res, gpu_res), (cpu_none, gpu_none)] = &keys[..] else { unreachable!() };
+    // One CPU pipeline for all three GEMMs, three on the GPU class.
+    let [(cpu_res, gpu_res), (cpu_none, gpu_none), (cpu_gelu, gpu_gelu)] = &keys[..] else { unreachable!() };
     assert_eq!(cpu_res, cpu_none);
+    assert_eq!(cpu_res, cpu_gelu);
+    assert!(cpu_gelu.label().contains("ACT=0") && cpu_gelu.label().contains("GELU_SWITCH=1"), "{}", cpu_gelu.label());
     assert_ne!(gpu_res, gpu_none);
+    assert_ne!(gpu_res, gpu_gelu);
+    assert!(gpu_gelu.label().contains("ACT=2") && gpu_gelu.label().contains("GELU_SWITCH=0"), "{}", gpu_gelu.label());
+}
+
+/// On CPU adapters the GEMMs of at most `SMALL_M` rows (the planning head's, the CAN-bus MLP's)
+/// run the small-M tiles with scalar loads and stores whatever K % 4 and N % 4, so those of one B
+/// layout are one pipeline (docs/perf.md, session 19): each against the reference, at the model's
+/// shapes (the CAN-bus MLP's K = 18, the token projections, the way-point output's N = 2) and
+/// awkward ones.
+#[test]
+fn small_m_gemms_share_one_pipeline_per_b_layout() {
+    let gpu = gpu();
+    let mut keys = Vec::new();
+    let cases = [
+        (1, 256, 18, BLayout::NK, Activation::Relu, false),
+        (16, 256, 256, BLayout::NK, Activation::None, true),
+        (18, 2, 256, BLayout::NK, Activation::None, false),
+        (32, 13, 5, BLayout::NK, Activation::Gelu, true),
+        (16, 256, 300, BLayout::KN, Activation::None, false),
+        (7, 9, 33, BLayout::KN, Activation::Sigmoid, true),
+    ];
+    for (seed, (m, n, k, layout, act, res)) in cases.into_iter().enumerate() {
+        let mut rng = Rng::new(900 + seed as u64);
+        let a = rng.vec(m * k, -1.0, 1.0);
+        let b = rng.vec(n * k, -1.0, 1.0);
+        let (bias, resv) = (rng.vec(n, -0.5, 0.5), rng.vec(m * n, -1.0, 1.0));
+        let mut g = Graph::new(&gpu.ctx);
+        g.target_mut().class = AdapterClass::Cpu;
+        let ta = g.input("a", &[m, k], DType::F32);
+        let b_shape = if layout == BLayout::NK { [n, k] } else { [k, n] };
+        let tb = g.input("b", &b_shape, DType::F32);
+        let tbias = g.input("bias", &[n], DType::F32);
+        let tres = res.then(|| g.input("res", &[m, n], DType::F32));
+        let opts = MatmulOptions { b_layout: layout, act, ..Default::default() };
+        let c = matmul::matmul(&mut g, "c", ta, tb, Some(tbias), tres, opts).unwrap();
+        g.mark_output(c).unwrap();
+        let key = g.kernel_keys().next().unwrap().clone();
+        let what = format!("small-M {m}x{n}x{k} {layout:?} {act:?} residual {res}: {}", key.label());
+        assert!(key.label().contains("BM=16,BN=32,TM=16,TN=4"), "{what}");
+        assert!(key.label().contains("VEC4_A=0,VEC4_B=0,VEC4_OUT=0"), "{what}");
+        let mut inputs: Vec<(&str, &[f32])> = vec![("a", &a), ("b", &b), ("bias", &bias)];
+        if res {
+            inputs.push(("res", &resv));
+        }
+        let (_, out) = run(g, &inputs);
+        let want = matmul_reference(&a, &b, Some(&bias), res.then_some(&resv[..]), 1, m, n, k, layout, act);
+        assert_close(&what, &out.tensors["c"], &want, F32_OUTPUT_BOUND);
+        keys.push((layout, act, key));
+    }
+    // ReLU and GELU are switches; sigmoid is still a variant constant.
+    let same_variant = |l: BLayout| {
+        let mut ks = keys.iter().filter(|(kl, act, _)| *kl == l && *act != Activation::Sigmoid).map(|(_, _, k)| k);
+        let first = ks.next().unwrap();
+        ks.all(|k| k == first)
+    };
+    assert!(same_variant(BLayout::NK) && same_variant(BLayout::KN));
+    assert_ne!(keys[0].2, keys[4].2);
 }
 
 #[test]

@@ -67,13 +67,15 @@ fn default_table_is_the_hand_picked_tiles() {
     assert_eq!(*Graph::new(&gpu.ctx).target().tiles, TileTable::defaults(gpu.ctx.class));
 }
 
-/// GEMMs of at most 16 rows (the head's token matmuls) get one-row tiles on CPU adapters only.
+/// GEMMs of at most `SMALL_M` = 32 rows (the head's token matmuls, its way-point output of 18 rows)
+/// get 16-row tiles on CPU adapters only.
 #[test]
 fn small_m_rule_is_cpu_only() {
     use ssr_gpu::kernels::tiles::{small_m_tiles, SMALL_M};
     let t = small_m_tiles(AdapterClass::Cpu, 16).expect("CPU, M = 16");
     assert_eq!((t.bm, t.tm), (16, 16), "one row of invocations covers all 16 rows");
     assert_eq!(small_m_tiles(AdapterClass::Cpu, 1), Some(t));
+    assert_eq!((SMALL_M, small_m_tiles(AdapterClass::Cpu, 18)), (32, Some(t)));
     assert_eq!(small_m_tiles(AdapterClass::Cpu, SMALL_M + 1), None);
     assert_eq!(small_m_tiles(AdapterClass::Gpu, 16), None);
 }
@@ -98,14 +100,15 @@ fn shape_classes_separate_the_model_shapes() {
 }
 
 /// Matmuls of each class through a graph with `odd_table`: NaN-poisoned outputs, sizes off the
-/// tile grid, against the CPU reference; the pipelines compiled carry the table's tiles.
+/// tile grid, against the CPU reference; the pipelines they run carry the table's tiles.
 #[test]
 fn graph_with_non_default_table_matches_reference() {
     let gpu = gpu();
     let registry = KernelRegistry::new(&gpu.ctx);
     let table = Arc::new(odd_table());
     let mut rng = Rng::new(11);
-    for (m, n, k) in [(77, 45, 130), (33, 200, 100), (19, 129, 300), (70, 300, 37)] {
+    // (M above `SMALL_M`: a GEMM of fewer rows takes the small-M tiles on CPU adapters.)
+    for (m, n, k) in [(77, 45, 130), (33, 200, 100), (41, 129, 300), (70, 300, 37)] {
         let (a, b, bias) = (rng.vec(m * k, -1.0, 1.0), rng.vec(n * k, -1.0, 1.0), rng.vec(n, -1.0, 1.0));
         let mut g = Graph::new(&gpu.ctx);
         g.target_mut().tiles = table.clone();
@@ -115,6 +118,7 @@ fn graph_with_non_default_table_matches_reference() {
         let opts = MatmulOptions { b_layout: BLayout::NK, act: Activation::Gelu, ..Default::default() };
         let c = matmul::matmul(&mut g, "c", ai, bi, Some(bb), None, opts).unwrap();
         g.mark_output(c).unwrap();
+        let keys: Vec<String> = g.kernel_keys().map(|k| k.label()).collect();
         let plan = g.compile(&gpu.ctx, &registry).unwrap();
         plan.poison(&gpu.ctx, f32::NAN);
         let out = plan.run(&gpu.ctx, &[("a", &a), ("b", &b), ("bias", &bias)]).unwrap();
@@ -122,8 +126,8 @@ fn graph_with_non_default_table_matches_reference() {
         assert_close(&format!("matmul {m}x{n}x{k}"), &out.tensors["c"], &want, 1e-4);
         let tiles = table.matmul(n, k);
         let label = format!("BM={},BN={}", tiles.bm, tiles.bn);
-        let compiled = registry.compile_times();
-        assert!(compiled.last().is_some_and(|(l, _)| l.contains(&label)), "{label} not in {compiled:?}");
+        // (One pipeline may serve several of these dispatches: the epilogue switches.)
+        assert!(keys.iter().all(|l| l.contains(&label)), "{label} not in {keys:?}");
     }
     for (h, w, cin, cout, kk) in [(5, 7, 6, 13, 1), (6, 5, 5, 20, 3), (4, 9, 8, 70, 1), (7, 6, 3, 90, 3)] {
         let pad = kk / 2;
@@ -144,6 +148,7 @@ fn graph_with_non_default_table_matches_reference() {
         let opts = Conv2dOptions::square(kk, 1, pad).act(Activation::Relu);
         let y = conv2d::conv2d(&mut g, "y", fm, wi, Some(bi), Some(ri), opts).unwrap();
         g.mark_output(y.id).unwrap();
+        let keys: Vec<String> = g.kernel_keys().map(|k| k.label()).collect();
         let plan = g.compile(&gpu.ctx, &registry).unwrap();
         plan.poison(&gpu.ctx, f32::NAN);
         let out = plan.run(&gpu.ctx, &[("x", &x), ("w", &wt), ("bias", &bias), ("r", &res)]).unwrap();
@@ -152,8 +157,8 @@ fn graph_with_non_default_table_matches_reference() {
         assert_close(&format!("conv {kk}x{kk} {cin}->{cout} at {h}x{w}"), &out.tensors["y"], &want, 1e-4);
         let tiles = table.conv(cout, kk, kk);
         let label = format!("BM={},BN={}", tiles.bm, tiles.bn);
-        let compiled = registry.compile_times();
-        assert!(compiled.last().is_some_and(|(l, _)| l.contains(&label)), "{label} not in {compiled:?}");
+        // (One pipeline may serve several of these dispatches: the epilogue switches.)
+        assert!(keys.iter().all(|l| l.contains(&label)), "{label} not in {keys:?}");
     }
 }
 

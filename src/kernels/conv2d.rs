@@ -14,8 +14,8 @@ use crate::device::AdapterClass;
 use crate::error::{Error, Result};
 use crate::graph::{params, Access, Binding, Dispatch, TensorId};
 use crate::kernels::matmul::{
-    conv1x1_into, epilogue_bits, quad_loads_fit, register_tile_code, residual_variant, stores_in_row_loop,
-    tile_load_calls, Activation, Tiles,
+    conv1x1_into, quad_loads_fit, register_tile_code, residual_variant, stores_in_row_loop, tile_load_calls,
+    Activation, EpilogueSwitches, Tiles,
 };
 use crate::kernels::pool::subsample;
 use crate::kernels::registry::{Define, KernelKey};
@@ -38,7 +38,7 @@ struct Conv2dParams {
     wo: u32,
     k_begin: u32,
     k_end: u32,
-    /// [`epilogue_bits`] (the residual, if any, always joins before the activation).
+    /// [`EpilogueSwitches`] (the residual, if any, always joins before the activation).
     epilogue: u32,
     _pad: u32,
 }
@@ -162,8 +162,13 @@ pub fn conv2d(
             "",
             stores_in_row_loop(g.target().class, residual_code),
         );
-        let (epilogue, act_code) =
-            epilogue_bits(if last { opts.act } else { Activation::None }, last && bias.is_some(), prev.is_some(), true);
+        let switches = EpilogueSwitches::new(
+            g.target().class,
+            if last { opts.act } else { Activation::None },
+            last && bias.is_some(),
+            prev.is_some(),
+            true,
+        );
         let mut defines = tiles.defines();
         defines.extend([
             Define::U32("KH", opts.kh as u32),
@@ -175,13 +180,13 @@ pub fn conv2d(
             Define::Bool("VEC4_OUT", opts.output == Layout::Nhwc && cout % 4 == 0),
             Define::Bool("VEC4_A", vec4_a),
             Define::Bool("VEC4_B", vec4_b),
-            Define::U32("ACT", act_code),
             Define::Bool("HAS_RESIDUAL", residual_code),
             Define::Type("X_T", g.dtype(x.id)),
             Define::Type("W_T", g.dtype(w)),
             Define::Type("R_T", res_dtype),
             Define::Type("Y_T", g.dtype(out)),
         ]);
+        defines.extend(switches.defines());
         let key = KernelKey::new("conv2d", "main", defines)
             .with_generated("row_decl", row_decl)
             .with_generated("acc_decl", acc_decl)
@@ -200,7 +205,7 @@ pub fn conv2d(
             wo: wo as u32,
             k_begin: kb as u32,
             k_end: ke as u32,
-            epilogue,
+            epilogue: switches.bits,
             _pad: 0,
         });
         let ph = g.placeholder();

@@ -18,28 +18,50 @@ struct MatmulParams {
     stride_a: u32,
     stride_b: u32,
     stride_c: u32,
-    /// [`epilogue_bits`].
+    /// [`EpilogueSwitches`].
     epilogue: u32,
     _pad: u32,
 }
 
-/// `Params.epilogue` of the register-tiled kernels (matmul, conv2d; the EPI_* constants of
-/// shaders/block_bias.wgsl): bias, a ReLU, the residual, and the residual joining before the
-/// activation. Uniform switches rather than variant constants, so that one pipeline per tile
-/// shape serves all of them: each variant of the big CPU tiles is seconds of LLVM JIT on a cold
-/// lavapipe (docs/perf.md, sessions 11 and 18). Returns the bits and the variant's `ACT`
-/// (identity for a ReLU, which the bit applies).
-pub(crate) fn epilogue_bits(act: Activation, bias: bool, residual: bool, residual_before_act: bool) -> (u32, u32) {
-    const EPI_RELU: u32 = 1;
-    const EPI_RESIDUAL_BEFORE_ACT: u32 = 2;
-    const EPI_BIAS: u32 = 4;
-    const EPI_RESIDUAL: u32 = 8;
-    let relu = act == Activation::Relu;
-    let bits = if relu { EPI_RELU } else { 0 }
-        | if residual && residual_before_act { EPI_RESIDUAL_BEFORE_ACT } else { 0 }
-        | if bias { EPI_BIAS } else { 0 }
-        | if residual { EPI_RESIDUAL } else { 0 };
-    (bits, if relu { Activation::None.code() } else { act.code() })
+/// The epilogue of a register-tiled dispatch (matmul, conv2d): its `Params.epilogue` bits (the
+/// EPI_* constants of shaders/block_bias.wgsl: bias, a ReLU, the residual, the residual joining
+/// before the activation, GELU) and the variant's `ACT` and `GELU_SWITCH` constants. Uniform
+/// switches rather than variant constants, so that one pipeline per tile shape serves all of
+/// them: each variant of the big CPU tiles is seconds of LLVM JIT on a cold lavapipe
+/// (docs/perf.md, sessions 11, 18 and 19).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) struct EpilogueSwitches {
+    pub bits: u32,
+    /// `ACT`: identity where a bit applies the activation (a ReLU; GELU with `gelu_switch`).
+    pub act: u32,
+    /// `GELU_SWITCH`: the variant has GELU behind `EPI_GELU` (CPU adapters, like the residual in
+    /// [`residual_variant`]); elsewhere GELU stays an `ACT` constant.
+    pub gelu_switch: bool,
+}
+
+impl EpilogueSwitches {
+    pub fn new(class: AdapterClass, act: Activation, bias: bool, residual: bool, residual_before_act: bool) -> Self {
+        const EPI_RELU: u32 = 1;
+        const EPI_RESIDUAL_BEFORE_ACT: u32 = 2;
+        const EPI_BIAS: u32 = 4;
+        const EPI_RESIDUAL: u32 = 8;
+        const EPI_GELU: u32 = 16;
+        let gelu_switch = class == AdapterClass::Cpu;
+        let relu = act == Activation::Relu;
+        let gelu = gelu_switch && act == Activation::Gelu;
+        let bits = if relu { EPI_RELU } else { 0 }
+            | if residual && residual_before_act { EPI_RESIDUAL_BEFORE_ACT } else { 0 }
+            | if bias { EPI_BIAS } else { 0 }
+            | if residual { EPI_RESIDUAL } else { 0 }
+            | if gelu { EPI_GELU } else { 0 };
+        let act = if relu || gelu { Activation::None } else { act };
+        Self { bits, act: act.code(), gelu_switch }
+    }
+
+    /// The variant constants `ACT` and `GELU_SWITCH`.
+    pub fn defines(self) -> [Define; 2] {
+        [Define::U32("ACT", self.act), Define::Bool("GELU_SWITCH", self.gelu_switch)]
+    }
 }
 
 /// The residual part of a register-tiled variant (matmul, conv2d): its `HAS_RESIDUAL` (the
@@ -334,27 +356,33 @@ fn matmul_into(
         .tiles
         .or_else(|| crate::kernels::tiles::small_m_tiles(g.target().class, m))
         .unwrap_or_else(|| g.target().tiles.matmul(n, k));
+    let vec4_io = !crate::kernels::tiles::scalar_io(g.target().class, &tiles);
     tiles.validate()?;
-    let (epilogue_bits, act_code) =
-        epilogue_bits(opts.act, bias.is_some(), residual.is_some(), epilogue == Epilogue::ResidualBeforeAct);
+    let switches = EpilogueSwitches::new(
+        g.target().class,
+        opts.act,
+        bias.is_some(),
+        residual.is_some(),
+        epilogue == Epilogue::ResidualBeforeAct,
+    );
     let (residual_code, residual_dtype) = residual_variant(g.target().class, residual.map(|r| g.dtype(r)), g.dtype(c));
     let mut defines = tiles.defines();
     // vec4 tile loads along k: K % 4 == 0 keeps every quad (and every batch base) 4-aligned, and
     // the quads of a tile must share out evenly among the invocations.
-    let vec4_a = k.is_multiple_of(4) && quad_loads_fit(&tiles, tiles.bm);
+    let vec4_a = vec4_io && k.is_multiple_of(4) && quad_loads_fit(&tiles, tiles.bm);
     let vec4_b = vec4_a && opts.b_layout == BLayout::NK && quad_loads_fit(&tiles, tiles.bn);
     defines.extend([
         Define::Bool("VEC4_A", vec4_a),
         Define::Bool("VEC4_B", vec4_b),
         Define::Bool("B_TRANSPOSED", opts.b_layout == BLayout::NK),
-        Define::U32("ACT", act_code),
         Define::Bool("HAS_RESIDUAL", residual_code),
-        Define::Bool("VEC4_OUT", n % 4 == 0),
+        Define::Bool("VEC4_OUT", vec4_io && n % 4 == 0),
         Define::Type("A_T", g.dtype(a)),
         Define::Type("B_T", g.dtype(b)),
         Define::Type("R_T", residual_dtype),
         Define::Type("C_T", g.dtype(c)),
     ]);
+    defines.extend(switches.defines());
     let key = KernelKey::new("matmul", "main", defines);
     let (decl, step, store) = register_tile_code(
         &tiles,
@@ -377,7 +405,7 @@ fn matmul_into(
         stride_a: (m * k) as u32,
         stride_b: if b_batched { n * k } else { 0 } as u32,
         stride_c: (m * n) as u32,
-        epilogue: epilogue_bits,
+        epilogue: switches.bits,
         _pad: 0,
     });
     let ph = g.placeholder();

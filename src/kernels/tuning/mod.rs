@@ -69,7 +69,8 @@ impl Candidates {
         let list = match class {
             // One SIMD lane per invocation: big per-invocation blocks (docs/perf.md). The 16x32,
             // 32x16 and 32x32 blocks win on the big GEMMs but compile in 1.1-1.4 s each; 32x32
-            // and 32x16 are the wide classes' defaults (CPU_WIDE_TILES, CPU_WIDE_KXK_TILES).
+            // (in K steps of 4) and 32x16 are the wide classes' defaults (CPU_WIDE_TILES,
+            // CPU_WIDE_KXK_TILES).
             AdapterClass::Cpu => vec![
                 t(128, 128, 16, 16),
                 t(256, 128, 16, 16),
@@ -79,7 +80,7 @@ impl Candidates {
                 t(128, 64, 16, 8),
                 t(128, 256, 16, 32),
                 t(256, 128, 32, 16),
-                t(256, 256, 32, 32),
+                CPU_WIDE_TILES,
             ],
             AdapterClass::Gpu => {
                 vec![t(128, 128, 8, 8), t(64, 64, 4, 4), t(128, 64, 8, 8), t(64, 128, 8, 8), t(32, 64, 4, 4)]
