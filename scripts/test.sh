@@ -43,7 +43,28 @@ make -C examples/c all static BUILD="$(mktemp -d)"
 # --release: the tests link the dependencies the release build (and the wheel's build) compiled
 # instead of compiling them all again in the dev profile, about 5 of CI's minutes (tests/README.md).
 # --no-fail-fast: one failing test binary does not hide the results of the others.
-cargo test --release --locked --no-fail-fast
+cargo test --release --locked --no-fail-fast --no-run
+# The Python tools' tests (CPU only: torch, OpenCV, the devkit; they run the release CLI built
+# above) beside the Rust tests, whose lavapipe JIT compiles leave a core idle for minutes
+# (tests/README.md); their output follows the Rust tests'.
+tools_pid=
+if [ -d tools/tests ]; then
+    tools_log="$(mktemp)"
+    (cd tools && "$PYTHON" -m pytest -q tests) > "$tools_log" 2>&1 &
+    tools_pid=$!
+fi
+rust_rc=0
+cargo test --release --locked --no-fail-fast || rust_rc=$?
+tools_rc=0
+if [ -n "$tools_pid" ]; then
+    wait "$tools_pid" || tools_rc=$?
+    echo "== the Python tools' tests (tools/tests), run beside the Rust tests:"
+    cat "$tools_log"
+fi
+if [ "$rust_rc" != 0 ] || [ "$tools_rc" != 0 ]; then
+    echo "test.sh: the Rust tests exited $rust_rc, the tools' tests $tools_rc" >&2
+    exit 1
+fi
 # The main job (README's demo command, the bundled scene's 3 full frames with synthetic weights)
 # ran in the tests above: tests/export_scene.rs runs `ssr-gpu demo` as scripts/demo.sh does and
 # checks its JSON lines, bundles and pictures.
@@ -59,9 +80,6 @@ fi
 # dev-dependencies' too) cargo test built; `cargo bench --no-run` would compile them in the bench
 # profile, a target directory of its own.
 cargo test --release --locked --benches --no-run
-if [ -d tools/tests ]; then
-    (cd tools && "$PYTHON" -m pytest -q tests)
-fi
 # The Python module (installed into .venv by setup.sh) against the release CLI; run from the
 # repository root, so that python/ssr_gpu (the sources, without the compiled part) is not imported.
 "$PYTHON" -m pytest -q -p no:cacheprovider python/tests

@@ -15,15 +15,10 @@
 // instead of two (matmul.rs `residual_variant`). Elsewhere the stores are straight-line code,
 // where the switch in every unrolled store made lavapipe's JIT 2.7x slower (the 32x32 register
 // tile), so there a variant without a residual has none of its code.
-//
-// GELU is a switch the same way where GELU_SWITCH (a constant: CPU adapters) says the variant has
-// its code, so the token learner's GELU linear shares the pipeline of its tile shape; elsewhere
-// GELU stays the variant's ACT.
 const EPI_RELU: u32 = 1u; // max(v, 0) after ACT
 const EPI_RESIDUAL_BEFORE_ACT: u32 = 2u; // the residual joins before the activation, not after
 const EPI_BIAS: u32 = 4u;
 const EPI_RESIDUAL: u32 = 8u; // the residual binding is added (in a HAS_RESIDUAL variant)
-const EPI_GELU: u32 = 16u; // exact GELU in ACT's place (in a GELU_SWITCH variant, where ACT is 0)
 
 fn epi(bit: u32) -> bool {
     return (p.epilogue & bit) != 0u;
@@ -32,19 +27,6 @@ fn epi(bit: u32) -> bool {
 // Whether this dispatch adds the residual binding.
 fn residual_on() -> bool {
     return HAS_RESIDUAL && epi(EPI_RESIDUAL);
-}
-
-// ACT, or GELU where the EPI_GELU switch is on. A branch, not a select, so that the other
-// epilogues do not evaluate GELU.
-fn epilogue_act(v: f32) -> f32 {
-    if (GELU_SWITCH && epi(EPI_GELU)) {
-        return gelu(v);
-    }
-    return activate(v, ACT);
-}
-
-fn epilogue_act4(v: vec4<f32>) -> vec4<f32> {
-    return vec4<f32>(epilogue_act(v.x), epilogue_act(v.y), epilogue_act(v.z), epilogue_act(v.w));
 }
 
 // Bias of columns col..col+3 (0 past N, or without a bias). The generated epilogue loads it once

@@ -12,8 +12,7 @@
 // out = ReLU(bn3(conv3(x)) + shortcut)).
 //
 // Header constants: BM, BN, BK, TM, TN (tiles as in matmul.wgsl), KH, KW, STRIDE, PAD,
-// INPUT_NCHW, OUTPUT_NCHW, HAS_RESIDUAL, ACT, GELU_SWITCH (block_bias.wgsl) (KH, KW, STRIDE: u32;
-// PAD: i32), VEC4_OUT
+// INPUT_NCHW, OUTPUT_NCHW, HAS_RESIDUAL, ACT (KH, KW, STRIDE: u32; PAD: i32), VEC4_OUT
 // (NHWC output, C_out % 4 == 0: y and the residual stored as vec4), VEC4_A (NHWC input with
 // C_in % 4 == 0: a quad of 4 consecutive k is 4 consecutive channels of one tap, loaded as one
 // vec4), VEC4_B (K % 4 == 0: the weight tile loaded by quads of k likewise).
@@ -206,7 +205,7 @@ fn store4(r: u32, col: u32, acc: vec4<f32>, b: vec4<f32>) {
         if (residual_on()) {
             v += vec4<f32>(residual[o]);
         }
-        v = epilogue_act4(v);
+        v = vec4<f32>(activate(v.x, ACT), activate(v.y, ACT), activate(v.z, ACT), activate(v.w, ACT));
         y[o] = vec4<Y_T>(select(v, max(v, vec4<f32>(0.0)), epi(EPI_RELU)));
     }
 }
@@ -223,7 +222,7 @@ fn store1(r: u32, col: u32, acc: f32, b: f32) {
         if (residual_on()) {
             v += f32(residual[o]);
         }
-        v = epilogue_act(v);
+        v = activate(v, ACT);
         y[o] = Y_T(select(v, max(v, 0.0), epi(EPI_RELU)));
     }
 }

@@ -1,18 +1,17 @@
 // Tiled matrix multiply with a fused epilogue:
 //   C[b] = act(A[b] · op(B[b]) + bias) + residual[b]
 //   (with EPI_RESIDUAL_BEFORE_ACT: act(A[b] · op(B[b]) + bias + residual[b]), the conv epilogue of
-//   a 1×1 convolution run as a GEMM). Bias, a ReLU, the residual's place and (with GELU_SWITCH)
-//   GELU are switched by the EPI_* bits of Params.epilogue (block_bias.wgsl); ACT is the
-//   variant's other activation.
+//   a 1×1 convolution run as a GEMM). Bias, a ReLU and the residual's place are switched by the
+//   EPI_* bits of Params.epilogue (block_bias.wgsl); ACT is the variant's other activation.
 // A: [M, K] row-major. B: [K, N] (B_TRANSPOSED = false) or [N, K] (true: nn.Linear weights as
 // stored). bias: [N]. residual and C: [M, N]. Batches along workgroup z with element strides.
 //
 // Each invocation computes a TM x TN block; the workgroup a BM x BN tile, stepping K by BK through
 // workgroup memory. The header supplies BM, BN, BK, TM, TN, B_TRANSPOSED, HAS_RESIDUAL, ACT,
-// GELU_SWITCH, VEC4_OUT (N % 4 == 0: C and the residual stored as vec4), VEC4_A / VEC4_B
-// (K % 4 == 0, B as [N, K] for VEC4_B: the tile loads read 4 consecutive k of one row as one
-// vec4), and the storage element types A_T, B_T, R_T (residual), C_T as aliases (f32 or f16).
-// Loads convert to f32: tiles, accumulation and epilogue are f32 whatever the storage. Bias is f32.
+// VEC4_OUT (N % 4 == 0: C and the residual stored as vec4), VEC4_A / VEC4_B (K % 4 == 0, B as
+// [N, K] for VEC4_B: the tile loads read 4 consecutive k of one row as one vec4), and the storage
+// element types A_T, B_T, R_T (residual), C_T as aliases (f32 or f16). Loads convert to f32: tiles,
+// accumulation and epilogue are f32 whatever the storage. Bias is f32.
 // Big per-invocation blocks suit CPU rasterisers (one invocation = one SIMD lane); GPUs get
 // smaller blocks and more invocations. Any M, N, K: tiles are zero-filled past the edges and the
 // epilogue stores only in-range elements.
@@ -180,7 +179,7 @@ fn store4(base: u32, r: u32, col: u32, x: vec4<f32>, b: vec4<f32>) {
             res = vec4<f32>(residual[o]);
         }
         var v = select(v0, v0 + res, before);
-        v = epilogue_act4(v);
+        v = vec4<f32>(activate(v.x, ACT), activate(v.y, ACT), activate(v.z, ACT), activate(v.w, ACT));
         v = select(v, max(v, vec4<f32>(0.0)), epi(EPI_RELU));
         v = select(v, v + res, with_res && !before);
         c[o] = vec4<C_T>(v);
@@ -199,7 +198,7 @@ fn store1(base: u32, r: u32, col: u32, x: f32, b: f32) {
             res = f32(residual[o]);
         }
         var v = select(v0, v0 + res, before);
-        v = epilogue_act(v);
+        v = activate(v, ACT);
         v = select(v, max(v, 0.0), epi(EPI_RELU));
         v = select(v, v + res, with_res && !before);
         c[o] = C_T(v);

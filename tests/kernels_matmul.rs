@@ -193,7 +193,7 @@ fn every_tile_configuration() {
 /// main layers: B as [N, K] (the linears' weights), K and N multiples of 4 (vec4
 /// loads and stores, as at the model's widths), M and N off the tile grid. The wide classes (32×32
 /// blocks) without and with a residual, also with f16 weights (the f16 engine's encoder linears)
-/// and with GELU (a run-time switch on CPU adapters); the narrow class (32×8), the 192-column
+/// and with GELU (a GELU pass after the GEMM on CPU adapters); the narrow class (32×8), the 192-column
 /// class (16×12) and the small-M tile (M ≤ 32: the planning head's token matmuls, scalar loads
 /// and stores: `small_m_gemms_share_one_pipeline_per_b_layout`).
 #[test]
@@ -227,12 +227,12 @@ fn cpu_class_default_tiles() {
 
 /// On CPU adapters the register-tiled variants store their block in a loop over its rows
 /// (`matmul::stores_in_row_loop`: it halves lavapipe's JIT time of a 32×32 block, docs/perf.md
-/// session 13) and read the residual and apply GELU behind run-time switches, so GEMMs with and
-/// without a residual, with a ReLU or GELU, are one pipeline (sessions 18 and 19); on GPUs the
-/// stores are straight-line code, a variant has the residual code only when it reads one, and
-/// GELU is the constant ACT. Both forms must store the same bits: the same GEMM (bias, M and N
-/// off the tile grid) with and without a residual, with a ReLU and with GELU, built for each class
-/// with the same tiles, and the generated code of each form.
+/// session 13) and read the residual behind a run-time switch, so GEMMs with and without a
+/// residual are one pipeline (session 18); a GELU GEMM there is the plain GEMM and a GELU pass
+/// (session 19). On GPUs the stores are straight-line code, a variant has the residual code only
+/// when it reads one, and GELU is the epilogue's constant ACT. Both forms must store the same bits:
+/// the same GEMM (bias, M and N off the tile grid) with and without a residual, with a ReLU and
+/// with GELU, built for each class with the same tiles, and the generated code of each form.
 #[test]
 fn residual_row_loop_stores_match_straight_line_stores_bit_for_bit() {
     assert!(matmul::stores_in_row_loop(AdapterClass::Cpu, true));
@@ -262,14 +262,22 @@ fn residual_row_loop_stores_match_straight_line_stores_bit_for_bit() {
         let opts = MatmulOptions { act, tiles: Some(tiles), ..Default::default() };
         let c = matmul::matmul(&mut g, "c", ta, tb, Some(tbias), with_res.then_some(tres), opts).unwrap();
         g.mark_output(c).unwrap();
-        let key = g.kernel_keys().next().unwrap().clone();
+        let keys: Vec<_> = g.kernel_keys().cloned().collect();
         let (_, out) = run(g, &[("a", &a), ("b", &b), ("bias", &bias), ("res", &res)]);
-        (key, out.tensors["c"].clone())
+        (keys, out.tensors["c"].clone())
     };
     let mut keys = Vec::new();
-    for (with_res, act) in [(true, Activation::Relu), (false, Activation::Relu), (true, Activation::Gelu)] {
-        let ((cpu_key, looped), (gpu_key, straight)) =
+    for (with_res, act) in [(true, Activation::Relu), (false, Activation::Relu), (false, Activation::Gelu)] {
+        let ((cpu_keys, looped), (gpu_keys, straight)) =
             (run_as(AdapterClass::Cpu, with_res, act), run_as(AdapterClass::Gpu, with_res, act));
+        // The GEMM first; on CPU adapters a GELU GEMM without a residual has its GELU pass after it.
+        let (cpu_key, gpu_key) = (cpu_keys[0].clone(), gpu_keys[0].clone());
+        let gelu_pass = act == Activation::Gelu && !with_res;
+        assert_eq!(cpu_keys.len(), 1 + usize::from(gelu_pass), "{cpu_keys:?}");
+        assert_eq!(gpu_keys.len(), 1, "{gpu_keys:?}");
+        if gelu_pass {
+            assert!(cpu_keys[1].label().starts_with("elementwise/main[ACT=2,"), "{}", cpu_keys[1].label());
+        }
         assert!(cpu_key.label().contains("HAS_RESIDUAL=1"), "{}", cpu_key.label());
         assert_eq!(gpu_key.label().contains("HAS_RESIDUAL=1"), with_res, "{}", gpu_key.label());
         keys.push((cpu_key, gpu_key));
@@ -279,14 +287,14 @@ fn residual_row_loop_stores_match_straight_line_stores_bit_for_bit() {
         let differ = looped.iter().zip(&straight).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
         assert_eq!(differ, 0, "{what}: {differ} of {} outputs differ between the two store forms", m * n);
     }
-    // One CPU pipeline for all three GEMMs, three on the GPU class.
+    // One CPU GEMM pipeline for all three, three on the GPU class.
     let [(cpu_res, gpu_res), (cpu_none, gpu_none), (cpu_gelu, gpu_gelu)] = &keys[..] else { unreachable!() };
     assert_eq!(cpu_res, cpu_none);
     assert_eq!(cpu_res, cpu_gelu);
-    assert!(cpu_gelu.label().contains("ACT=0") && cpu_gelu.label().contains("GELU_SWITCH=1"), "{}", cpu_gelu.label());
+    assert!(cpu_gelu.label().starts_with("matmul/main[ACT=0,"), "{}", cpu_gelu.label());
     assert_ne!(gpu_res, gpu_none);
-    assert_ne!(gpu_res, gpu_gelu);
-    assert!(gpu_gelu.label().contains("ACT=2") && gpu_gelu.label().contains("GELU_SWITCH=0"), "{}", gpu_gelu.label());
+    assert_ne!(gpu_none, gpu_gelu);
+    assert!(gpu_gelu.label().starts_with("matmul/main[ACT=2,"), "{}", gpu_gelu.label());
 }
 
 /// On CPU adapters the GEMMs of at most `SMALL_M` rows (the planning head's, the CAN-bus MLP's)
@@ -302,7 +310,7 @@ fn small_m_gemms_share_one_pipeline_per_b_layout() {
         (1, 256, 18, BLayout::NK, Activation::Relu, false),
         (16, 256, 256, BLayout::NK, Activation::None, true),
         (18, 2, 256, BLayout::NK, Activation::None, false),
-        (32, 13, 5, BLayout::NK, Activation::Gelu, true),
+        (32, 13, 5, BLayout::NK, Activation::Gelu, false),
         (16, 256, 300, BLayout::KN, Activation::None, false),
         (7, 9, 33, BLayout::KN, Activation::Sigmoid, true),
     ];
@@ -334,7 +342,7 @@ fn small_m_gemms_share_one_pipeline_per_b_layout() {
         assert_close(&what, &out.tensors["c"], &want, F32_OUTPUT_BOUND);
         keys.push((layout, act, key));
     }
-    // ReLU and GELU are switches; sigmoid is still a variant constant.
+    // ReLU is a switch and GELU a pass of its own; sigmoid is still a variant constant.
     let same_variant = |l: BLayout| {
         let mut ks = keys.iter().filter(|(kl, act, _)| *kl == l && *act != Activation::Sigmoid).map(|(_, _, k)| k);
         let first = ks.next().unwrap();

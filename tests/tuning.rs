@@ -126,8 +126,11 @@ fn graph_with_non_default_table_matches_reference() {
         assert_close(&format!("matmul {m}x{n}x{k}"), &out.tensors["c"], &want, 1e-4);
         let tiles = table.matmul(n, k);
         let label = format!("BM={},BN={}", tiles.bm, tiles.bn);
-        // (One pipeline may serve several of these dispatches: the epilogue switches.)
-        assert!(keys.iter().all(|l| l.contains(&label)), "{label} not in {keys:?}");
+        // (One pipeline may serve several of these dispatches: the epilogue switches. On CPU
+        // adapters a GELU GEMM has a GELU pass after it.)
+        let tiled: Vec<&String> =
+            keys.iter().filter(|l| l.starts_with("matmul/") || l.starts_with("conv2d/")).collect();
+        assert!(!tiled.is_empty() && tiled.iter().all(|l| l.contains(&label)), "{label} not in {keys:?}");
     }
     for (h, w, cin, cout, kk) in [(5, 7, 6, 13, 1), (6, 5, 5, 20, 3), (4, 9, 8, 70, 1), (7, 6, 3, 90, 3)] {
         let pad = kk / 2;
@@ -157,8 +160,11 @@ fn graph_with_non_default_table_matches_reference() {
         assert_close(&format!("conv {kk}x{kk} {cin}->{cout} at {h}x{w}"), &out.tensors["y"], &want, 1e-4);
         let tiles = table.conv(cout, kk, kk);
         let label = format!("BM={},BN={}", tiles.bm, tiles.bn);
-        // (One pipeline may serve several of these dispatches: the epilogue switches.)
-        assert!(keys.iter().all(|l| l.contains(&label)), "{label} not in {keys:?}");
+        // (One pipeline may serve several of these dispatches: the epilogue switches. On CPU
+        // adapters a GELU GEMM has a GELU pass after it.)
+        let tiled: Vec<&String> =
+            keys.iter().filter(|l| l.starts_with("matmul/") || l.starts_with("conv2d/")).collect();
+        assert!(!tiled.is_empty() && tiled.iter().all(|l| l.contains(&label)), "{label} not in {keys:?}");
     }
 }
 

@@ -163,7 +163,6 @@ pub fn conv2d(
             stores_in_row_loop(g.target().class, residual_code),
         );
         let switches = EpilogueSwitches::new(
-            g.target().class,
             if last { opts.act } else { Activation::None },
             last && bias.is_some(),
             prev.is_some(),
@@ -186,7 +185,7 @@ pub fn conv2d(
             Define::Type("R_T", res_dtype),
             Define::Type("Y_T", g.dtype(out)),
         ]);
-        defines.extend(switches.defines());
+        defines.push(switches.define());
         let key = KernelKey::new("conv2d", "main", defines)
             .with_generated("row_decl", row_decl)
             .with_generated("acc_decl", acc_decl)

@@ -25,42 +25,33 @@ struct MatmulParams {
 
 /// The epilogue of a register-tiled dispatch (matmul, conv2d): its `Params.epilogue` bits (the
 /// EPI_* constants of shaders/block_bias.wgsl: bias, a ReLU, the residual, the residual joining
-/// before the activation, GELU) and the variant's `ACT` and `GELU_SWITCH` constants. Uniform
-/// switches rather than variant constants, so that one pipeline per tile shape serves all of
-/// them: each variant of the big CPU tiles is seconds of LLVM JIT on a cold lavapipe
-/// (docs/perf.md, sessions 11, 18 and 19).
+/// before the activation) and the variant's `ACT`. Uniform switches rather than variant
+/// constants, so that one pipeline per tile shape serves all of them: each variant of the big CPU
+/// tiles is seconds of LLVM JIT on a cold lavapipe (docs/perf.md, sessions 11 and 18).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub(crate) struct EpilogueSwitches {
     pub bits: u32,
-    /// `ACT`: identity where a bit applies the activation (a ReLU; GELU with `gelu_switch`).
+    /// `ACT`: identity for a ReLU, which a bit applies.
     pub act: u32,
-    /// `GELU_SWITCH`: the variant has GELU behind `EPI_GELU` (CPU adapters, like the residual in
-    /// [`residual_variant`]); elsewhere GELU stays an `ACT` constant.
-    pub gelu_switch: bool,
 }
 
 impl EpilogueSwitches {
-    pub fn new(class: AdapterClass, act: Activation, bias: bool, residual: bool, residual_before_act: bool) -> Self {
+    pub fn new(act: Activation, bias: bool, residual: bool, residual_before_act: bool) -> Self {
         const EPI_RELU: u32 = 1;
         const EPI_RESIDUAL_BEFORE_ACT: u32 = 2;
         const EPI_BIAS: u32 = 4;
         const EPI_RESIDUAL: u32 = 8;
-        const EPI_GELU: u32 = 16;
-        let gelu_switch = class == AdapterClass::Cpu;
         let relu = act == Activation::Relu;
-        let gelu = gelu_switch && act == Activation::Gelu;
         let bits = if relu { EPI_RELU } else { 0 }
             | if residual && residual_before_act { EPI_RESIDUAL_BEFORE_ACT } else { 0 }
             | if bias { EPI_BIAS } else { 0 }
-            | if residual { EPI_RESIDUAL } else { 0 }
-            | if gelu { EPI_GELU } else { 0 };
-        let act = if relu || gelu { Activation::None } else { act };
-        Self { bits, act: act.code(), gelu_switch }
+            | if residual { EPI_RESIDUAL } else { 0 };
+        Self { bits, act: if relu { Activation::None.code() } else { act.code() } }
     }
 
-    /// The variant constants `ACT` and `GELU_SWITCH`.
-    pub fn defines(self) -> [Define; 2] {
-        [Define::U32("ACT", self.act), Define::Bool("GELU_SWITCH", self.gelu_switch)]
+    /// The variant constant `ACT`.
+    pub fn define(self) -> Define {
+        Define::U32("ACT", self.act)
     }
 }
 
@@ -343,9 +334,26 @@ fn matmul_into(
     residual: Option<TensorId>,
     c: TensorId,
     opts: MatmulOptions,
-    (batch, m, n, k, b_batched): (usize, usize, usize, usize, bool),
+    dims: (usize, usize, usize, usize, bool),
     epilogue: Epilogue,
 ) -> Result<()> {
+    // On CPU adapters a GELU GEMM is the plain GEMM and a GELU pass over its f32 output: GELU as
+    // the constant ACT made a register-tiled variant of its own (3 s of lavapipe JIT at a cold
+    // start, for the token learner's fc1), and GELU as an epilogue switch put its code into every
+    // variant's stores, which cost more JIT than it saved (docs/perf.md, session 19). The pass
+    // applies the same function to the same f32 values, so the result is bit-identical.
+    if opts.act == Activation::Gelu
+        && g.target().class == AdapterClass::Cpu
+        && residual.is_none()
+        && g.dtype(c) == DType::F32
+    {
+        let shape = g.shape(c).to_vec();
+        let pre = g.tensor(&format!("{label} (before GELU)"), &shape, DType::F32);
+        let plain = MatmulOptions { act: Activation::None, ..opts };
+        matmul_into(g, label, a, b, bias, None, pre, plain, dims, epilogue)?;
+        return crate::kernels::elementwise::unary_into(g, &format!("{label} (GELU)"), pre, Activation::Gelu, 1.0, c);
+    }
+    let (batch, m, n, k, b_batched) = dims;
     if let Some(bias) = bias {
         if g.shape(bias) != [n] || g.dtype(bias) != DType::F32 {
             let (shape, dtype) = (g.shape(bias), g.dtype(bias));
@@ -358,13 +366,8 @@ fn matmul_into(
         .unwrap_or_else(|| g.target().tiles.matmul(n, k));
     let vec4_io = !crate::kernels::tiles::scalar_io(g.target().class, &tiles);
     tiles.validate()?;
-    let switches = EpilogueSwitches::new(
-        g.target().class,
-        opts.act,
-        bias.is_some(),
-        residual.is_some(),
-        epilogue == Epilogue::ResidualBeforeAct,
-    );
+    let switches =
+        EpilogueSwitches::new(opts.act, bias.is_some(), residual.is_some(), epilogue == Epilogue::ResidualBeforeAct);
     let (residual_code, residual_dtype) = residual_variant(g.target().class, residual.map(|r| g.dtype(r)), g.dtype(c));
     let mut defines = tiles.defines();
     // vec4 tile loads along k: K % 4 == 0 keeps every quad (and every batch base) 4-aligned, and
@@ -382,7 +385,7 @@ fn matmul_into(
         Define::Type("R_T", residual_dtype),
         Define::Type("C_T", g.dtype(c)),
     ]);
-    defines.extend(switches.defines());
+    defines.push(switches.define());
     let key = KernelKey::new("matmul", "main", defines);
     let (decl, step, store) = register_tile_code(
         &tiles,

@@ -1,4 +1,4 @@
-//! Shared helpers of the integration tests: one GPU context per test binary, seeded random data,
+//! Shared helpers of the integration tests: two GPU contexts per test binary, seeded random data,
 //! and the error measures every comparison uses (NaN never passes).
 #![allow(dead_code)]
 
@@ -17,15 +17,36 @@ pub struct Gpu {
     pub registry: KernelRegistry,
 }
 
-/// The context is created once per test binary and shared (lavapipe startup costs seconds).
+/// Two contexts per test binary, created at first use and shared: each test thread takes the one
+/// fewer running tests use and keeps it for all its calls (a graph, its plan and its buffers must
+/// share a device). lavapipe JIT-compiles a pipeline at its first dispatch on its device's single
+/// queue thread, so with one shared device a test waited while another one's variants compiled:
+/// the kernel tests' binaries had a core idle for 35–47 % of their run (tests/README.md).
 pub fn gpu() -> &'static Gpu {
-    static GPU: OnceLock<Gpu> = OnceLock::new();
-    GPU.get_or_init(|| {
+    use std::sync::atomic::{AtomicUsize, Ordering::Relaxed};
+    static GPUS: [OnceLock<Gpu>; 2] = [const { OnceLock::new() }; 2];
+    static USERS: [AtomicUsize; 2] = [const { AtomicUsize::new(0) }; 2];
+    /// This thread's context; its test's thread ends with the test, and the count with it.
+    struct Slot(usize);
+    impl Drop for Slot {
+        fn drop(&mut self) {
+            USERS[self.0].fetch_sub(1, Relaxed);
+        }
+    }
+    thread_local! {
+        static SLOT: Slot = {
+            let i = usize::from(USERS[1].load(Relaxed) < USERS[0].load(Relaxed));
+            USERS[i].fetch_add(1, Relaxed);
+            Slot(i)
+        };
+    }
+    let slot = SLOT.with(|s| s.0);
+    GPUS[slot].get_or_init(|| {
         // GpuContext::new refuses an adapter on another backend than SSR_GPU_REQUIRE_BACKEND (set
         // by scripts/test.sh), here as in every engine and CLI run of the tests.
         let ctx =
             GpuContext::new(&DeviceOptions::default()).unwrap_or_else(|e| panic!("no GPU adapter for the tests: {e}"));
-        eprintln!("[ssr-gpu tests] adapter: {}", ctx.describe());
+        eprintln!("[ssr-gpu tests] adapter: {} (context {slot})", ctx.describe());
         let registry = KernelRegistry::new(&ctx);
         Gpu { ctx, registry }
     })
