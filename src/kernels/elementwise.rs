@@ -8,7 +8,7 @@
 use crate::device::AdapterClass;
 use crate::error::{Error, Result};
 use crate::graph::{params, Access, Binding, Dispatch, TensorId};
-use crate::kernels::matmul::Activation;
+use crate::kernels::activation::Activation;
 use crate::kernels::registry::{Define, KernelKey};
 use crate::kernels::Graph;
 use crate::tensor::{numel, DType};

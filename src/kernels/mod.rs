@@ -1,6 +1,7 @@
 //! Kernel families. Each module owns one shader file's dispatches: the function that adds the op
 //! to a [`crate::graph::Graph`] and, beside it, the plain CPU reference the tests compare against.
 
+pub mod activation;
 pub mod attention;
 pub mod conv;
 pub mod conv2d;
