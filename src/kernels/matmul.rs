@@ -263,8 +263,8 @@ fn matmul_into(
     epilogue: Epilogue,
 ) -> Result<()> {
     // On CPU adapters a GELU GEMM is the plain GEMM and a GELU pass over its f32 output: GELU as
-    // the constant ACT made a register-tiled variant of its own (3 s of lavapipe JIT at a cold
-    // start, for the token learner's fc1), and GELU as an epilogue switch put its code into every
+    // the constant ACT made a register-tiled variant of its own (seconds of lavapipe JIT at a
+    // cold start, for the token learner's fc1), and GELU as an epilogue switch put its code into every
     // variant's stores, which cost more JIT than it saved (docs/perf.md, session 19). The pass
     // applies the same function to the same f32 values, so the result is bit-identical.
     if opts.act == Activation::Gelu

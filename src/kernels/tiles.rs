@@ -59,8 +59,8 @@ impl Tiles {
 /// pipeline takes long to JIT-compile, paid once per process;
 /// [`KernelRegistry::precompile`](crate::kernels::registry::KernelRegistry::precompile) spreads
 /// the compiles over the cores. K steps of 4, not 8: the unrolled FMA block of a K step is half as
-/// long, which cut lavapipe's JIT of this variant and a cold first frame by 8–11 s, with the
-/// steady frame unchanged (docs/perf.md, session 19).
+/// long, which shortens lavapipe's JIT of this variant and so a cold first frame, with the steady
+/// frame unchanged (docs/perf.md, session 19).
 pub const CPU_WIDE_TILES: Tiles = Tiles { bk: 4, ..t(256, 256, 32, 32) };
 
 /// The CPU tile of the k×k convs with C_out > 64 (the stride-2 3×3 convs and the Winograd
@@ -206,8 +206,8 @@ pub const SMALL_M: usize = 32;
 /// projections), its way-point output (M = 18, N = 2) and the CAN-bus MLP (M = 1). One row of 8
 /// invocations covers 16 rows, so little of the tile idles and the A-row reads are uniform
 /// (docs/perf.md). Blocks of 16×4: these GEMMs are milliseconds of a frame, and a 16×16 block took
-/// lavapipe seconds of JIT per variant at a cold start (docs/perf.md, session 18); the way-point
-/// output's own 32×8 variant took 3 s (session 19). Not tuned (the class table is keyed by N and
+/// lavapipe seconds of JIT per variant at a cold start (docs/perf.md, session 18), and so did the
+/// way-point output's own 32×8 variant (session 19). Not tuned (the class table is keyed by N and
 /// K); None elsewhere.
 pub fn small_m_tiles(class: AdapterClass, m: usize) -> Option<Tiles> {
     (class == AdapterClass::Cpu && m <= SMALL_M).then_some(CPU_SMALL_M_TILES)
@@ -218,8 +218,8 @@ pub const CPU_SMALL_M_TILES: Tiles = t(16, 32, 16, 4);
 
 /// Whether a matmul with these tiles loads and stores scalars whatever K and N (no VEC4_A,
 /// VEC4_B, VEC4_OUT): the small-M tiles on CPU adapters, so that the small-M GEMMs of one B layout
-/// are one pipeline. They are milliseconds of a frame, and each variant was about a second of
-/// lavapipe JIT at a cold start (docs/perf.md, session 19).
+/// are one pipeline. They are a small part of a frame, and each variant was lavapipe JIT at a cold
+/// start (docs/perf.md, session 19).
 pub fn scalar_io(class: AdapterClass, tiles: &Tiles) -> bool {
     class == AdapterClass::Cpu && *tiles == CPU_SMALL_M_TILES
 }

@@ -20,8 +20,8 @@ pub struct Gpu {
 /// Two contexts per test binary, created at first use and shared: each test thread takes the one
 /// fewer running tests use and keeps it for all its calls (a graph, its plan and its buffers must
 /// share a device). lavapipe JIT-compiles a pipeline at its first dispatch on its device's single
-/// queue thread, so with one shared device a test waited while another one's variants compiled:
-/// the kernel tests' binaries had a core idle for 35–47 % of their run (tests/README.md).
+/// queue thread, so with one shared device a test waited while another one's variants compiled
+/// and a core sat idle (tests/README.md, session 19).
 pub fn gpu() -> &'static Gpu {
     use std::sync::atomic::{AtomicUsize, Ordering::Relaxed};
     static GPUS: [OnceLock<Gpu>; 2] = [const { OnceLock::new() }; 2];
