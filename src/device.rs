@@ -204,8 +204,10 @@ impl AdapterClass {
 pub(crate) struct RequiredLimits;
 
 impl RequiredLimits {
-    /// Largest single binding in the model: the stem/layer1 activations, 6 x 256 x 96 x 160 f32
-    /// = 94.4 MB. 128 MiB is the WebGPU default and what lavapipe offers.
+    /// Largest single binding in the model: on CPU adapters layer2's first 3×3/2 patch matrix,
+    /// 6 x 48 x 80 x 1152 f32 = 106.2 MB (`conv2d::conv2d` keeps the conv kernel where the patches
+    /// would not fit); elsewhere the stem/layer1 activations, 6 x 256 x 96 x 160 f32 = 94.4 MB.
+    /// 128 MiB is the WebGPU default and what lavapipe offers.
     pub const STORAGE_BINDING: u64 = 128 << 20;
     pub const BUFFER_SIZE: u64 = 128 << 20;
     pub const STORAGE_BUFFERS_PER_STAGE: u32 = 8;

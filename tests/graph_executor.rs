@@ -83,6 +83,37 @@ fn copy_into_external_state_carries_to_next_run() {
     assert_eq!(state.to_f32(&gpu.ctx).unwrap(), vec![2.0, 4.0, 6.0, 8.0, 10.0]);
 }
 
+/// A tensor made in parts (how a CPU adapter runs the stem's conv: `conv2d::conv2d`): two GEMMs
+/// write their rows into tensors of their own, `copy_into` places each at its row in the whole,
+/// which a third op reads. Poisoned before the run, so every value must come from a part; bad
+/// offsets and sizes are graph errors.
+#[test]
+fn copy_into_places_the_parts_of_a_tensor() {
+    let gpu = gpu();
+    let d = 6;
+    let mut rng = Rng::new(11);
+    let (x1, x2) = (rng.vec(3 * d, -1.0, 1.0), rng.vec(2 * d, -1.0, 1.0));
+    let mut g = Graph::new(&gpu.ctx);
+    let (t1, t2) = (g.input("x1", &[3, d], DType::F32), g.input("x2", &[2, d], DType::F32));
+    let eye = g_external_identity(&mut g, d);
+    let p1 = matmul::linear(&mut g, "part 1", t1, eye, None, Activation::None).unwrap();
+    let p2 = matmul::linear(&mut g, "part 2", t2, eye, None, Activation::Relu).unwrap();
+    let whole = g.tensor("whole", &[5, d], DType::F32);
+    g.copy_into("part 1 into place", p1, whole, 0).unwrap();
+    g.copy_into("part 2 into place", p2, whole, 3 * d * 4).unwrap();
+    let y = matmul::linear(&mut g, "y", whole, eye, None, Activation::None).unwrap();
+    g.mark_output(y).unwrap();
+    for (offset, what) in [(2, "byte 2"), (4 * d * 4, "byte 96")] {
+        let e = g.copy_into("bad", p2, whole, offset).unwrap_err().to_string();
+        assert!(e.contains(what) && e.contains("within the tensor"), "{e}");
+    }
+    let plan = g.compile(&gpu.ctx, &gpu.registry).unwrap();
+    plan.poison(&gpu.ctx, f32::NAN);
+    let out = plan.run(&gpu.ctx, &[("x1", &x1), ("x2", &x2)]).unwrap();
+    let want: Vec<f32> = x1.iter().copied().chain(x2.iter().map(|v| v.max(0.0))).collect();
+    assert_eq!(out.tensors["y"], want);
+}
+
 #[test]
 fn bad_runs_give_clear_errors() {
     let gpu = gpu();

@@ -1,7 +1,9 @@
-//! The conv2d (implicit GEMM) and max-pool kernels against their CPU references: every conv shape
-//! class of ResNet-50 (7×7/2 p3 with C_in = 3 read from NCHW, 3×3/1, 3×3/2, 1×1/1, 1×1/2) on
+//! The conv2d (implicit GEMM), im2col and max-pool kernels against their CPU references: every conv
+//! shape class of ResNet-50 (7×7/2 p3 with C_in = 3 read from NCHW, 3×3/1, 3×3/2, 1×1/1, 1×1/2) on
 //! awkward sizes (odd H/W, channel counts that are not tile multiples, batch 1 and 3), with and
-//! without residual and ReLU, NCHW output, every tile configuration; NaN-poisoned outputs. The
+//! without residual and ReLU, NCHW output, every tile configuration; NaN-poisoned outputs. On CPU
+//! adapters strided convs of NHWC maps run as GEMMs (of the subsampled map or of the patch
+//! matrix), bit-identical to the conv kernel, which the GPU class runs. The
 //! f16 storage variants (input, weight, residual, output each f32 or f16; max-pool in f16) against
 //! the references on the f16-rounded inputs: f32 rounding is all that is left for an f32 output,
 //! half an f16 ulp more for an f16 one.
@@ -40,6 +42,9 @@ struct Case {
     residual: bool,
     tiles: Option<Tiles>,
     types: Types,
+    /// The graph's adapter class (None: the device's). On CPU adapters a strided k×k conv of an NHWC
+    /// map runs as im2col + GEMM, on GPU adapters as the conv kernel (`conv2d::conv2d`).
+    class: Option<AdapterClass>,
 }
 
 /// Element types of the input, weight, residual and output.
@@ -73,6 +78,7 @@ fn case(n: usize, h: usize, w: usize, cin: usize, cout: usize, k: usize, stride:
         residual: false,
         tiles: Some(ConvClass::of(cout, k, k).default_tiles(AdapterClass::Gpu)),
         types: ALL_F32,
+        class: None,
     }
 }
 
@@ -99,6 +105,9 @@ fn check(seed: u64, c: Case) -> Errors {
     let r = rng.vec(c.n * ho * wo * c.cout, -1.0, 1.0);
 
     let mut g = Graph::new(&gpu.ctx);
+    if let Some(class) = c.class {
+        g.target_mut().class = class;
+    }
     let xs = FeatureMap::graph_shape(c.input, c.n, c.h, c.w, c.cin);
     let ty = c.types;
     let tx = g.input("x", &xs, ty.x);
@@ -118,6 +127,7 @@ fn check(seed: u64, c: Case) -> Errors {
     if c.residual {
         inputs.push(("r", &r));
     }
+    let g_class = g.target().class;
     let (_, out) = run(g, &inputs);
     let geo = RefConv {
         n: c.n,
@@ -136,8 +146,23 @@ fn check(seed: u64, c: Case) -> Errors {
     let (x, w, r) = (as_stored(&x, ty.x), as_stored(&w, ty.w), as_stored(&r, ty.r));
     let want = conv2d_reference(&x, &w, c.bias.then_some(&b[..]), c.residual.then_some(&r[..]), geo);
     let what = format!(
-        "conv n{} {}x{} {}->{} k{} s{} p{} {:?}->{:?} {:?} bias={} res={} tiles={:?} {:?}",
-        c.n, c.h, c.w, c.cin, c.cout, c.k, c.stride, c.pad, c.input, c.output, c.act, c.bias, c.residual, c.tiles, ty
+        "conv n{} {}x{} {}->{} k{} s{} p{} {:?}->{:?} {:?} bias={} res={} tiles={:?} {:?} {:?}",
+        c.n,
+        c.h,
+        c.w,
+        c.cin,
+        c.cout,
+        c.k,
+        c.stride,
+        c.pad,
+        c.input,
+        c.output,
+        c.act,
+        c.bias,
+        c.residual,
+        c.tiles,
+        ty,
+        g_class
     );
     let bound = if ty.y == DType::F16 { F16_OUTPUT_BOUND } else { F32_OUTPUT_BOUND };
     let e = assert_close(&what, &out.tensors["y"], &want, bound);
@@ -153,7 +178,8 @@ fn stem_7x7_s2_p3_from_nchw() {
         c.act = Activation::Relu;
         check(10 + i as u64, c);
     }
-    // NHWC input too (same kernel, other address formula).
+    // NHWC input too (the conv kernel's other address formula). On CPU adapters both are the patch
+    // matrix, K = 147 padded to 148, and a GEMM.
     let mut c = case(1, 15, 13, 3, 20, 7, 2, 3);
     c.act = Activation::Relu;
     check(19, c);
@@ -170,6 +196,14 @@ fn conv_3x3_stride_1_and_2() {
             c.act = act;
             c.residual = res;
             check(seed, c);
+            if s == 2 {
+                // The device's class and the other one: the conv kernel and im2col + GEMM.
+                c.class = Some(match gpu().ctx.class {
+                    AdapterClass::Cpu => AdapterClass::Gpu,
+                    AdapterClass::Gpu => AdapterClass::Cpu,
+                });
+                check(seed + 100, c);
+            }
             seed += 1;
         }
     }
@@ -206,8 +240,9 @@ fn nchw_output_and_residual() {
 }
 
 /// The tuner's candidate tiles (the CPU class's defaults run in `cpu_class_default_tiles`), each on
-/// a 3×3/2 conv with C_in = 13 (scalar im2col and weight loads) and C_in = 12 (vec4 loads), and a
-/// 7×7/2 conv reading NCHW.
+/// a 3×3/2 conv with C_in = 13 (scalar im2col and weight loads) and C_in = 12 (vec4 loads) in the
+/// GPU class (the conv kernel; the CPU class runs these as im2col + GEMM, `conv_3x3_stride_1_and_2`),
+/// and a 7×7/2 conv reading NCHW (the conv kernel in either class).
 #[test]
 fn every_tile_configuration() {
     let tiles = [
@@ -221,11 +256,13 @@ fn every_tile_configuration() {
         c.tiles = Some(t);
         c.residual = true;
         c.act = Activation::Relu;
+        c.class = Some(AdapterClass::Gpu);
         check(80 + i as u64, c);
         // C_in % 4 == 0: the vec4 im2col and weight loads with these tiles.
         let mut c = case(2, 11, 9, 12, 70, 3, 2, 1);
         c.tiles = Some(t);
         c.residual = true;
+        c.class = Some(AdapterClass::Gpu);
         check(85 + i as u64, c);
         let mut c = case(1, 19, 17, 3, 64, 7, 2, 3);
         c.input = Layout::Nchw;
@@ -247,7 +284,8 @@ fn cpu_class_default_tiles() {
     };
     let stem16 = Types { x: DType::F32, ..ALL_F16 };
     for (seed, ty, stem_ty) in [(700, ALL_F32, ALL_F32), (710, ALL_F16, stem16)] {
-        // Stem 7×7/2 from the NCHW image (narrow k×k: 256×64 tiles, 32×8 blocks).
+        // Stem 7×7/2 from the NCHW image (narrow k×k: 256×64 tiles, 32×8 blocks; the patch matrix
+        // and the GEMM of the narrow 1×1 convs' variant).
         let mut c = case(1, 37, 29, 3, 64, 7, 2, 3);
         c.input = Layout::Nchw;
         c.act = Activation::Relu;
@@ -266,7 +304,8 @@ fn cpu_class_default_tiles() {
         check(seed + 3, cpu(c, ty));
         c.residual = true;
         check(seed + 4, cpu(c, ty));
-        // Wide 1×1/2 (the downsample shortcut) and 3×3/2 (32×16 blocks).
+        // Wide 1×1/2 (the downsample shortcut) and 3×3/2 (32×16 blocks), each the GEMM of a
+        // subsampled map or of the patch matrix.
         check(seed + 5, cpu(case(1, 13, 11, 64, 260, 1, 2, 0), ty));
         let mut c = case(1, 13, 11, 64, 132, 3, 2, 1);
         c.act = Activation::Relu;
@@ -351,13 +390,18 @@ fn max_pool_3x3_s2_p1_odd_sizes() {
 }
 
 /// K > MAX_K_PER_DISPATCH is split into chunks chained through the residual (lavapipe drops
-/// stores of long-K dispatches of the 16x16 kernel, see conv2d.rs): layer4's 3×3 conv (K = 4608)
-/// and a forced small split with residual, ReLU and NCHW output.
+/// stores of long-K dispatches of the 16x16 kernel, see conv2d.rs): layer4's 3×3/2 conv (K = 4608)
+/// in both classes (on CPU adapters im2col and one GEMM over the whole K: 110 output rows, several
+/// rows per invocation of the 32×16 blocks), a long 1×1 K, and a forced small split with residual,
+/// ReLU and NCHW output.
 #[test]
 fn long_k_is_split() {
-    let mut c = case(1, 3, 4, 512, 132, 3, 2, 1);
-    c.tiles = None; // the adapter's default (on lavapipe the CPU class's 32×16 blocks)
-    check(900, c);
+    for class in [AdapterClass::Cpu, AdapterClass::Gpu] {
+        let mut c = case(1, 21, 19, 512, 132, 3, 2, 1);
+        c.tiles = Some(ConvClass::of(132, 3, 3).default_tiles(class));
+        c.class = Some(class);
+        check(900, c);
+    }
     let mut c = case(2, 5, 6, 4100, 40, 1, 1, 0);
     c.residual = true;
     c.act = Activation::Relu;
@@ -455,6 +499,7 @@ fn f16_storage_every_conv_class() {
         c.residual = true;
         c.act = Activation::Relu;
         c.types = ALL_F16;
+        c.class = Some(AdapterClass::Gpu); // the conv kernel
         check(650 + i as u64, c);
     }
     // K split: the f16 residual enters the first chunk, partial sums stay f32, the last chunk
@@ -630,4 +675,185 @@ fn strided_1x1_conv_as_subsample_and_gemm_matches_the_conv_kernel_bit_for_bit() 
         let differ = via_gemm.iter().zip(&via_conv).filter(|(a, b)| a.to_bits() != b.to_bits()).count();
         assert_eq!(differ, 0, "seed {seed}: {differ} of {} outputs differ from the conv kernel's", via_gemm.len());
     }
+}
+
+/// The patch matrix (`im2col::im2col`) against its reference, bit for bit: every tap copied as it
+/// is (NaN payloads, ±inf and −0.0 included), zeros outside the map and in the columns past K.
+/// NHWC by channel quads (C_in % 4 == 0) and by single channels, NCHW (the camera images), the
+/// stem's K = 147 padded to 148 and wider padding, strides 1–3, windows that are not square, a
+/// range of images (a patch matrix made in parts), f32 and f16, NaN-poisoned output; and
+/// `pad_columns`, which pads a weight matrix the same way.
+#[test]
+fn im2col_copies_every_tap_bit_for_bit() {
+    use ssr_gpu::kernels::im2col::{im2col, im2col_reference, pad_columns, padded_k, Window};
+    let gpu = gpu();
+    let specials = [f32::from_bits(0x7fc0_1234), f32::INFINITY, f32::NEG_INFINITY, -0.0];
+    let win = |kh, kw, stride, pad| Window { kh, kw, stride, pad };
+    let (nhwc, nchw) = (Layout::Nhwc, Layout::Nchw);
+    for (seed, layout, n, h, w, c, wi, extra, images, dtype) in [
+        (760, nhwc, 2, 9, 7, 12, win(3, 3, 2, 1), 0, 0..2, DType::F32),
+        (761, nhwc, 1, 11, 13, 5, win(3, 3, 2, 1), 0, 0..1, DType::F32),
+        (762, nchw, 3, 8, 6, 3, win(7, 7, 2, 3), 0, 0..3, DType::F32),
+        (763, nhwc, 1, 6, 5, 8, win(3, 2, 1, 0), 8, 0..1, DType::F32),
+        (764, nchw, 5, 9, 11, 3, win(7, 7, 2, 3), 4, 2..5, DType::F32),
+        (765, nhwc, 2, 13, 11, 24, win(3, 3, 2, 1), 0, 0..2, DType::F16),
+        (766, nhwc, 3, 7, 9, 7, win(3, 3, 3, 2), 4, 1..2, DType::F16),
+    ] {
+        let mut rng = Rng::new(seed);
+        let mut x = rng.vec(n * h * w * c, -1.0, 1.0);
+        // In the last image, which every range of this table reads.
+        for (j, &v) in specials.iter().enumerate() {
+            let per = x.len() / n;
+            x[(images.end - 1) * per + (j * 7919 + 13) % per] = v;
+        }
+        let x = as_stored(&x, dtype);
+        let kp = padded_k(wi.kh * wi.kw * c) + extra;
+        let mut g = Graph::new(&gpu.ctx);
+        let tx = g.input("x", &FeatureMap::graph_shape(layout, n, h, w, c), dtype);
+        let fm = FeatureMap::wrap(&g, tx, layout, n, h, w, c).unwrap();
+        let y = im2col(&mut g, "y", fm, wi, kp, images.clone()).unwrap();
+        g.mark_output(y).unwrap();
+        let (_, out) = run(g, &[("x", &x)]);
+        let all = im2col_reference(&x, layout, (n, h, w, c), wi, kp);
+        let per_image = all.len() / n;
+        let want = &all[images.start * per_image..images.end * per_image];
+        let got = &out.tensors["y"];
+        assert_eq!(got.len(), want.len());
+        let differ = got.iter().zip(want).filter(|(a, b)| a.to_bits() != b.to_bits()).count();
+        let what = format!("im2col {layout:?} n{n} {h}x{w}x{c} {wi:?} to {kp} columns, images {images:?} {dtype:?}");
+        assert_eq!(differ, 0, "{what}: {differ} values differ");
+        assert!(want.iter().any(|v| v.is_nan()) && want.iter().any(|v| v.to_bits() == (-0.0f32).to_bits()), "{what}");
+    }
+    // A [37, 147] weight to 148 and to 152 columns.
+    let mut rng = Rng::new(767);
+    let a = rng.vec(37 * 147, -1.0, 1.0);
+    for kp in [148, 152] {
+        let mut g = Graph::new(&gpu.ctx);
+        let ta = g.input("a", &[37, 147], DType::F32);
+        let y = pad_columns(&mut g, "y", ta, kp).unwrap();
+        g.mark_output(y).unwrap();
+        let (_, out) = run(g, &[("a", &a)]);
+        let want: Vec<f32> =
+            a.chunks(147).flat_map(|r| r.iter().copied().chain(std::iter::repeat_n(0.0, kp - 147))).collect();
+        assert!(out.tensors["y"].iter().zip(&want).all(|(x, y)| x.to_bits() == y.to_bits()), "pad_columns to {kp}");
+    }
+    // Bad column counts and image ranges are graph errors.
+    let mut g = Graph::new(&gpu.ctx);
+    let tx = g.input("x", &[2 * 5 * 5, 3], DType::F32);
+    let fm = FeatureMap::wrap(&g, tx, Layout::Nhwc, 2, 5, 5, 3).unwrap();
+    for kp in [26, 30] {
+        let e = im2col(&mut g, "y", fm, win(3, 3, 1, 1), kp, 0..2).unwrap_err();
+        assert!(e.to_string().contains("multiple of 4, at least K"), "{e}");
+    }
+    for images in [1..3, 1..1] {
+        let e = im2col(&mut g, "y", fm, win(3, 3, 1, 1), 28, images).unwrap_err();
+        assert!(e.to_string().contains("of a map of 2 images"), "{e}");
+    }
+}
+
+/// On CPU adapters a strided k×k conv (the stem, layers 2–4's 3×3/2) runs as the patch matrix and
+/// the GEMM (`conv2d::conv2d`), so a cold lavapipe compiles no conv variant for it; elsewhere it is
+/// the conv kernel. Both sum the same products in the same k order with the same epilogue, so with
+/// the same tiles they agree bit for bit: residual, ReLU and bias, C_in on and off the quads (the
+/// weight then padded to the patch matrix's columns), the stem's 7×7 window on NHWC and NCHW
+/// input, M and C_out off the tile grid, f32 and f16 storage; and both match the reference.
+#[test]
+fn strided_kxk_conv_as_im2col_and_gemm_matches_the_conv_kernel_bit_for_bit() {
+    let gpu = gpu();
+    let (nhwc, nchw) = (Layout::Nhwc, Layout::Nchw);
+    for (seed, layout, n, h, w, cin, cout, k, ty) in [
+        (770, nhwc, 1, 13, 11, 20, 70, 3, ALL_F32),
+        (771, nhwc, 3, 9, 6, 13, 40, 3, ALL_F32),
+        (772, nhwc, 2, 15, 13, 3, 64, 7, ALL_F32),
+        (773, nchw, 2, 19, 17, 3, 64, 7, ALL_F32),
+        (774, nhwc, 2, 11, 9, 24, 36, 3, ALL_F16),
+        (775, nchw, 1, 21, 18, 3, 64, 7, Types { x: DType::F32, ..ALL_F16 }),
+    ] {
+        let (pad, kk) = (k / 2, k * k * cin);
+        let (ho, wo) = ((h + 2 * pad - k) / 2 + 1, (w + 2 * pad - k) / 2 + 1);
+        let mut rng = Rng::new(seed);
+        let x = as_stored(&rng.vec(n * h * w * cin, -1.0, 1.0), ty.x);
+        let wt = as_stored(&rng.vec(cout * kk, -0.3, 0.3), ty.w);
+        let (b, r) = (rng.vec(cout, -0.5, 0.5), as_stored(&rng.vec(n * ho * wo * cout, -1.0, 1.0), ty.r));
+        let tiles = ConvClass::of(cout, k, k).default_tiles(AdapterClass::Gpu);
+        let run_as = |class: AdapterClass| {
+            let mut g = Graph::new(&gpu.ctx);
+            g.target_mut().class = class;
+            let tx = g.input("x", &FeatureMap::graph_shape(layout, n, h, w, cin), ty.x);
+            let tw = g.input("w", &[cout, kk], ty.w);
+            let tb = g.input("b", &[cout], DType::F32);
+            let tr = g.input("r", &FeatureMap::graph_shape(Layout::Nhwc, n, ho, wo, cout), ty.r);
+            let fm = FeatureMap::wrap(&g, tx, layout, n, h, w, cin).unwrap();
+            let mut opts = Conv2dOptions::square(k, 2, pad).act(Activation::Relu).out_dtype(ty.y);
+            opts.tiles = Some(tiles);
+            let y = conv2d::conv2d(&mut g, "y", fm, tw, Some(tb), Some(tr), opts).unwrap();
+            g.mark_output(y.id).unwrap();
+            let shaders: Vec<&str> = g.kernel_keys().map(|k| k.shader).collect();
+            let (_, out) = run(g, &[("x", &x), ("w", &wt), ("b", &b), ("r", &r)]);
+            (shaders, out.tensors["y"].clone())
+        };
+        let ((cpu_shaders, via_gemm), (gpu_shaders, via_conv)) = (run_as(AdapterClass::Cpu), run_as(AdapterClass::Gpu));
+        let want_shaders: &[&str] = if kk % 4 == 0 { &["im2col", "matmul"] } else { &["im2col", "im2col", "matmul"] };
+        assert_eq!(cpu_shaders, want_shaders, "CPU class: the patch matrix (and the padded weight), then the GEMM");
+        assert_eq!(gpu_shaders, ["conv2d"], "GPU class: the conv kernel");
+        let geo = RefConv {
+            n,
+            h,
+            w,
+            cin,
+            cout,
+            kh: k,
+            kw: k,
+            stride: 2,
+            pad,
+            input: layout,
+            output: Layout::Nhwc,
+            act: Activation::Relu,
+        };
+        let want = conv2d_reference(&x, &wt, Some(&b), Some(&r), geo);
+        let bound = if ty.y == DType::F16 { F16_OUTPUT_BOUND } else { F32_OUTPUT_BOUND };
+        assert_close(&format!("{k}×{k}/2 from {layout:?} as im2col + GEMM"), &via_gemm, &want, bound);
+        let differ = via_gemm.iter().zip(&via_conv).filter(|(a, b)| a.to_bits() != b.to_bits()).count();
+        assert_eq!(differ, 0, "seed {seed}: {differ} of {} outputs differ from the conv kernel's", via_gemm.len());
+    }
+}
+
+/// How a strided k×k conv runs on a CPU adapter (graphs built, not run): the patch matrix and the
+/// GEMM, from NHWC and from NCHW (the stem reading the camera images), with the weight padded where
+/// K % 4 != 0; a patch matrix over the engine's storage binding size in parts of whole images,
+/// each part's GEMM output copied into place (the stem: 218 MB for six cameras); and the conv
+/// kernel where parts do not apply (a residual, or one image's patches over a binding).
+#[test]
+fn strided_kxk_conv_on_cpu_adapters_runs_as_patches_and_gemm_in_parts_that_fit_a_binding() {
+    let gpu = gpu();
+    let ops = |layout: Layout, n: usize, h: usize, w: usize, cin: usize, k: usize, residual: bool| {
+        let mut g = Graph::new(&gpu.ctx);
+        g.target_mut().class = AdapterClass::Cpu;
+        let tx = g.input("x", &FeatureMap::graph_shape(layout, n, h, w, cin), DType::F32);
+        let tw = g.input("w", &[64, k * k * cin], DType::F32);
+        let (ho, wo) = ((h + 2 * (k / 2) - k) / 2 + 1, (w + 2 * (k / 2) - k) / 2 + 1);
+        let tr = residual.then(|| g.input("r", &[n * ho * wo, 64], DType::F32));
+        let fm = FeatureMap::wrap(&g, tx, layout, n, h, w, cin).unwrap();
+        conv2d::conv2d(&mut g, "y", fm, tw, None, tr, Conv2dOptions::square(k, 2, k / 2)).unwrap();
+        g.ops()
+            .iter()
+            .map(|op| match &op.kind {
+                ssr_gpu::graph::OpKind::Dispatch(d) => d.key.shader.to_string(),
+                ssr_gpu::graph::OpKind::Copy { dst_offset, .. } => format!("copy to {dst_offset}"),
+            })
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(ops(Layout::Nchw, 2, 37, 29, 3, 7, false), ["im2col", "im2col", "matmul"], "NCHW, K = 147");
+    assert_eq!(ops(Layout::Nhwc, 2, 37, 29, 12, 3, true), ["im2col", "matmul"], "NHWC, residual");
+    // The model's largest in one part: layer2's first 3×3/2, 6 cameras of 96×160×128 (106 MB).
+    assert_eq!(ops(Layout::Nhwc, 6, 96, 160, 128, 3, false), ["im2col", "matmul"]);
+    // The stem: 6 × 192·320 rows of 148 columns (36.4 MB an image) in two parts of three images.
+    let part = 3 * 192 * 320 * 64 * 4;
+    let stem = ["im2col", "im2col", "matmul", "copy to 0", "im2col", "matmul"].map(String::from).to_vec();
+    let mut want = stem;
+    want.push(format!("copy to {part}"));
+    assert_eq!(ops(Layout::Nchw, 6, 384, 640, 3, 7, false), want);
+    // In parts only without a residual; one image's patches over a binding: the conv kernel.
+    assert_eq!(ops(Layout::Nchw, 6, 384, 640, 3, 7, true), ["conv2d"], "parts and a residual");
+    assert_eq!(ops(Layout::Nhwc, 1, 1100, 1100, 12, 7, false), ["conv2d"], "one image's patches over 128 MiB");
 }

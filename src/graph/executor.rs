@@ -46,7 +46,7 @@ pub struct RunOutputs {
 
 enum Step {
     Pass { stage: String, ops: Vec<CompiledDispatch> },
-    Copy { src: Arc<wgpu::Buffer>, dst: Arc<wgpu::Buffer>, bytes: u64 },
+    Copy { src: Arc<wgpu::Buffer>, dst: Arc<wgpu::Buffer>, dst_offset: u64, bytes: u64 },
 }
 
 struct CompiledDispatch {
@@ -200,9 +200,10 @@ impl Plan {
                         _ => steps.push(Step::Pass { stage: op.stage.clone(), ops: vec![cd] }),
                     }
                 }
-                OpKind::Copy { src, dst } => {
+                OpKind::Copy { src, dst, dst_offset } => {
                     let bytes = padded_bytes(g.tensors[src.0].byte_len());
-                    steps.push(Step::Copy { src: buffers[src.0].clone(), dst: buffers[dst.0].clone(), bytes });
+                    let (src, dst) = (buffers[src.0].clone(), buffers[dst.0].clone());
+                    steps.push(Step::Copy { src, dst, dst_offset: *dst_offset, bytes });
                 }
             }
         }
@@ -349,7 +350,9 @@ impl Plan {
                         pass.dispatch_workgroups(d.workgroups[0], d.workgroups[1], d.workgroups[2]);
                     }
                 }
-                Step::Copy { src, dst, bytes } => enc.copy_buffer_to_buffer(src, 0, dst, 0, *bytes),
+                Step::Copy { src, dst, dst_offset, bytes } => {
+                    enc.copy_buffer_to_buffer(src, 0, dst, *dst_offset, *bytes)
+                }
             }
         }
         for (id, off) in &self.outputs {

@@ -84,10 +84,12 @@ pub struct Dispatch {
 #[derive(Clone, Debug)]
 pub enum OpKind {
     Dispatch(Dispatch),
-    /// Buffer-to-buffer copy of a whole tensor (e.g. carrying state to the next frame).
+    /// Buffer-to-buffer copy of a whole tensor (e.g. carrying state to the next frame), into `dst`
+    /// from byte `dst_offset` on (a part of a tensor made in parts).
     Copy {
         src: TensorId,
         dst: TensorId,
+        dst_offset: u64,
     },
 }
 
@@ -103,7 +105,7 @@ impl Op {
     pub fn uses(&self) -> Vec<(TensorId, Access)> {
         match &self.kind {
             OpKind::Dispatch(d) => d.bindings.iter().map(|b| (b.tensor, b.access)).collect(),
-            OpKind::Copy { src, dst } => vec![(*src, Access::Read), (*dst, Access::Write)],
+            OpKind::Copy { src, dst, .. } => vec![(*src, Access::Read), (*dst, Access::Write)],
         }
     }
 }
@@ -270,7 +272,22 @@ impl<T> Graph<T> {
         if a != b {
             return Err(Error::Graph(format!("{label}: copy of {a} bytes into {b} bytes")));
         }
-        self.ops.push(Op { label: label.to_string(), stage: self.stage.clone(), kind: OpKind::Copy { src, dst } });
+        let kind = OpKind::Copy { src, dst, dst_offset: 0 };
+        self.ops.push(Op { label: label.to_string(), stage: self.stage.clone(), kind });
+        Ok(())
+    }
+
+    /// Copy all of `src` into `dst` at byte `dst_offset`: one part of a tensor that several ops
+    /// make in parts. The size and the offset are multiples of 4 bytes (wgpu's copy alignment).
+    pub fn copy_into(&mut self, label: &str, src: TensorId, dst: TensorId, dst_offset: usize) -> Result<()> {
+        let (a, b) = (self.info(src)?.byte_len(), self.info(dst)?.byte_len());
+        if !a.is_multiple_of(4) || !dst_offset.is_multiple_of(4) || dst_offset + a > b {
+            return Err(Error::Graph(format!(
+                "{label}: copy of {a} bytes to byte {dst_offset} of {b} bytes (multiples of 4, within the tensor)"
+            )));
+        }
+        let kind = OpKind::Copy { src, dst, dst_offset: dst_offset as u64 };
+        self.ops.push(Op { label: label.to_string(), stage: self.stage.clone(), kind });
         Ok(())
     }
 

@@ -75,6 +75,15 @@ pub fn out_size(input: usize, k: usize, stride: usize, pad: usize) -> Result<usi
     Ok((input + 2 * pad - k) / stride + 1)
 }
 
+/// Index of element (n, y, x, c) of a map in `layout`.
+#[inline]
+pub fn map_index(layout: Layout, (h, w, c): (usize, usize, usize), n: usize, y: usize, x: usize, ch: usize) -> usize {
+    match layout {
+        Layout::Nhwc => ((n * h + y) * w + x) * c + ch,
+        Layout::Nchw => ((n * c + ch) * h + y) * w + x,
+    }
+}
+
 /// Geometry and epilogue of one convolution.
 #[derive(Clone, Copy, Debug)]
 pub struct Conv2dOptions {

@@ -10,9 +10,10 @@
 //! ([`relayout_oihw_to_ohwi`]). The kernel can also read an NCHW input (the camera images as
 //! delivered, so the stem needs no permute) and write an NCHW output (the FPN's img_feats).
 
-use crate::device::AdapterClass;
+use crate::device::{AdapterClass, RequiredLimits};
 use crate::error::{Error, Result};
 use crate::graph::{params, Access, Binding, Dispatch, TensorId};
+use crate::kernels::im2col::{im2col, pad_columns, padded_k, Window};
 use crate::kernels::matmul::{
     conv1x1_into, quad_loads_fit, register_tile_code, residual_variant, stores_in_row_loop, tile_load_calls,
     Activation, EpilogueSwitches, Tiles,
@@ -43,7 +44,7 @@ struct Conv2dParams {
     _pad: u32,
 }
 
-pub use crate::kernels::conv::{out_size, Conv2dOptions, FeatureMap, Layout, MAX_K_PER_DISPATCH};
+pub use crate::kernels::conv::{map_index, out_size, Conv2dOptions, FeatureMap, Layout, MAX_K_PER_DISPATCH};
 
 fn validate_tiles(t: &Tiles) -> Result<()> {
     let threads = (t.bm / t.tm.max(1)) * (t.bn / t.tn.max(1));
@@ -129,13 +130,30 @@ pub fn conv2d(
     // as many seconds of JIT again at a cold start, for a copy of a quarter of the map
     // (docs/perf.md, session 18).
     let one_by_one = opts.kh == 1 && opts.kw == 1 && opts.pad == 0;
-    let strided_gemm = one_by_one && opts.stride > 1 && g.target().class == AdapterClass::Cpu;
+    let cpu = g.target().class == AdapterClass::Cpu;
+    let strided_gemm = one_by_one && opts.stride > 1 && cpu;
     let gemm = (one_by_one && opts.stride == 1) || strided_gemm;
     if gemm && x.layout == Layout::Nhwc && opts.output == Layout::Nhwc && k <= opts.max_k_per_dispatch {
         let a = if strided_gemm { subsample(g, &format!("{label} (subsample)"), x, opts.stride)?.id } else { x.id };
         let y = g.tensor(label, &out_shape, opts.out_dtype);
         conv1x1_into(g, label, a, w, bias, residual, y, opts.act, tiles)?;
         return Ok(FeatureMap { id: y, n: x.n, h: ho, w: wo, c: cout, layout: opts.output });
+    }
+    // On CPU adapters a strided k×k conv (the stem, the 3×3/2 convs of layers 2–4) is the GEMM of
+    // its patch matrix, on the tiles of its conv class: the GEMM variant is one the frame compiles
+    // anyway (for the 1×1 convs or the Winograd GEMMs), where a conv variant would cost lavapipe
+    // seconds of JIT at a cold start (docs/perf.md, session 20). The same products in the same k
+    // order with the same epilogue: bit-identical to the conv kernel with these tiles where that
+    // sums K in one dispatch (the GEMM does not split K: its one loop is over K). A patch matrix
+    // over a storage binding (the stem's, 218 MB for six cameras) is made and multiplied a few
+    // images at a time, each part's output copied into place; without a residual only, which
+    // would need the same parts.
+    if cpu && !one_by_one && opts.stride > 1 && opts.output == Layout::Nhwc {
+        let per_image = ho * wo * padded_k(k) * g.dtype(x.id).size();
+        let per_part = (RequiredLimits::STORAGE_BINDING as usize / per_image).min(x.n);
+        if per_part == x.n || (per_part > 0 && residual.is_none()) {
+            return strided_conv_as_gemm(g, label, x, w, bias, residual, &opts, tiles, (ho, wo, per_part));
+        }
     }
 
     // K split (see MAX_K_PER_DISPATCH): chunk boundaries on multiples of BK.
@@ -227,6 +245,45 @@ pub fn conv2d(
     Ok(FeatureMap { id: y, n: x.n, h: ho, w: wo, c: cout, layout: opts.output })
 }
 
+/// [`conv2d`]'s strided k×k conv on CPU adapters: the patch matrix of `per_part` images at a time
+/// ([`im2col`]), times the weight (zero-padded to the patches' columns where K % 4 != 0). The
+/// output map is `ho`×`wo`.
+#[allow(clippy::too_many_arguments)]
+fn strided_conv_as_gemm(
+    g: &mut Graph,
+    label: &str,
+    x: FeatureMap,
+    w: TensorId,
+    bias: Option<TensorId>,
+    residual: Option<TensorId>,
+    opts: &Conv2dOptions,
+    tiles: Tiles,
+    (ho, wo, per_part): (usize, usize, usize),
+) -> Result<FeatureMap> {
+    let k = opts.kh * opts.kw * x.c;
+    let kp = padded_k(k);
+    let win = Window { kh: opts.kh, kw: opts.kw, stride: opts.stride, pad: opts.pad };
+    let cout = g.shape(w)[0];
+    let wp = if kp == k { w } else { pad_columns(g, &format!("{label} (weight to {kp} columns)"), w, kp)? };
+    let y = g.tensor(label, &FeatureMap::graph_shape(Layout::Nhwc, x.n, ho, wo, cout), opts.out_dtype);
+    if per_part >= x.n {
+        let patches = im2col(g, &format!("{label} (im2col)"), x, win, kp, 0..x.n)?;
+        conv1x1_into(g, label, patches, wp, bias, residual, y, opts.act, tiles)?;
+    } else {
+        let row_bytes = cout * opts.out_dtype.size();
+        for first in (0..x.n).step_by(per_part) {
+            let images = first..(first + per_part).min(x.n);
+            let part = format!("{label} (images {}..{})", images.start, images.end);
+            let rows = images.len() * ho * wo;
+            let patches = im2col(g, &format!("{part} (im2col)"), x, win, kp, images)?;
+            let yp = g.tensor(&part, &[rows, cout], opts.out_dtype);
+            conv1x1_into(g, &part, patches, wp, bias, None, yp, opts.act, tiles)?;
+            g.copy_into(&format!("{part} (into place)"), yp, y, first * ho * wo * row_bytes)?;
+        }
+    }
+    Ok(FeatureMap { id: y, n: x.n, h: ho, w: wo, c: cout, layout: Layout::Nhwc })
+}
+
 /// The im2col part of the `//!gen` markers of `shaders/conv2d.wgsl`: per-row state (`row_decl`)
 /// and the A-tile loads of one K step (`a_load`), as named variables and straight-line code:
 /// lavapipe lowers loop-indexed private arrays to per-lane gathers/scatters, and ends a shader
@@ -271,15 +328,6 @@ pub fn relayout_oihw_to_ohwi(w: &[f32], cout: usize, cin: usize, kh: usize, kw: 
         }
     }
     out
-}
-
-/// Index of element (n, y, x, c) of a map in `layout`.
-#[inline]
-pub fn map_index(layout: Layout, (h, w, c): (usize, usize, usize), n: usize, y: usize, x: usize, ch: usize) -> usize {
-    match layout {
-        Layout::Nhwc => ((n * h + y) * w + x) * c + ch,
-        Layout::Nchw => ((n * c + ch) * h + y) * w + x,
-    }
 }
 
 /// Geometry of [`conv2d_reference`].

@@ -7,6 +7,7 @@ pub mod conv;
 pub mod conv2d;
 pub mod deformable;
 pub mod elementwise;
+pub mod im2col;
 pub mod matmul;
 pub mod non_finite;
 pub mod norm;

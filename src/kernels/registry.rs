@@ -24,6 +24,7 @@ fn shader_source(name: &str) -> Option<&'static str> {
         "permute" => include_str!("../../shaders/permute.wgsl"),
         "conv2d" => include_str!("../../shaders/conv2d.wgsl"),
         "max_pool" => include_str!("../../shaders/max_pool.wgsl"),
+        "im2col" => include_str!("../../shaders/im2col.wgsl"),
         "deformable_sampling" => include_str!("../../shaders/deformable_sampling.wgsl"),
         "attention" => include_str!("../../shaders/attention.wgsl"),
         "non_finite" => include_str!("../../shaders/non_finite.wgsl"),
