@@ -31,15 +31,33 @@ pub const CONVERT_HINT: &str = "convert the released .pth checkpoint with `.venv
 impl WeightsError {
     /// The message without the advice on converting the checkpoint, for safetensors files that
     /// are not weights (frame bundles share the container, and the caller gives its own advice).
+    /// Without the "weights file PATH: " that starts most messages either: the caller names the
+    /// file as what it is.
     pub fn container_message(&self) -> String {
-        let m = self.to_string();
+        let mut m = self.to_string();
         for tail in [format!("; re-copy the file or {CONVERT_HINT}"), format!("; {CONVERT_HINT}")] {
             if let Some(head) = m.strip_suffix(&tail) {
-                return head.to_string();
+                m = head.to_string();
+                break;
             }
+        }
+        let path = self.path().display().to_string();
+        if let Some(rest) = m.strip_prefix(&format!("weights file {path}: ")) {
+            return rest.to_string();
+        }
+        if let Some(rest) = m.strip_prefix(&format!("weights file {path} ")) {
+            return format!("the file {rest}");
+        }
+        if let Some(rest) = m.strip_prefix(&format!("cannot read weights file {path}: ")) {
+            return format!("cannot read the file: {rest}");
         }
         m
     }
+}
+
+/// Whether `name` is a dtype of the safetensors format (whether this engine takes it or not).
+fn is_safetensors_dtype(name: &str) -> bool {
+    serde_json::from_value::<Dtype>(Value::String(name.to_string())).is_ok()
 }
 
 /// Largest header the safetensors format allows (same limit as the `safetensors` crate).
@@ -219,6 +237,9 @@ impl WeightsError {
 
     fn problem_line(&self) -> String {
         match self {
+            WeightsError::BadDtype { key, dtype, .. } if !is_safetensors_dtype(dtype) => {
+                format!("tensor `{key}` has dtype {dtype}, which is not a safetensors dtype: the file is malformed")
+            }
             WeightsError::BadDtype { key, dtype, .. } => format!(
                 "tensor `{key}` has dtype {dtype}; accepted are F32, F16, BF16 \
                  (I64 only for *.num_batches_tracked)"

@@ -164,14 +164,34 @@ fn frame_bundle_errors_name_the_file_and_the_tensor() {
     write_frame_bundle(&p, &good).unwrap();
     let bytes = std::fs::read(&p).unwrap();
     std::fs::write(&p, &bytes[..bytes.len() / 2]).unwrap();
-    // Container errors give bundle advice, not the weights loader's checkpoint advice.
-    for msg in [expect_bad(&p, &["truncated", "re-export the bundle"]), {
-        std::fs::write(&p, b"{\"img\": 1}").unwrap();
-        expect_bad(&p, &["re-export the bundle"])
-    }] {
+    // Container errors give bundle advice and words, not the weights loader's: no checkpoint
+    // advice, no "weights file", no list of the dtypes weights may have. A dtype that safetensors
+    // does not define (the header is otherwise valid) is named as such.
+    let header = r#"{"command":{"dtype":"Q4_K","shape":[3],"data_offsets":[0,12]}}"#;
+    let mut unknown_dtype = (header.len() as u64).to_le_bytes().to_vec();
+    unknown_dtype.extend_from_slice(header.as_bytes());
+    unknown_dtype.extend_from_slice(&[0u8; 12]);
+    for msg in [
+        expect_bad(&p, &["the file is truncated", "re-export the bundle"]),
+        {
+            std::fs::write(&p, b"{\"img\": 1}").unwrap();
+            expect_bad(&p, &["re-export the bundle"])
+        },
+        {
+            std::fs::write(&p, &unknown_dtype).unwrap();
+            expect_bad(
+                &p,
+                &["tensor `command` has dtype Q4_K, which is not a safetensors dtype", "re-export the bundle"],
+            )
+        },
+    ] {
         assert!(!msg.contains("convert_checkpoint"), "weights advice in a bundle error: {msg}");
+        assert!(
+            !msg.contains("weights file") && !msg.contains("accepted are"),
+            "weights words in a bundle error: {msg}"
+        );
     }
-    tried += 2;
+    tried += 3;
     eprintln!("{tried} bad frame bundles rejected");
 }
 

@@ -185,6 +185,9 @@ fn stem_7x7_s2_p3_from_nchw() {
     check(19, c);
 }
 
+/// In the device's class: on lavapipe (CPU class) stride 2 is the patch matrix and a GEMM; the conv
+/// kernel's stride 2 runs in the GPU class in `every_tile_configuration` and
+/// `strided_kxk_conv_as_im2col_and_gemm_matches_the_conv_kernel_bit_for_bit`.
 #[test]
 fn conv_3x3_stride_1_and_2() {
     let mut seed = 30;
@@ -196,14 +199,6 @@ fn conv_3x3_stride_1_and_2() {
             c.act = act;
             c.residual = res;
             check(seed, c);
-            if s == 2 {
-                // The device's class and the other one: the conv kernel and im2col + GEMM.
-                c.class = Some(match gpu().ctx.class {
-                    AdapterClass::Cpu => AdapterClass::Gpu,
-                    AdapterClass::Gpu => AdapterClass::Cpu,
-                });
-                check(seed + 100, c);
-            }
             seed += 1;
         }
     }

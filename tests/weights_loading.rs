@@ -313,7 +313,7 @@ fn wrong_dtype_is_named() {
         other => panic!("expected BadDtype, got {other:?}"),
     }
     let msg = e.to_string();
-    assert!(msg.contains(key) && msg.contains("I32"), "{msg}");
+    assert!(msg.contains(key) && msg.contains("I32") && msg.contains("accepted are F32, F16, BF16"), "{msg}");
 
     // I64 is only for num_batches_tracked.
     let t = ts.iter_mut().find(|t| t.name == key).unwrap();
@@ -341,6 +341,8 @@ fn unknown_dtype_string_is_bad_dtype() {
         }
         other => panic!("expected BadDtype, got {other:?}"),
     }
+    let msg = e.to_string();
+    assert!(msg.contains("tensor `a` has dtype Q4_K, which is not a safetensors dtype"), "{msg}");
 }
 
 #[test]
