@@ -11,6 +11,7 @@ use std::time::Instant;
 
 use crate::engine::{Engine, Frame, Outputs};
 use crate::error::{Error, Result};
+use crate::io::scene_run::StopFlag;
 
 /// What to run and what counts as growth.
 #[derive(Clone, Debug)]
@@ -23,6 +24,9 @@ pub struct SoakOptions {
     pub host_tolerance: u64,
     /// Allowed growth of the GPU allocator's allocated bytes from warm-up to the end (bytes).
     pub gpu_tolerance: u64,
+    /// Stop between frames when this is requested (`ssr-gpu soak`: SIGINT): [`Error::Interrupted`]
+    /// with the frames done and the memory samples so far.
+    pub stop: Option<StopFlag>,
 }
 
 /// One memory sample.
@@ -150,6 +154,15 @@ pub fn run(
     let mut scene_changes = 0;
     let t0 = Instant::now();
     for i in 0..opts.frames {
+        if opts.stop.as_ref().is_some_and(|s| s.is_requested()) {
+            let last = samples.last().expect("the start sample");
+            return Err(Error::Interrupted(format!(
+                "soak stopped before frame {i} of {} ({} bit-identity checks passed); last memory sample: {}",
+                opts.frames,
+                identical_checks,
+                last.line()
+            )));
+        }
         let (scene, j) = place(i);
         let mut frame = base[j % base.len()].clone();
         frame.scene_token = Some(format!("soak-scene-{scene}"));

@@ -35,7 +35,7 @@ fn case_dir() -> PathBuf {
 /// What the soak run is asked for: 3 frames over 2 scenes (scene 0: frame 1; scene 1: frame 1,
 /// then frame 2 with history), the tolerances of `ssr-gpu soak`'s defaults.
 const SOAK: SoakOptions =
-    SoakOptions { frames: 3, scenes: 2, every: 0, host_tolerance: 64 << 20, gpu_tolerance: 1 << 20 };
+    SoakOptions { frames: 3, scenes: 2, every: 0, host_tolerance: 64 << 20, gpu_tolerance: 1 << 20, stop: None };
 
 struct Shared {
     _dir: tempfile::TempDir,
@@ -140,6 +140,35 @@ fn soak_three_frames_over_two_scenes() {
     assert_eq!(r.gpu_growth_bytes.is_some(), vulkan, "{r:?}");
     assert!(r.gpu_growth_bytes.unwrap_or(0) <= SOAK.gpu_tolerance as i64, "{r:?}");
     assert!(r.median_frame_ms > 0.0 && r.wall_s > 0.0, "{r:?}");
+}
+
+/// A soak asked to stop (`ssr-gpu soak` asks on SIGINT) ends before its next frame with
+/// `Error::Interrupted`, naming the frame and the last memory sample. Asked at the start sample
+/// (before frame 0: the check is the same before every frame), so no frame runs.
+#[test]
+fn soak_stops_between_frames_when_asked() {
+    let s = shared();
+    let stop = ssr_gpu::io::scene_run::StopFlag::new();
+    let opts = SoakOptions { stop: Some(stop.clone()), ..SOAK };
+    let mut frames_run = 0;
+    let r = ssr_gpu::soak::run(
+        &s.engine,
+        &[s.frame("frame1")],
+        &opts,
+        |m| {
+            if m.frames_done == 0 {
+                stop.request();
+            }
+        },
+        |_, _| frames_run += 1,
+    );
+    match r {
+        Err(Error::Interrupted(m)) => {
+            assert!(m.contains("soak stopped before frame 0 of 3") && m.contains("last memory sample"), "{m}")
+        }
+        other => panic!("expected Error::Interrupted, got {other:?}"),
+    }
+    assert_eq!(frames_run, 0);
 }
 
 /// The last encoder LayerNorm's bias: a NaN there reaches one channel of every BEV cell directly

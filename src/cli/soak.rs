@@ -4,6 +4,7 @@ use std::path::PathBuf;
 
 use clap::Args;
 
+use ssr_gpu::io::scene_run::stop_on_sigint;
 use ssr_gpu::soak::SoakOptions;
 
 use super::{DeviceArgs, ModelOptions};
@@ -44,6 +45,8 @@ pub fn run(dev: &DeviceArgs, a: SoakArgs) -> anyhow::Result<()> {
         every: a.every,
         host_tolerance: a.host_tolerance_mib << 20,
         gpu_tolerance: a.gpu_tolerance_mib << 20,
+        // Ctrl-C ends the soak after the frame in flight, with what it saw so far (a second one at once).
+        stop: Some(stop_on_sigint()?),
     };
     let weights = super::weights_or_synthetic(a.weights, false)?;
     let base = super::synthetic_frames(&["frame1", "frame2", "frame3"])?;
