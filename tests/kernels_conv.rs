@@ -186,7 +186,7 @@ fn stem_7x7_s2_p3_from_nchw() {
 }
 
 /// In the device's class: on lavapipe (CPU class) stride 2 is the patch matrix and a GEMM; the conv
-/// kernel's stride 2 runs in the GPU class in `every_tile_configuration` and
+/// kernel's stride 2 runs in the GPU class in `long_k_is_split` and
 /// `strided_kxk_conv_as_im2col_and_gemm_matches_the_conv_kernel_bit_for_bit`.
 #[test]
 fn conv_3x3_stride_1_and_2() {
@@ -235,9 +235,9 @@ fn nchw_output_and_residual() {
 }
 
 /// The tuner's candidate tiles (the CPU class's defaults run in `cpu_class_default_tiles`), each on
-/// a 3×3/2 conv with C_in = 13 (scalar im2col and weight loads) and C_in = 12 (vec4 loads) in the
-/// GPU class (the conv kernel; the CPU class runs these as im2col + GEMM, `conv_3x3_stride_1_and_2`),
-/// and a 7×7/2 conv reading NCHW (the conv kernel in either class).
+/// a 3×3/1 conv with C_in = 13 (scalar im2col and weight loads) and C_in = 12 (vec4 loads), the
+/// conv kernel in either class, and a 7×7/2 conv reading NCHW (on CPU adapters the patch matrix
+/// and a GEMM on these tiles).
 #[test]
 fn every_tile_configuration() {
     let tiles = [
@@ -247,17 +247,15 @@ fn every_tile_configuration() {
         Tiles { bm: 32, bn: 32, bk: 8, tm: 4, tn: 4 },
     ];
     for (i, t) in tiles.into_iter().enumerate() {
-        let mut c = case(2, 11, 9, 13, 70, 3, 2, 1);
+        let mut c = case(2, 11, 9, 13, 70, 3, 1, 1);
         c.tiles = Some(t);
         c.residual = true;
         c.act = Activation::Relu;
-        c.class = Some(AdapterClass::Gpu);
         check(80 + i as u64, c);
         // C_in % 4 == 0: the vec4 im2col and weight loads with these tiles.
-        let mut c = case(2, 11, 9, 12, 70, 3, 2, 1);
+        let mut c = case(2, 11, 9, 12, 70, 3, 1, 1);
         c.tiles = Some(t);
         c.residual = true;
-        c.class = Some(AdapterClass::Gpu);
         check(85 + i as u64, c);
         let mut c = case(1, 19, 17, 3, 64, 7, 2, 3);
         c.input = Layout::Nchw;
@@ -494,7 +492,6 @@ fn f16_storage_every_conv_class() {
         c.residual = true;
         c.act = Activation::Relu;
         c.types = ALL_F16;
-        c.class = Some(AdapterClass::Gpu); // the conv kernel
         check(650 + i as u64, c);
     }
     // K split: the f16 residual enters the first chunk, partial sums stay f32, the last chunk
