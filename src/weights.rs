@@ -55,9 +55,10 @@ impl WeightsError {
     }
 }
 
-/// Whether `name` is a dtype of the safetensors format (whether this engine takes it or not).
-fn is_safetensors_dtype(name: &str) -> bool {
-    serde_json::from_value::<Dtype>(Value::String(name.to_string())).is_ok()
+/// The safetensors dtype named `name` (whether this engine takes it or not), None for a name the
+/// format does not define.
+fn safetensors_dtype(name: &str) -> Option<Dtype> {
+    serde_json::from_value(Value::String(name.to_string())).ok()
 }
 
 /// Largest header the safetensors format allows (same limit as the `safetensors` crate).
@@ -237,7 +238,7 @@ impl WeightsError {
 
     fn problem_line(&self) -> String {
         match self {
-            WeightsError::BadDtype { key, dtype, .. } if !is_safetensors_dtype(dtype) => {
+            WeightsError::BadDtype { key, dtype, .. } if safetensors_dtype(dtype).is_none() => {
                 format!("tensor `{key}` has dtype {dtype}, which is not a safetensors dtype: the file is malformed")
             }
             WeightsError::BadDtype { key, dtype, .. } => format!(
@@ -999,7 +1000,7 @@ fn parse_info(name: &str, v: &Value) -> Result<RawInfo, String> {
         Some(other) => return Err(format!("`dtype` must be a string, found {other}")),
         None => return Err("no `dtype`".into()),
     };
-    let dtype: Option<Dtype> = serde_json::from_value(Value::String(dtype_str.clone())).ok();
+    let dtype = safetensors_dtype(&dtype_str);
     let shape = match obj.get("shape") {
         Some(Value::Array(a)) => a
             .iter()

@@ -62,6 +62,14 @@ impl FeatureMap {
         Self::wrap(g, id, Layout::Nchw, s[0], s[2], s[3], s[1])
     }
 
+    /// That the graph tensor has this map's shape; the error names the op `label`.
+    pub fn check_shape(&self, g: &Graph, label: &str) -> Result<()> {
+        if g.shape(self.id) != Self::graph_shape(self.layout, self.n, self.h, self.w, self.c).as_slice() {
+            return Err(Error::Graph(format!("{label}: input shape {:?} does not match {self:?}", g.shape(self.id))));
+        }
+        Ok(())
+    }
+
     pub fn numel(&self) -> usize {
         self.n * self.h * self.w * self.c
     }

@@ -98,9 +98,7 @@ pub fn conv2d(
         )));
     }
     let cout = ws[0];
-    if g.shape(x.id) != FeatureMap::graph_shape(x.layout, x.n, x.h, x.w, x.c).as_slice() {
-        return Err(Error::Graph(format!("{label}: input shape {:?} does not match {x:?}", g.shape(x.id))));
-    }
+    x.check_shape(g, label)?;
     if let Some(b) = bias {
         if g.shape(b) != [cout] || g.dtype(b) != DType::F32 {
             let (shape, dtype) = (g.shape(b), g.dtype(b));

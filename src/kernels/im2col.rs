@@ -67,9 +67,7 @@ pub fn im2col(
     if images.is_empty() || images.end > x.n {
         return Err(Error::Graph(format!("{label}: images {images:?} of a map of {} images", x.n)));
     }
-    if g.shape(x.id) != FeatureMap::graph_shape(x.layout, x.n, x.h, x.w, x.c).as_slice() {
-        return Err(Error::Graph(format!("{label}: input shape {:?} does not match {x:?}", g.shape(x.id))));
-    }
+    x.check_shape(g, label)?;
     let ho = out_size(x.h, win.kh, win.stride, win.pad).map_err(|e| Error::Graph(format!("{label}: {e}")))?;
     let wo = out_size(x.w, win.kw, win.stride, win.pad).map_err(|e| Error::Graph(format!("{label}: {e}")))?;
     let m = images.len() * ho * wo;

@@ -37,9 +37,7 @@ pub fn max_pool2d(
     if pad >= win {
         return Err(Error::Graph(format!("{label}: pad {pad} must be smaller than the window {win}")));
     }
-    if g.shape(x.id) != FeatureMap::graph_shape(Layout::Nhwc, x.n, x.h, x.w, x.c).as_slice() {
-        return Err(Error::Graph(format!("{label}: input shape {:?} does not match {x:?}", g.shape(x.id))));
-    }
+    x.check_shape(g, label)?;
     let ho = out_size(x.h, win, stride, pad).map_err(|e| Error::Graph(format!("{label}: {e}")))?;
     let wo = out_size(x.w, win, stride, pad).map_err(|e| Error::Graph(format!("{label}: {e}")))?;
     let total = x.n * ho * wo * x.c;
