@@ -68,13 +68,14 @@ fi
 # The main job (README's demo command, the bundled scene's 3 full frames with synthetic weights)
 # ran in the tests above: tests/export_scene.rs runs `ssr-gpu demo` as scripts/demo.sh does and
 # checks its JSON lines, bundles and pictures.
-# A short benchmark run: the per-stage table must come out on this adapter. With --full (marked slow:
+# A short benchmark run: the per-stage table must come out on this adapter (--frames 0: of the
+# first frame alone, one full frame instead of two). With --full (marked slow:
 # 4 full frames and the case), tools/bench_gpu.sh prepared here and run as on a GPU machine instead (a
 # fresh copy, no cargo or pip), 1 frame each of ssr-gpu bench f32 and f16 with their per-stage tables.
 if [ "$full" = 1 ]; then
     bash tests/bench_gpu_dry_run.sh
 else
-    ./target/release/ssr-gpu bench --frames 1 --warmup 0
+    ./target/release/ssr-gpu bench --frames 0
 fi
 # The benchmarks must build: compiled as tests in the release profile, whose dependencies (the
 # dev-dependencies' too) cargo test built; `cargo bench --no-run` would compile them in the bench

@@ -104,7 +104,11 @@ pub struct BenchReport {
     pub slowest_compiles: Vec<(String, f64)>,
     /// Every pipeline compiled: (kernel label, ms, WGSL bytes), slowest first.
     pub compiles: Vec<(String, f64, usize)>,
+    /// Timed frames (0 with `first_frame_only`).
     pub frames: usize,
+    /// `--frames 0`: no timed frames; the latency figures and the per-stage table are the first
+    /// frame's, pipeline compiles and lavapipe's JIT included.
+    pub first_frame_only: bool,
     pub median_ms: f64,
     pub p90_ms: f64,
     /// Median process CPU time per timed frame, all threads (ms; Linux only). On a CPU adapter it
@@ -176,10 +180,19 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
 
 /// Run `frames` cyclically through one session (so every frame after the first has history, as in
 /// a driving stream), `opts.warmup` untimed frames first. `engine_build_ms` is the caller's
-/// measurement of `Engine::new`.
+/// measurement of `Engine::new`. With `opts.frames == 0` only the first frame runs, and the report
+/// is of it ([`BenchReport::first_frame_only`]): a cold start in one frame instead of two.
 pub fn run(engine: &Engine, frames: &[Frame], opts: &BenchOptions, engine_build_ms: f64) -> Result<BenchReport> {
-    if frames.is_empty() || opts.frames == 0 {
-        return Err(Error::InvalidArgument("bench needs at least one frame to time".into()));
+    if frames.is_empty() {
+        return Err(Error::InvalidArgument("bench needs at least one frame to run".into()));
+    }
+    let first_frame_only = opts.frames == 0;
+    if first_frame_only && opts.warmup > 0 {
+        return Err(Error::InvalidArgument(format!(
+            "bench --frames 0 reports the first frame alone; --warmup {} would run frames it never reports \
+             (pass --warmup 0, or --frames 1 or more)",
+            opts.warmup
+        )));
     }
     let ctx = engine.context();
     let mut session = engine.session()?;
@@ -188,13 +201,20 @@ pub fn run(engine: &Engine, frames: &[Frame], opts: &BenchOptions, engine_build_
     session.set_profile_dispatches(opts.per_dispatch && timestamps);
 
     let t0 = Instant::now();
+    let c0 = process_cpu_seconds();
     let first = session.run(&frames[0])?;
     let first_frame_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let first_cpu_ms = c0.zip(process_cpu_seconds()).map(|(c0, c1)| (c1 - c0) * 1e3);
     let first_frame_stages = sum_by_stage(&first.stage_ns);
 
-    let mut wall = Vec::with_capacity(opts.frames);
+    let mut wall = Vec::with_capacity(opts.frames.max(1));
     let mut cpu = Vec::with_capacity(opts.frames);
     let mut per_stage: Vec<(String, Vec<f64>)> = Vec::new();
+    if first_frame_only {
+        wall.push(first_frame_ms);
+        cpu.extend(first_cpu_ms);
+        per_stage = first_frame_stages.iter().map(|(n, ms)| (n.clone(), vec![*ms])).collect();
+    }
     for i in 0..opts.warmup + opts.frames {
         let f = &frames[(i + 1) % frames.len()];
         let t = Instant::now();
@@ -221,7 +241,8 @@ pub fn run(engine: &Engine, frames: &[Frame], opts: &BenchOptions, engine_build_
     cpu.sort_by(|a, b| a.total_cmp(b));
     let cpu_ms = (cpu.len() == wall.len()).then(|| percentile(&cpu, 0.5));
 
-    let work: Vec<StageWork> = session.stage_work(true).map(|w| w.to_vec()).unwrap_or_default();
+    // The graph the reported frames ran: the history graph, or the first frame's.
+    let work: Vec<StageWork> = session.stage_work(!first_frame_only).map(|w| w.to_vec()).unwrap_or_default();
     // The device's peaks, whatever class its kernels were forced to (`--adapter-class`).
     let peaks =
         opts.peaks.clone().or_else(|| Peaks::known(crate::device::AdapterClass::of(ctx.adapter_info.device_type)));
@@ -262,7 +283,8 @@ pub fn run(engine: &Engine, frames: &[Frame], opts: &BenchOptions, engine_build_
             crate::engine::TileSource::Tuned { seconds } => seconds * 1e3,
             _ => 0.0,
         },
-        frames: wall.len(),
+        frames: if first_frame_only { 0 } else { wall.len() },
+        first_frame_only,
         median_ms,
         p90_ms: percentile(&wall, 0.9),
         cpu_ms,
@@ -305,16 +327,26 @@ impl BenchReport {
         let _ = writeln!(s, "pipeline cache: {cache}");
         let tiles: Vec<String> = self.tiles.iter().map(|(c, t)| format!("{c}: {t}")).collect();
         let _ = writeln!(s, "tiles ({}): {}", self.tile_source, tiles.join("; "));
-        let _ = writeln!(
-            s,
-            "{} frames: median {:.2} ms, p90 {:.2} ms, {:.2} FPS, {:.1} GFLOP/frame ({:.2} GFLOP/s)",
-            self.frames,
-            self.median_ms,
-            self.p90_ms,
-            self.fps,
-            self.frame_gflop,
-            self.frame_gflop / (self.median_ms * 1e-3)
-        );
+        if self.first_frame_only {
+            let _ = writeln!(
+                s,
+                "first frame only (--frames 0: compiles included): {:.2} ms, {:.1} GFLOP/frame ({:.2} GFLOP/s)",
+                self.median_ms,
+                self.frame_gflop,
+                self.frame_gflop / (self.median_ms * 1e-3)
+            );
+        } else {
+            let _ = writeln!(
+                s,
+                "{} frames: median {:.2} ms, p90 {:.2} ms, {:.2} FPS, {:.1} GFLOP/frame ({:.2} GFLOP/s)",
+                self.frames,
+                self.median_ms,
+                self.p90_ms,
+                self.fps,
+                self.frame_gflop,
+                self.frame_gflop / (self.median_ms * 1e-3)
+            );
+        }
         if let Some(c) = self.cpu_ms {
             let _ = writeln!(
                 s,
@@ -422,6 +454,7 @@ mod tests {
             slowest_compiles: vec![],
             compiles: vec![],
             frames: 1,
+            first_frame_only: false,
             median_ms: 50.0,
             p90_ms: 50.0,
             cpu_ms: None,
@@ -445,5 +478,14 @@ mod tests {
         let unknown = report(None).table();
         assert!(unknown.contains("floor: unknown"), "{unknown}");
         assert!(unknown.lines().find(|l| l.starts_with("backbone.stem")).unwrap().trim_end().ends_with('-'));
+    }
+
+    #[test]
+    fn first_frame_only_table_says_so_and_has_no_percentiles() {
+        let r = BenchReport { frames: 0, first_frame_only: true, ..report(None) };
+        let t = r.table();
+        assert!(t.contains("first frame only (--frames 0: compiles included): 50.00 ms"), "{t}");
+        assert!(!t.contains("p90") && !t.contains("FPS"), "{t}");
+        assert!(t.lines().any(|l| l.starts_with("backbone.stem")), "{t}");
     }
 }

@@ -143,6 +143,8 @@ fn every_resnet_stage_matches_cpu_reference() {
     let gpu = gpu();
     let (n, h, w) = (1, 45, 51);
     let img = Rng::new(7).vec(n * 3 * h * w, -2.0, 2.0);
+    // The CPU reference after each stage, once for all algorithms (it does not depend on them).
+    let wants: Vec<_> = (0..=4).map(|stages| resnet_reference(&weights, &img, n, h, w, stages).unwrap()).collect();
     for algo in ALGOS {
         let bw =
             BackboneWeights::load(&gpu.ctx, &weights, &StageOptions { precision: Precision::F32, conv_algo: algo })
@@ -154,11 +156,12 @@ fn every_resnet_stage_matches_cpu_reference() {
             g.mark_output(fm.id).unwrap();
             let name = g.name(fm.id).to_string();
             let (_, out) = run(g, &[("img", &img)]);
-            let (want, shape) = resnet_reference(&weights, &img, n, h, w, stages).unwrap();
+            let (want, shape) = &wants[stages];
+            let shape = *shape;
             assert_eq!([fm.n, fm.c, fm.h, fm.w], shape);
             let got = nhwc_to_nchw(&out.tensors[&name], shape);
-            eprintln!("{algo}: stage {stages} {shape:?}: rel error {:e}", rel_error(&got, &want));
-            assert_close(&format!("resnet after stage {stages} {shape:?}, {algo}"), &got, &want, 1e-5);
+            eprintln!("{algo}: stage {stages} {shape:?}: rel error {:e}", rel_error(&got, want));
+            assert_close(&format!("resnet after stage {stages} {shape:?}, {algo}"), &got, want, 1e-5);
         }
     }
 }

@@ -351,6 +351,11 @@ fn cli_bad_scene_and_predictions_exit_non_zero_and_write_nothing() {
         cli().arg("bench").arg("--weights").arg(&w).arg("--tensors").arg(&bad),
         &["bad.safetensors", "not one-hot"],
     );
+    // `bench --frames 0` (the first frame alone) with warm-up frames it would never report.
+    expect_cli_failure(
+        cli().args(["bench", "--frames", "0", "--warmup", "3", "--weights"]).arg(&w),
+        &["--frames 0", "--warmup 3", "leave --warmup out"],
+    );
 }
 
 // ------------------------------------------------------------------------------------------------

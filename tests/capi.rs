@@ -8,13 +8,18 @@
 //! * `examples/c/embed` (built by its Makefile) on seed-7 frame bundles prints the trajectories of
 //!   `ssr-gpu infer --tensors` bit for bit, and a new scene token resets its session; it refuses
 //!   bad bundles before starting the engine;
-//! * two sessions on two threads of one engine give the single-threaded results bit for bit.
+//! * two sessions on two threads of one engine give `embed`'s results bit for bit: its frame 1
+//!   (which is `infer`'s) and its frame 3 after the reset (which must be a fresh session's).
 //!
 //! The C and C++ programs link the `libssr_gpu.so` that this `cargo test` built with the library
 //! it tests (target/<profile>/deps), so they never test a stale library.
 //!
-//! Cost: 5 full frames (25–40 s each on lavapipe): `embed` runs frame 1 then frame 3 (2), the
-//! command line frame 3 (1), the two threads frames 1 and 3 (2).
+//! Cost: 4 full frames (15–30 s each on lavapipe): `embed` runs frame 1 then frame 3 (2), the two
+//! threads frames 1 and 3 (2). `infer`'s frame 1 is shared run `seed7-f32` (tests/shared_runs.json),
+//! which tests/end_to_end.rs checks against the goldens and the Python module's tests reuse: made
+//! here when this binary runs first, else reused.
+
+mod common;
 
 use std::collections::BTreeMap;
 use std::ffi::{c_char, c_int, CStr, CString};
@@ -580,22 +585,23 @@ fn embed_plans() -> &'static [Plan] {
     plans
 }
 
-/// `ssr-gpu infer --tensors frame3`: a fresh session. 1 full frame.
-fn cli_plan_frame3() -> &'static Plan {
+/// `ssr-gpu infer --tensors`' frame 1: shared run `seed7-f32` (frames 1 and 2 in one session,
+/// with `--future-bev` and dumps, which do not change the plans: tests/end_to_end.rs and
+/// python/tests/test_wheel.py compare them with runs without), made here or reused.
+fn cli_plan_frame1() -> &'static Plan {
     static PLAN: OnceLock<Plan> = OnceLock::new();
     PLAN.get_or_init(|| {
         let c = case();
-        let out = c.dir.path().join("cli-out");
-        run_ok(
-            Command::new(env!("CARGO_BIN_EXE_ssr-gpu"))
-                .args(["infer", "--weights"])
-                .arg(c.weights())
-                .arg("--tensors")
-                .arg(&c.b3)
-                .arg("--out")
-                .arg(&out),
-        );
-        let w = Weights::open_unchecked(&out.join("frame3.out.safetensors")).unwrap();
+        let run = "seed7-f32";
+        let frames = c.dir.path().join(format!("{run}-frames"));
+        std::fs::create_dir_all(&frames).unwrap();
+        let recipe = Recipe::load(repo().join("tests/golden/seed7/recipe.json")).unwrap();
+        for name in common::shared_run::run_spec(run).0 {
+            let f = generate_frame(recipe.frame(&name).unwrap(), recipe.seed).unwrap();
+            write_frame_safetensors(&f, &frames.join(format!("{name}.safetensors"))).unwrap();
+        }
+        let out = common::shared_run::infer_tensors(env!("CARGO_BIN_EXE_ssr-gpu"), run, &c.weights(), &frames);
+        let w = Weights::open_unchecked(&out.join("frame1.out.safetensors")).unwrap();
         Plan {
             trajectory: w.get_f32("trajectory").unwrap().into_owned(),
             trajectories: w.get_f32("trajectories").unwrap().into_owned(),
@@ -603,15 +609,71 @@ fn cli_plan_frame3() -> &'static Plan {
     })
 }
 
-/// The C++ example's frame 3 (after frame 1 of another scene in the same session) is the command
-/// line's frame 3 in a fresh session, bit for bit: the output matches and the new token reset the
-/// history.
+/// One session per thread on the shared engine, both frames at once: thread A runs frame 1 with a
+/// NULL token and no `trajectories`, thread B frame 3. 2 full frames.
+fn thread_plans() -> &'static [Plan] {
+    static PLANS: OnceLock<Vec<Plan>> = OnceLock::new();
+    PLANS.get_or_init(|| {
+        let c = case();
+        let inputs = [
+            (read_frame_bundle(&c.b1).unwrap(), None, false),
+            (read_frame_bundle(&c.b3).unwrap(), Some(cstr("scene-b")), true),
+        ];
+        let barrier = Barrier::new(inputs.len());
+        let engine = &c.engine;
+        std::thread::scope(|s| {
+            let handles: Vec<_> = inputs
+                .iter()
+                .map(|(frame, token, modes)| {
+                    let barrier = &barrier;
+                    s.spawn(move || {
+                        let f = CFrame::from(frame);
+                        let mut session = std::ptr::null_mut();
+                        assert_eq!(unsafe { ssr_session_new(engine.get(), &mut session) }, SSR_OK, "{}", last_error());
+                        let mut traj = [f32::NAN; TRAJECTORY_LEN];
+                        let mut trajs = [f32::NAN; TRAJECTORIES_LEN];
+                        let token = token.as_ref().map_or(std::ptr::null(), |t| t.as_ptr());
+                        let trajs_ptr = if *modes { trajs.as_mut_ptr() } else { std::ptr::null_mut() };
+                        barrier.wait();
+                        let rc = unsafe {
+                            ssr_session_run(
+                                session,
+                                f.img.as_ptr(),
+                                f.lidar2img.as_ptr(),
+                                f.can_bus.as_ptr(),
+                                f.command,
+                                token,
+                                traj.as_mut_ptr(),
+                                trajs_ptr,
+                            )
+                        };
+                        assert_eq!(rc, SSR_OK, "{}", last_error());
+                        assert_eq!(last_error(), "");
+                        unsafe { ssr_session_free(session) };
+                        Plan {
+                            trajectory: traj.to_vec(),
+                            trajectories: if *modes { trajs.to_vec() } else { Vec::new() },
+                        }
+                    })
+                })
+                .collect();
+            handles.into_iter().map(|h| h.join().unwrap()).collect()
+        })
+    })
+}
+
+/// The C++ example prints `infer`'s frame 1 bit for bit, and its frame 3 (after frame 1 of another
+/// scene in the same session) is a fresh session's frame 3 bit for bit (thread B's of
+/// [`thread_plans`]): the new token reset the history.
 #[test]
 fn cpp_example_matches_infer_bit_for_bit_and_resets_on_a_new_scene() {
     let embed = embed_plans();
-    let cli = cli_plan_frame3();
-    assert_bits("frame3 trajectory: embed vs infer", &embed[1].trajectory, &cli.trajectory);
-    assert_bits("frame3 trajectories: embed vs infer", &embed[1].trajectories, &cli.trajectories);
+    let cli = cli_plan_frame1();
+    assert_bits("frame1 trajectory: embed vs infer", &embed[0].trajectory, &cli.trajectory);
+    assert_bits("frame1 trajectories: embed vs infer", &embed[0].trajectories, &cli.trajectories);
+    let fresh = &thread_plans()[1];
+    assert_bits("frame3 trajectory: embed vs a fresh session", &embed[1].trajectory, &fresh.trajectory);
+    assert_bits("frame3 trajectories: embed vs a fresh session", &embed[1].trajectories, &fresh.trajectories);
     assert!(embed[0].trajectory != embed[1].trajectory, "frames 1 and 3 gave the same plan");
 }
 
@@ -654,56 +716,14 @@ fn cpp_example_refuses_bad_bundles() {
     }
 }
 
-/// One session per thread on the shared engine, both frames at once: thread A runs frame 1 with a
-/// NULL token and no `trajectories`, thread B frame 3. Each must equal its single-threaded run
-/// (embed's frame 1, infer's frame 3) bit for bit. 2 full frames.
+/// Two sessions on two threads of one engine ([`thread_plans`]: frames 1 and 3 at once) give the
+/// single-threaded results bit for bit: `embed`'s frame 1 (= `infer`'s, checked above) and its
+/// frame 3.
 #[test]
 fn two_sessions_on_two_threads_match_single_threaded_runs() {
-    let c = case();
-    let inputs = [
-        (read_frame_bundle(&c.b1).unwrap(), None, false),
-        (read_frame_bundle(&c.b3).unwrap(), Some(cstr("scene-b")), true),
-    ];
-    let barrier = Barrier::new(inputs.len());
-    let engine = &c.engine;
-    let results: Vec<Plan> = std::thread::scope(|s| {
-        let handles: Vec<_> = inputs
-            .iter()
-            .map(|(frame, token, modes)| {
-                let barrier = &barrier;
-                s.spawn(move || {
-                    let f = CFrame::from(frame);
-                    let mut session = std::ptr::null_mut();
-                    assert_eq!(unsafe { ssr_session_new(engine.get(), &mut session) }, SSR_OK, "{}", last_error());
-                    let mut traj = [f32::NAN; TRAJECTORY_LEN];
-                    let mut trajs = [f32::NAN; TRAJECTORIES_LEN];
-                    let token = token.as_ref().map_or(std::ptr::null(), |t| t.as_ptr());
-                    let trajs_ptr = if *modes { trajs.as_mut_ptr() } else { std::ptr::null_mut() };
-                    barrier.wait();
-                    let rc = unsafe {
-                        ssr_session_run(
-                            session,
-                            f.img.as_ptr(),
-                            f.lidar2img.as_ptr(),
-                            f.can_bus.as_ptr(),
-                            f.command,
-                            token,
-                            traj.as_mut_ptr(),
-                            trajs_ptr,
-                        )
-                    };
-                    assert_eq!(rc, SSR_OK, "{}", last_error());
-                    assert_eq!(last_error(), "");
-                    unsafe { ssr_session_free(session) };
-                    Plan { trajectory: traj.to_vec(), trajectories: if *modes { trajs.to_vec() } else { Vec::new() } }
-                })
-            })
-            .collect();
-        handles.into_iter().map(|h| h.join().unwrap()).collect()
-    });
+    let results = thread_plans();
     let embed = embed_plans();
-    let cli = cli_plan_frame3();
     assert_bits("thread A frame1 trajectory vs embed", &results[0].trajectory, &embed[0].trajectory);
-    assert_bits("thread B frame3 trajectory vs infer", &results[1].trajectory, &cli.trajectory);
-    assert_bits("thread B frame3 trajectories vs infer", &results[1].trajectories, &cli.trajectories);
+    assert_bits("thread B frame3 trajectory vs embed", &results[1].trajectory, &embed[1].trajectory);
+    assert_bits("thread B frame3 trajectories vs embed", &results[1].trajectories, &embed[1].trajectories);
 }

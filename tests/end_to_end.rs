@@ -1,9 +1,9 @@
 //! The whole model through the public API against the seed-7 goldens (tests/README.md): frames 1
 //! and 2 through ONE session (frame 2 uses frame 1's BEV), a second session of the same engine
 //! running frame 3 (another scene) between them (sessions must not share state), a second engine
-//! from a corrupt pipeline cache, the GPU class's configuration, input validation with
-//! typed errors, and the `ssr-gpu infer` command line; frames 1 and 2 through
-//! `ssr-gpu infer --precision f16` against the same goldens with the f16 bounds. The two
+//! start from the saved pipeline cache, the GPU class's configuration (from a corrupt pipeline
+//! cache), input validation with typed errors, and the `ssr-gpu infer` command line; frames 1 and
+//! 2 through `ssr-gpu infer --precision f16` against the same goldens with the f16 bounds. The two
 //! command-line runs are shared with the Python module's tests (tests/shared_runs.json).
 //!
 //! Every tensor of a golden frame is compared (the engine dumps the encoder intermediates too), or
@@ -11,10 +11,10 @@
 //! small factor above the measured errors (README: fp32 ≤ 5.4e-6, f16 ≤ 1.3e-3), on both the
 //! whole-tensor L2 ratio and max|err| / max|ref|.
 //!
-//! Cost: the tests run 9 full frames (~286 GFLOP each; 30–90 s per frame on lavapipe; f16 and the
-//! GPU class's tiles several times that) and two backbones on two cameras: 4 frames through the
-//! library (two sessions and a second engine), 2 through the `infer --tensors` command line, 2
-//! through `infer --precision f16`, 1 with the GPU class's configuration.
+//! Cost: the tests run 8 full frames (~286 GFLOP each; 15–30 s per frame on lavapipe; the GPU
+//! class's tiles several times that) and two backbones on two cameras: 3 frames through the
+//! library (two sessions), 2 through the `infer --tensors` command line, 2 through
+//! `infer --precision f16`, 1 with the GPU class's configuration.
 
 mod common;
 use common::{errors, Errors};
@@ -375,10 +375,11 @@ fn seed7_img_feats_every_conv_algo() {
 
 /// Frames 1 and 2 through one session vs the goldens, with a second session of the same engine
 /// running frame 3 between them (it must neither see nor clobber the first one's state); then a
-/// second engine, started from a corrupt pipeline cache file, runs frame 3 in a session with
-/// profiling passes and must give the first engine's frame 3 bit for bit. (That a new scene token
-/// resets a session that has history is checked bit for bit by tests/capi.rs, the soak and the
-/// Python module's tests.)
+/// second engine start loads the pipeline cache the sessions saved. (A corrupt cache file is
+/// [`seed7_gpu_class_matches_goldens`]'s start; that a new scene token resets a session that has
+/// history is checked bit for bit by tests/capi.rs, the soak and the Python module's tests, and
+/// that two engines give one frame bit for bit by tests/capi.rs, `embed` against `infer`, and the
+/// Python module against `infer`.)
 #[test]
 fn seed7_one_session_matches_goldens_and_sessions_are_independent() {
     let case = case();
@@ -387,15 +388,15 @@ fn seed7_one_session_matches_goldens_and_sessions_are_independent() {
     a.set_profiling(true);
     let mut b = case.engine.session().unwrap();
     check_frame(&g, &mut a, case, "frame1", false);
-    let b3 = check_frame(&g, &mut b, case, "frame3", false);
+    check_frame(&g, &mut b, case, "frame3", false);
     check_frame(&g, &mut a, case, "frame2", true);
     // The sessions' own counters agree with the device's (checked per frame in check_frame).
     assert_eq!(a.submits(), 2);
     assert_eq!(b.submits(), 1);
 
-    // The sessions saved the engine's pipeline cache; a second engine start loads it. A corrupt
-    // file gives a working engine with the cold engine's outputs. wgpu has a pipeline cache on
-    // every Vulkan adapter and on no other backend: there, the engine must have no cache file.
+    // The sessions saved the engine's pipeline cache; a second engine start loads it. wgpu has a
+    // pipeline cache on every Vulkan adapter and on no other backend: there, the engine must have
+    // no cache file.
     let ctx = case.engine.context();
     let vulkan = ctx.adapter_info.backend == wgpu::Backend::Vulkan;
     assert_eq!(ctx.caps.pipeline_cache, vulkan, "PIPELINE_CACHE on {:?}", ctx.adapter_info.backend);
@@ -409,20 +410,6 @@ fn seed7_one_session_matches_goldens_and_sessions_are_independent() {
     assert_eq!(case.engine.pipeline_cache_loaded_bytes(), 0, "the case engine started cold");
     let warm = Engine::new(&case.weights_path(), case_options(case.dir.path(), Precision::F32)).unwrap();
     assert_eq!(warm.pipeline_cache_loaded_bytes(), saved.len());
-    drop(warm);
-    std::fs::write(&file, b"not a pipeline cache").unwrap();
-    let corrupt = Engine::new(&case.weights_path(), case_options(case.dir.path(), Precision::F32)).unwrap();
-    let mut c = corrupt.session().unwrap();
-    c.set_profiling(true);
-    let c3 = c.run(&case.frame("frame3")).unwrap();
-    // The same frame without history in two sessions (different engines, buffers and plans, one
-    // with profiling passes) must give bit-identical results: the kernels are deterministic (no
-    // atomics, fixed reduction orders), and a corrupt cache file only means a cold start.
-    assert_eq!(c3.bev, b3.bev, "corrupt-cache engine: bev differs from the cold engine's");
-    assert_eq!(c3.trajectories, b3.trajectories, "corrupt-cache engine: trajectories differ");
-    assert_eq!(c3.token_attention, b3.token_attention);
-    assert_eq!(c3.future_bev, b3.future_bev);
-    assert_ne!(std::fs::read(&file).unwrap(), b"not a pipeline cache", "the session replaced the corrupt file");
 }
 
 /// The f16 path: frame 1 (no history) and frame 2 (history: frame 1's f16-path BEV) through
@@ -541,18 +528,29 @@ fn cli_infer_two_frames() {
 /// history plan binds the previous BEV and Q0 as the TSA slots where frame 1 binds x twice, with
 /// one more value projection of the same shape (bev_encoder.rs), and the history path is checked
 /// against the goldens by the CPU class's frames 2 (library, command line, f16).
+///
+/// The engine starts from a corrupt pipeline cache file (on Vulkan, the only backend with one): a
+/// corrupt file only means a cold start, so the frame still matches the goldens, and its session
+/// replaces the file with a valid cache.
 #[test]
 fn seed7_gpu_class_matches_goldens() {
     use ssr_gpu::device::{AdapterClass, DeviceOptions};
     use ssr_gpu::kernels::tuning::TileTable;
     let case = case();
     let g = Goldens::load();
-    let opts = EngineOptions {
+    let cache = tempfile::tempdir().unwrap();
+    let opts = || EngineOptions {
         device: DeviceOptions { class: Some(AdapterClass::Gpu), ..Default::default() },
-        cache: CacheDir::Off,
-        ..case_options(case.dir.path(), Precision::F32)
+        ..case_options(cache.path(), Precision::F32)
     };
-    let engine = Engine::new(&case.weights_path(), opts).unwrap();
+    // Where this engine keeps its pipeline cache, written over with garbage before the engine
+    // that runs the frame starts.
+    let file = Engine::new(&case.weights_path(), opts()).unwrap().pipeline_cache_file().map(Path::to_path_buf);
+    if let Some(f) = &file {
+        std::fs::create_dir_all(f.parent().unwrap()).unwrap();
+        std::fs::write(f, b"not a pipeline cache").unwrap();
+    }
+    let engine = Engine::new(&case.weights_path(), opts()).unwrap();
     let ctx = engine.context();
     eprintln!("GPU class on {} (forced: {})", ctx.describe(), ctx.class_forced());
     assert_eq!(ctx.class, AdapterClass::Gpu);
@@ -564,4 +562,11 @@ fn seed7_gpu_class_matches_goldens() {
     assert!(!out.history, "frame1: history");
     let failures = golden_failures(&g, "frame1", &out, FP32_BOUNDS);
     assert!(failures.is_empty(), "{failures:#?}");
+    match &file {
+        Some(f) => {
+            let now = std::fs::read(f).expect("the session saved the pipeline cache");
+            assert!(!now.is_empty() && now != b"not a pipeline cache", "the session replaced the corrupt file");
+        }
+        None => assert!(!ctx.caps.pipeline_cache, "an engine with a pipeline cache and a cache directory has no file"),
+    }
 }

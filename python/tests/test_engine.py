@@ -3,9 +3,10 @@ on the same weights and frame bundles, bit for bit; plus the error paths, thread
 
 One engine for the module; the full frames are few and each serves several claims: frames 1 and
 2 in one session (the two-frame scene, history, the --dump intermediates, per-stage timing, host
-and GPU memory), frame 1 again under a new scene token with strided float64 inputs (the reset
-and the input conversion), frame 1 on two threads at once (bit-identical to the single-threaded
-run, the GIL released, a busy session refused)."""
+and GPU memory), frame 2 on a thread beside a fresh session's frame 1 (two sessions at once, each
+bit-identical to its single-threaded run, the GIL released, the busy session refused), then
+frame 1 again under a new scene token with strided float64 inputs (the reset and the input
+conversion)."""
 import gc
 import os
 import threading
@@ -56,78 +57,12 @@ def memory(engine):
     return engine.memory()
 
 
-@pytest.fixture(scope="module")
-def runs(engine, case):
-    """Frames 1, 2 in one session, then frame 1 under a new scene token with strided float64
-    inputs; digests, flags and memory after each (outputs dropped, so memory is the engine's)."""
-    _, frames = case
-    s = engine.session(outputs=OUTPUTS)
-    res = []
-    for f in (frames["frame1"], frames["frame2"]):
-        out = s.run(**f)
-        res.append(dict(digests=output_digests(out), history=out.history, command=out.command,
-                        timing=dict(out.timing), wall_ms=out.wall_ms, traj=out.trajectory.copy()))
-        del out
-        res[-1]["memory"] = memory(engine)
-    f = frames["frame1"]
-    img = np.asfortranarray(f["img"].astype(np.float64))          # another dtype, not C-contiguous
-    l2i = np.asfortranarray(f["lidar2img"])                         # float64, strided
-    cb = np.repeat(f["can_bus"], 2)[::2]                            # float64, stride 16 bytes
-    assert not img.flags.c_contiguous and not l2i.flags.c_contiguous and not cb.flags.c_contiguous
-    out = s.run(img, l2i, cb, command=2, scene_token="another-scene")
-    res.append(dict(digests=output_digests(out), history=out.history, command=out.command,
-                    scene_token=s.scene_token))
-    del out
-    res[-1]["memory"] = memory(engine)
-    return res
-
-
-def test_f32_outputs_and_dumps_bit_identical_to_infer_tensors(runs, cli_f32):
-    for r, name in zip(runs[:2], ("frame1", "frame2")):
-        assert r["digests"].keys() == cli_f32[name].keys()
-        diff = [k for k in r["digests"] if r["digests"][k] != cli_f32[name][k]]
-        assert not diff, f"{name}: {diff} differ from `ssr-gpu infer --tensors`"
-
-
-def test_two_frame_scene_uses_history(runs):
-    assert [r["history"] for r in runs] == [False, True, False]
-    assert runs[0]["command"] == "straight"
-
-
-def test_new_scene_token_resets_and_strided_float64_input_equals_contiguous_float32(runs):
-    assert runs[2]["scene_token"] == "another-scene"
-    assert runs[2]["history"] is False and runs[2]["command"] == "straight"
-    assert runs[2]["digests"] == runs[0]["digests"]
-
-
-def test_timing_per_stage(runs, engine):
-    t = runs[0]["timing"]
-    if not engine.info()["features"]["timestamps"]:
-        assert t == {}
-        return
-    # the stage names of `ssr-gpu bench`'s table: "backbone.stem", …, "fpn", "encoder.layer0.tsa", …
-    tops = {k.split(".")[0] for k in t}
-    assert {"backbone", "fpn", "encoder", "head"} <= tops, t
-    assert all(v >= 0 for v in t.values())
-    assert sum(t.values()) <= runs[0]["wall_ms"] * 1.05
-
-
-def test_memory_flat_over_repeated_runs(runs):
-    """After run 2 both plans exist (no history, history); run 3 must not grow the GPU
-    allocations, nor the host RSS beyond the soak command's default tolerance (64 MiB)."""
-    m = [r["memory"] for r in runs]
-    print("memory after runs 1-3:", m)
-    host = [x["host_rss_bytes"] for x in m]
-    assert host[2] - host[1] < 64 << 20, host
-    gpu = [x["gpu_allocated_bytes"] for x in m]
-    if gpu[1] is not None:
-        assert gpu[2] - gpu[1] <= 1 << 20, gpu
-
-
-def test_two_threads_two_sessions_bit_identical_gil_released_busy_session_refused(engine, case, runs):
-    _, frames = case
-    f = frames["frame1"]
-    sessions = [engine.session(outputs=OUTPUTS) for _ in range(2)]
+def _threaded_runs(engine, s, frames):
+    """Two sessions of one engine on two threads at once: frame 2 in session `s` (which ran frame 1:
+    the history path) and frame 1 in a fresh session; the main thread finds `s` busy while its frame
+    runs, and a counter thread ticks meanwhile (the GIL is released during a run). Returns one
+    result per thread (digests, flags, ticks) and the busy check's."""
+    calls = [(s, frames["frame2"]), (engine.session(outputs=OUTPUTS), frames["frame1"])]
     results, errors = [None, None], []
     ticks = [0]
     stop = threading.Event()
@@ -139,9 +74,11 @@ def test_two_threads_two_sessions_bit_identical_gil_released_busy_session_refuse
 
     def worker(i):
         try:
+            session, f = calls[i]
             t0 = ticks[0]
-            out = sessions[i].run(**f)
-            results[i] = (output_digests(out), ticks[0] - t0)
+            out = session.run(**f)
+            results[i] = dict(digests=output_digests(out), history=out.history, command=out.command,
+                              ticks=ticks[0] - t0)
         except Exception as e:  # noqa: BLE001
             errors.append(e)
 
@@ -151,20 +88,104 @@ def test_two_threads_two_sessions_bit_identical_gil_released_busy_session_refuse
     for w in workers:
         w.start()
     time.sleep(1.0)
-    assert workers[0].is_alive(), "the frame finished within 1 s: cannot check a busy session"
-    with pytest.raises(ssr_gpu.SessionBusyError, match="another thread"):
-        sessions[0].run(**f)
-    busy_checked_while_running = workers[0].is_alive()
+    busy = dict(alive_before=workers[0].is_alive(), error=None)
+    try:
+        s.run(**frames["frame1"])
+    except ssr_gpu.SessionBusyError as e:
+        busy["error"] = str(e)
+    busy["alive_after"] = workers[0].is_alive()
     for w in workers:
         w.join()
     stop.set()
     c.join()
     assert not errors, errors
-    assert busy_checked_while_running
-    for dg, t in results:
-        assert dg == runs[0]["digests"]
+    return results, busy
+
+
+@pytest.fixture(scope="module")
+def runs(engine, case):
+    """Frame 1 in a session; frame 2 in it on a thread beside a fresh session's frame 1
+    (_threaded_runs); then frame 1 again in the first session under a new scene token with strided
+    float64 inputs (the reset and the input conversion). Four full frames for the claims below.
+    Digests, flags and memory after each run of the first session (outputs dropped, so memory is
+    the engine's; the fresh session dropped before the second sample)."""
+    _, frames = case
+    s = engine.session(outputs=OUTPUTS)
+    out = s.run(**frames["frame1"])
+    res = [dict(digests=output_digests(out), history=out.history, command=out.command,
+                timing=dict(out.timing), wall_ms=out.wall_ms, traj=out.trajectory.copy())]
+    del out
+    res[-1]["memory"] = memory(engine)
+    threaded, busy = _threaded_runs(engine, s, frames)
+    res.append({**threaded[0], "memory": memory(engine)})
+    f = frames["frame1"]
+    img = np.asfortranarray(f["img"].astype(np.float64))          # another dtype, not C-contiguous
+    l2i = np.asfortranarray(f["lidar2img"])                         # float64, strided
+    cb = np.repeat(f["can_bus"], 2)[::2]                            # float64, stride 16 bytes
+    assert not img.flags.c_contiguous and not l2i.flags.c_contiguous and not cb.flags.c_contiguous
+    out = s.run(img, l2i, cb, command=2, scene_token="another-scene")
+    res.append(dict(digests=output_digests(out), history=out.history, command=out.command,
+                    scene_token=s.scene_token))
+    del out
+    res[-1]["memory"] = memory(engine)
+    return dict(runs=res, fresh=threaded[1], busy=busy)
+
+
+def test_f32_outputs_and_dumps_bit_identical_to_infer_tensors(runs, cli_f32):
+    for r, name in zip(runs["runs"][:2], ("frame1", "frame2")):
+        assert r["digests"].keys() == cli_f32[name].keys()
+        diff = [k for k in r["digests"] if r["digests"][k] != cli_f32[name][k]]
+        assert not diff, f"{name}: {diff} differ from `ssr-gpu infer --tensors`"
+
+
+def test_two_frame_scene_uses_history(runs):
+    assert [r["history"] for r in runs["runs"]] == [False, True, False]
+    assert runs["runs"][0]["command"] == "straight"
+
+
+def test_new_scene_token_resets_and_strided_float64_input_equals_contiguous_float32(runs):
+    r = runs["runs"]
+    assert r[2]["scene_token"] == "another-scene"
+    assert r[2]["history"] is False and r[2]["command"] == "straight"
+    assert r[2]["digests"] == r[0]["digests"]
+
+
+def test_timing_per_stage(runs, engine):
+    r = runs["runs"][0]
+    t = r["timing"]
+    if not engine.info()["features"]["timestamps"]:
+        assert t == {}
+        return
+    # the stage names of `ssr-gpu bench`'s table: "backbone.stem", …, "fpn", "encoder.layer0.tsa", …
+    tops = {k.split(".")[0] for k in t}
+    assert {"backbone", "fpn", "encoder", "head"} <= tops, t
+    assert all(v >= 0 for v in t.values())
+    assert sum(t.values()) <= r["wall_ms"] * 1.05
+
+
+def test_memory_flat_over_repeated_runs(runs):
+    """After run 2 both plans exist (no history, history); run 3 must not grow the GPU
+    allocations, nor the host RSS beyond the soak command's default tolerance (64 MiB)."""
+    m = [r["memory"] for r in runs["runs"]]
+    print("memory after runs 1-3:", m)
+    host = [x["host_rss_bytes"] for x in m]
+    assert host[2] - host[1] < 64 << 20, host
+    gpu = [x["gpu_allocated_bytes"] for x in m]
+    if gpu[1] is not None:
+        assert gpu[2] - gpu[1] <= 1 << 20, gpu
+
+
+def test_two_threads_two_sessions_bit_identical_gil_released_busy_session_refused(runs):
+    busy = runs["busy"]
+    assert busy["alive_before"], "the frame finished within 1 s: cannot check a busy session"
+    assert busy["error"] is not None and "another thread" in busy["error"], busy
+    assert busy["alive_after"], "the busy check ran after the frame had finished"
+    # thread A's frame 2 is checked against `infer` above; thread B's fresh frame 1 against run 1
+    fresh = runs["fresh"]
+    assert fresh["history"] is False and fresh["digests"] == runs["runs"][0]["digests"]
+    for r in (runs["runs"][1], fresh):
         # ~1 tick per ms while the GIL is free; a run that held it would leave the counter still
-        assert t > 500, f"the counter thread advanced only {t} ticks during a run of seconds"
+        assert r["ticks"] > 500, f"the counter thread advanced only {r['ticks']} ticks during a run of seconds"
 
 
 # --------------------------------------------------------------------------------------------

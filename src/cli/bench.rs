@@ -20,12 +20,13 @@ pub struct BenchArgs {
     /// Frame bundles to cycle through (default: the synthetic seed-7 frames 1 and 2).
     #[arg(long, num_args = 1..)]
     tensors: Vec<PathBuf>,
-    /// Timed frames.
+    /// Timed frames; 0: the first frame alone (graph compile and lavapipe's JIT included) is
+    /// timed and tabled, a cold start in one frame.
     #[arg(long, default_value_t = 10)]
     frames: usize,
-    /// Untimed frames after the first (graph compile) frame.
-    #[arg(long, default_value_t = 2)]
-    warmup: usize,
+    /// Untimed frames after the first (graph compile) frame [default: 2; 0 with --frames 0].
+    #[arg(long)]
+    warmup: Option<usize>,
     /// Also run the Future Feature Predictor.
     #[arg(long)]
     future_bev: bool,
@@ -53,6 +54,14 @@ pub fn run(dev: &DeviceArgs, a: BenchArgs) -> anyhow::Result<()> {
         gbytes_per_s: a.peak_gbs.unwrap_or(0.0),
         source: "--peak-gflops/--peak-gbs".into(),
     });
+    let warmup = match (a.frames, a.warmup) {
+        (0, Some(w)) if w > 0 => anyhow::bail!(
+            "bench --frames 0 times the first frame alone; --warmup {w} would run frames it never reports \
+             (leave --warmup out, or pass --frames 1 or more)"
+        ),
+        (0, _) => 0,
+        (_, w) => w.unwrap_or(2),
+    };
     let weights = super::weights_or_synthetic(a.weights, false)?;
     let inputs: Vec<Frame> = if a.tensors.is_empty() {
         super::synthetic_frames(&["frame1", "frame2"])?
@@ -63,7 +72,7 @@ pub fn run(dev: &DeviceArgs, a: BenchArgs) -> anyhow::Result<()> {
     let model = ModelOptions { precision: a.precision.precision, future_bev: a.future_bev, dumps: Vec::new() };
     let engine = dev.start_engine(&weights.path, model, true)?;
     let build_ms = t.elapsed().as_secs_f64() * 1e3;
-    let opts = BenchOptions { warmup: a.warmup, frames: a.frames, peaks, per_dispatch: a.per_dispatch };
+    let opts = BenchOptions { warmup, frames: a.frames, peaks, per_dispatch: a.per_dispatch };
     let report = ssr_gpu::bench::run(&engine, &inputs, &opts, build_ms)?;
     print!("{}", report.table());
     if let Some(path) = a.json {
