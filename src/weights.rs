@@ -29,29 +29,40 @@ pub use safetensors::Dtype;
 pub const CONVERT_HINT: &str = "convert the released .pth checkpoint with `.venv/bin/python tools/convert_checkpoint.py` (`bash scripts/setup.sh --python` makes the venv)";
 
 impl WeightsError {
-    /// The message without the advice on converting the checkpoint, for safetensors files that
-    /// are not weights (frame bundles share the container, and the caller gives its own advice).
-    /// Without the "weights file PATH: " that starts most messages either: the caller names the
-    /// file as what it is.
+    /// The problem without the file and without the advice on converting the checkpoint, for
+    /// safetensors files that are not weights (frame and output bundles share the container; the
+    /// caller names the file as what it is and gives its own advice). The container problems'
+    /// messages are built from this text, so the two cannot drift apart.
     pub fn container_message(&self) -> String {
-        let mut m = self.to_string();
-        for tail in [format!("; re-copy the file or {CONVERT_HINT}"), format!("; {CONVERT_HINT}")] {
-            if let Some(head) = m.strip_suffix(&tail) {
-                m = head.to_string();
-                break;
+        match self {
+            WeightsError::Io { source, .. } => format!("cannot read the file: {source}"),
+            WeightsError::Truncated { detail, .. } => format!("the file is truncated: {detail}"),
+            WeightsError::HeaderLength { declared, available, file_len, .. } => format!(
+                "the header-length field says {declared} bytes but only {available} bytes follow it \
+                 (file size {file_len} bytes); this is not a safetensors file or it is damaged"
+            ),
+            WeightsError::HeaderTooLarge { declared, .. } => format!(
+                "the header-length field says {declared} bytes, more than the safetensors limit of \
+                 {MAX_HEADER_SIZE}; this is not a safetensors file"
+            ),
+            WeightsError::CorruptHeader { detail, .. } => format!("corrupt safetensors header: {detail}"),
+            WeightsError::DuplicateKey { keys, .. } => format!(
+                "{} key(s) occur more than once in the safetensors header: {}; the file is malformed",
+                keys.len(),
+                join_capped(keys, ", ")
+            ),
+            WeightsError::DataLayout { key, detail, .. } => {
+                format!("bad data offsets for tensor `{key}`: {detail}; the file is malformed")
             }
+            WeightsError::NotFound { key, .. } => format!("no tensor named `{key}`"),
+            WeightsError::BadDtype { .. } | WeightsError::ShapeMismatch { .. } | WeightsError::NonFinite { .. } => {
+                self.problem_line()
+            }
+            WeightsError::MissingKeys { .. }
+            | WeightsError::UnexpectedKeys { .. }
+            | WeightsError::Write { .. }
+            | WeightsError::Multiple { .. } => self.to_string(),
         }
-        let path = self.path().display().to_string();
-        if let Some(rest) = m.strip_prefix(&format!("weights file {path}: ")) {
-            return rest.to_string();
-        }
-        if let Some(rest) = m.strip_prefix(&format!("weights file {path} ")) {
-            return format!("the file {rest}");
-        }
-        if let Some(rest) = m.strip_prefix(&format!("cannot read weights file {path}: ")) {
-            return format!("cannot read the file: {rest}");
-        }
-        m
     }
 }
 
@@ -83,40 +94,23 @@ pub enum WeightsError {
     Truncated { path: PathBuf, detail: String },
 
     /// The 8-byte header-length field is larger than the rest of the file.
-    #[error(
-        "weights file {}: the header-length field says {declared} bytes but only {available} bytes \
-         follow it (file size {file_len} bytes); this is not a safetensors file or it is damaged; \
-         {CONVERT_HINT}",
-        path.display()
-    )]
+    #[error("weights file {}: {}; {CONVERT_HINT}", path.display(), self.container_message())]
     HeaderLength { path: PathBuf, declared: u64, available: u64, file_len: u64 },
 
     /// The header-length field exceeds the safetensors limit (100 MB).
-    #[error(
-        "weights file {}: the header-length field says {declared} bytes, more than the safetensors \
-         limit of {MAX_HEADER_SIZE}; this is not a safetensors file; {CONVERT_HINT}",
-        path.display()
-    )]
+    #[error("weights file {}: {}; {CONVERT_HINT}", path.display(), self.container_message())]
     HeaderTooLarge { path: PathBuf, declared: u64 },
 
     /// The JSON header is not valid UTF-8 / JSON / safetensors metadata.
-    #[error("weights file {}: corrupt safetensors header: {detail}; {CONVERT_HINT}", path.display())]
+    #[error("weights file {}: {}; {CONVERT_HINT}", path.display(), self.container_message())]
     CorruptHeader { path: PathBuf, detail: String },
 
     /// A key occurs more than once in the header (JSON parsers would silently keep the last).
-    #[error(
-        "weights file {}: {} key(s) occur more than once in the safetensors header: {}; the file is \
-         malformed; {CONVERT_HINT}",
-        path.display(), keys.len(), join_capped(keys, ", ")
-    )]
+    #[error("weights file {}: {}; {CONVERT_HINT}", path.display(), self.container_message())]
     DuplicateKey { path: PathBuf, keys: Vec<String> },
 
     /// Data offsets out of order, overlapping, with gaps, of the wrong size, or trailing bytes.
-    #[error(
-        "weights file {}: bad data offsets for tensor `{key}`: {detail}; the file is malformed; \
-         {CONVERT_HINT}",
-        path.display()
-    )]
+    #[error("weights file {}: {}; {CONVERT_HINT}", path.display(), self.container_message())]
     DataLayout { path: PathBuf, key: String, detail: String },
 
     /// A tensor with a dtype the engine does not accept.
@@ -147,7 +141,7 @@ pub enum WeightsError {
     NonFinite { path: PathBuf, key: String, index: usize, value: String },
 
     /// [`Weights::get`] of a name that is not in the file.
-    #[error("weights file {}: no tensor named `{key}`", path.display())]
+    #[error("weights file {}: {}", path.display(), self.container_message())]
     NotFound { path: PathBuf, key: String },
 
     /// [`write_safetensors`] failed.

@@ -184,6 +184,11 @@ fn frame_bundle_errors_name_the_file_and_the_tensor() {
                 &["tensor `command` has dtype Q4_K, which is not a safetensors dtype", "re-export the bundle"],
             )
         },
+        {
+            // A path that does not exist: the file is named, the advice is the path's.
+            std::fs::remove_file(&p).unwrap();
+            expect_bad(&p, &["cannot read the file:", "; check the path"])
+        },
     ] {
         assert!(!msg.contains("convert_checkpoint"), "weights advice in a bundle error: {msg}");
         assert!(
@@ -191,7 +196,7 @@ fn frame_bundle_errors_name_the_file_and_the_tensor() {
             "weights words in a bundle error: {msg}"
         );
     }
-    tried += 3;
+    tried += 4;
     eprintln!("{tried} bad frame bundles rejected");
 }
 

@@ -808,3 +808,39 @@ fn random_mutations_never_panic() {
     assert_eq!(ok + errs, 300);
     assert!(errs > 200, "most mutations should be rejected (ok {ok}, err {errs})");
 }
+
+/// Every container error: its message names the file and gives the weights advice around
+/// [`WeightsError::container_message`], which has neither (the frame and output bundle readers name
+/// the file as what it is and give their own advice).
+#[test]
+fn container_messages_have_neither_the_file_nor_the_weights_advice() {
+    let path = PathBuf::from("/some/dir/w.safetensors");
+    let p = || path.clone();
+    let errors = [
+        WeightsError::Io { path: p(), source: std::io::Error::from(std::io::ErrorKind::NotFound) },
+        WeightsError::Truncated { path: p(), detail: "data ends at 10 of 20 bytes".into() },
+        WeightsError::HeaderLength { path: p(), declared: 99, available: 5, file_len: 13 },
+        WeightsError::HeaderTooLarge { path: p(), declared: 1 << 40 },
+        WeightsError::CorruptHeader { path: p(), detail: "expected value at line 1".into() },
+        WeightsError::DuplicateKey { path: p(), keys: vec!["a".into()] },
+        WeightsError::DataLayout { path: p(), key: "a".into(), detail: "gap of 4 bytes".into() },
+        WeightsError::BadDtype { path: p(), key: "a".into(), dtype: "Q4_K".into() },
+        WeightsError::NotFound { path: p(), key: "a".into() },
+    ];
+    for e in &errors {
+        let (full, bare) = (e.to_string(), e.container_message());
+        // An unreadable or truncated file is named in the sentence ("cannot read weights file P",
+        // "weights file P is truncated"): there the detail is what both hold.
+        let shared = match e {
+            WeightsError::Io { source, .. } => source.to_string(),
+            WeightsError::Truncated { detail, .. } => detail.clone(),
+            _ => bare.clone(),
+        };
+        assert!(!bare.is_empty() && bare.contains(&shared), "{e:?}: {bare:?}");
+        assert!(full.contains(&shared), "{e:?}: {full:?} does not hold {shared:?}");
+        assert!(full.contains("/some/dir/w.safetensors"), "{full}");
+        for word in ["/some/dir", "weights file", "convert_checkpoint", "re-copy", "check the path"] {
+            assert!(!bare.contains(word), "{e:?}: container message {bare:?} has '{word}'");
+        }
+    }
+}

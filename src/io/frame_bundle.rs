@@ -21,7 +21,11 @@ fn bad(path: &Path, msg: String) -> Error {
 
 /// A container error of a bundle: the loader's message, with bundle advice instead of weights advice.
 fn bad_container(path: &Path, e: crate::weights::WeightsError) -> Error {
-    bad(path, format!("{}; re-export the bundle (format: io.md §2)", e.container_message()))
+    let advice = match e {
+        crate::weights::WeightsError::Io { .. } => "check the path",
+        _ => "re-export the bundle (format: io.md §2)",
+    };
+    bad(path, format!("{}; {advice}", e.container_message()))
 }
 
 fn floats(path: &Path, v: &WeightView<'_>, shape: &[usize], allow_f64: bool) -> Result<Vec<f64>> {
