@@ -19,6 +19,22 @@ pub struct BenchOptions {
     pub per_dispatch: bool,
 }
 
+impl BenchOptions {
+    /// The options make sense together: no warm-up frames with `frames == 0` (the first frame
+    /// alone), which would run frames the report never shows. [`run`] checks this; a caller that
+    /// builds an engine first can check before it.
+    pub fn check(&self) -> Result<()> {
+        if self.frames == 0 && self.warmup > 0 {
+            return Err(Error::InvalidArgument(format!(
+                "bench --frames 0 times the first frame alone; --warmup {} would run frames it never \
+                 reports (leave --warmup out or make it 0, or pass --frames 1 or more)",
+                self.warmup
+            )));
+        }
+        Ok(())
+    }
+}
+
 /// Attainable peaks of an adapter: a stage's floor is max(FLOPs / gflops, bytes / gbytes_per_s).
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct Peaks {
@@ -186,14 +202,8 @@ pub fn run(engine: &Engine, frames: &[Frame], opts: &BenchOptions, engine_build_
     if frames.is_empty() {
         return Err(Error::InvalidArgument("bench needs at least one frame to run".into()));
     }
+    opts.check()?;
     let first_frame_only = opts.frames == 0;
-    if first_frame_only && opts.warmup > 0 {
-        return Err(Error::InvalidArgument(format!(
-            "bench --frames 0 reports the first frame alone; --warmup {} would run frames it never reports \
-             (pass --warmup 0, or --frames 1 or more)",
-            opts.warmup
-        )));
-    }
     let ctx = engine.context();
     let mut session = engine.session()?;
     let timestamps = ctx.caps.timestamps;

@@ -58,10 +58,10 @@ impl WeightsError {
             WeightsError::BadDtype { .. } | WeightsError::ShapeMismatch { .. } | WeightsError::NonFinite { .. } => {
                 self.problem_line()
             }
-            WeightsError::MissingKeys { .. }
-            | WeightsError::UnexpectedKeys { .. }
-            | WeightsError::Write { .. }
-            | WeightsError::Multiple { .. } => self.to_string(),
+            WeightsError::Write { detail, .. } => format!("cannot write the file: {detail}"),
+            WeightsError::MissingKeys { .. } | WeightsError::UnexpectedKeys { .. } | WeightsError::Multiple { .. } => {
+                self.problem_block().trim_end().to_string()
+            }
         }
     }
 }

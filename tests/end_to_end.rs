@@ -539,18 +539,19 @@ fn seed7_gpu_class_matches_goldens() {
     let case = case();
     let g = Goldens::load();
     let cache = tempfile::tempdir().unwrap();
-    let opts = || EngineOptions {
+    let opts = EngineOptions {
         device: DeviceOptions { class: Some(AdapterClass::Gpu), ..Default::default() },
         ..case_options(cache.path(), Precision::F32)
     };
-    // Where this engine keeps its pipeline cache, written over with garbage before the engine
-    // that runs the frame starts.
-    let file = Engine::new(&case.weights_path(), opts()).unwrap().pipeline_cache_file().map(Path::to_path_buf);
+    // The file is keyed by the adapter, as the case engine's is: that name in this engine's cache
+    // directory, written over with garbage before the engine starts.
+    let file = case.engine.pipeline_cache_file().map(|f| cache.path().join("cache").join(f.file_name().unwrap()));
     if let Some(f) = &file {
         std::fs::create_dir_all(f.parent().unwrap()).unwrap();
         std::fs::write(f, b"not a pipeline cache").unwrap();
     }
-    let engine = Engine::new(&case.weights_path(), opts()).unwrap();
+    let engine = Engine::new(&case.weights_path(), opts).unwrap();
+    assert_eq!(engine.pipeline_cache_file(), file.as_deref(), "the GPU-class engine's cache file");
     let ctx = engine.context();
     eprintln!("GPU class on {} (forced: {})", ctx.describe(), ctx.class_forced());
     assert_eq!(ctx.class, AdapterClass::Gpu);

@@ -809,7 +809,7 @@ fn random_mutations_never_panic() {
     assert!(errs > 200, "most mutations should be rejected (ok {ok}, err {errs})");
 }
 
-/// Every container error: its message names the file and gives the weights advice around
+/// Every error: its message names the file (and, but for a write, gives the weights advice) around
 /// [`WeightsError::container_message`], which has neither (the frame and output bundle readers name
 /// the file as what it is and give their own advice).
 #[test]
@@ -826,6 +826,16 @@ fn container_messages_have_neither_the_file_nor_the_weights_advice() {
         WeightsError::DataLayout { path: p(), key: "a".into(), detail: "gap of 4 bytes".into() },
         WeightsError::BadDtype { path: p(), key: "a".into(), dtype: "Q4_K".into() },
         WeightsError::NotFound { path: p(), key: "a".into() },
+        WeightsError::Write { path: p(), detail: "No space left on device".into() },
+        WeightsError::MissingKeys { path: p(), keys: vec!["a".into(), "b".into()] },
+        WeightsError::UnexpectedKeys { path: p(), keys: vec!["c".into()] },
+        WeightsError::Multiple {
+            path: p(),
+            problems: vec![
+                WeightsError::MissingKeys { path: p(), keys: vec!["a".into()] },
+                WeightsError::ShapeMismatch { path: p(), key: "b".into(), expected: vec![2], found: vec![3] },
+            ],
+        },
     ];
     for e in &errors {
         let (full, bare) = (e.to_string(), e.container_message());
@@ -833,7 +843,7 @@ fn container_messages_have_neither_the_file_nor_the_weights_advice() {
         // "weights file P is truncated"): there the detail is what both hold.
         let shared = match e {
             WeightsError::Io { source, .. } => source.to_string(),
-            WeightsError::Truncated { detail, .. } => detail.clone(),
+            WeightsError::Truncated { detail, .. } | WeightsError::Write { detail, .. } => detail.clone(),
             _ => bare.clone(),
         };
         assert!(!bare.is_empty() && bare.contains(&shared), "{e:?}: {bare:?}");

@@ -54,14 +54,11 @@ pub fn run(dev: &DeviceArgs, a: BenchArgs) -> anyhow::Result<()> {
         gbytes_per_s: a.peak_gbs.unwrap_or(0.0),
         source: "--peak-gflops/--peak-gbs".into(),
     });
-    let warmup = match (a.frames, a.warmup) {
-        (0, Some(w)) if w > 0 => anyhow::bail!(
-            "bench --frames 0 times the first frame alone; --warmup {w} would run frames it never reports \
-             (leave --warmup out, or pass --frames 1 or more)"
-        ),
-        (0, _) => 0,
-        (_, w) => w.unwrap_or(2),
-    };
+    // The default warm-up is 2, none for the first frame alone.
+    let warmup = a.warmup.unwrap_or(if a.frames == 0 { 0 } else { 2 });
+    let opts = BenchOptions { warmup, frames: a.frames, peaks, per_dispatch: a.per_dispatch };
+    // Before the weights and the engine: a mistake in the options costs nothing.
+    opts.check()?;
     let weights = super::weights_or_synthetic(a.weights, false)?;
     let inputs: Vec<Frame> = if a.tensors.is_empty() {
         super::synthetic_frames(&["frame1", "frame2"])?
@@ -72,7 +69,6 @@ pub fn run(dev: &DeviceArgs, a: BenchArgs) -> anyhow::Result<()> {
     let model = ModelOptions { precision: a.precision.precision, future_bev: a.future_bev, dumps: Vec::new() };
     let engine = dev.start_engine(&weights.path, model, true)?;
     let build_ms = t.elapsed().as_secs_f64() * 1e3;
-    let opts = BenchOptions { warmup, frames: a.frames, peaks, per_dispatch: a.per_dispatch };
     let report = ssr_gpu::bench::run(&engine, &inputs, &opts, build_ms)?;
     print!("{}", report.table());
     if let Some(path) = a.json {
